@@ -1,0 +1,318 @@
+"""Task specifications as data (SPEC §2).
+
+A task is a frozen :class:`TaskSpec`: the scene geometry, the obstacles and their motion ranges,
+the object's start (held between the fingers or on the table), goal and start regions, the control
+rate and the MPC defaults (SPEC §6). Everything else (the MJCF scene, observations, the MPC
+problem) is derived from it. Coordinates in metres, world frame of the original code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+Vec3 = tuple[float, float, float]
+
+TABLE_TOP = 0.40
+TABLE_CENTER = (1.30, 0.75)
+TABLE_HALF = (0.25, 0.35)
+OBJECT_HALF = 0.025
+OBJECT_MASS = 2.0
+# Height of the object's centre when it rests on the table (and of the grip point when it is held
+# just above it: 2 mm of clearance so that a carried cube does not rub on the table).
+OBJECT_Z = TABLE_TOP + OBJECT_HALF
+HELD_Z = OBJECT_Z + 0.002
+
+
+def _vec3(name: str, value) -> Vec3:
+    v = tuple(float(x) for x in value)
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    return v  # type: ignore[return-value]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ObstacleSpec:
+    """One kinematic box obstacle moving along x as a triangle wave (SPEC §2)."""
+
+    name: str
+    """Geom/body name in the scene."""
+    center: Vec3
+    """Centre of its range of motion, m."""
+    half_size: Vec3
+    """Box half-sizes, m."""
+    speed: tuple[float, float] = (0.0, 0.0)
+    """Range of |v| (uniform), m/s. (0, 0) is a static obstacle (at a random x in its range)."""
+    travel: float | None = None
+    """Half-range of the motion along x, m. Default: table half-size in x minus half_size[0]."""
+    shape: Literal["cube", "rect"] = "cube"
+    """How the MPC keeps out of it: 'cube' by a circle/sphere, 'rect' by a smooth-max box ratio."""
+    mpc_margin: Vec3 = (0.0, 0.0, 0.0)
+    """Margins (mx, my, mz) added to the half-sizes in the MPC's box constraint ('rect'), m."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _vec3("center", self.center))
+        object.__setattr__(self, "half_size", _vec3("half_size", self.half_size))
+        object.__setattr__(self, "mpc_margin", _vec3("mpc_margin", self.mpc_margin))
+        if min(self.half_size) <= 0:
+            raise ValueError(f"obstacle {self.name!r}: half_size must be > 0, got {self.half_size}")
+        lo, hi = (float(s) for s in self.speed)
+        if not (0.0 <= lo <= hi) or not math.isfinite(hi):
+            raise ValueError(f"obstacle {self.name!r}: speed range must be 0 <= lo <= hi, got {self.speed}")
+        object.__setattr__(self, "speed", (lo, hi))
+        if self.travel is not None and not (self.travel >= 0):
+            raise ValueError(f"obstacle {self.name!r}: travel must be >= 0, got {self.travel}")
+        if self.amplitude < 0:
+            raise ValueError(
+                f"obstacle {self.name!r}: half_size[0]={self.half_size[0]} exceeds the table's "
+                f"half-width {TABLE_HALF[0]}")
+        if self.shape not in ("cube", "rect"):
+            raise ValueError(f"obstacle {self.name!r}: shape must be 'cube' or 'rect', got {self.shape!r}")
+        if min(self.mpc_margin) < 0:
+            raise ValueError(f"obstacle {self.name!r}: mpc_margin must be >= 0, got {self.mpc_margin}")
+
+    @property
+    def amplitude(self) -> float:
+        """Half-range a of the motion along x, m (the original's a = 0.25 − half_x)."""
+        return TABLE_HALF[0] - self.half_size[0] if self.travel is None else float(self.travel)
+
+    @property
+    def dynamic(self) -> bool:
+        return self.speed[1] > 0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TaskSpec:
+    """A task: scene, obstacles, object start, goals, rates and MPC defaults."""
+
+    name: str
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    """Kinematic obstacles (O of them)."""
+    planar: bool = True
+    """Gripper height frozen; the action's z is ignored."""
+    blocked_gripper: bool = True
+    """Fingers stay closed; the action's finger command is ignored."""
+    object_start: Literal["held", "pushed"] = "held"
+    """'held': the cube starts between the closed fingers; 'pushed': on the table in front."""
+    weld: bool | None = None
+    """Hold the cube with a weld. Default: held and blocked gripper (it cannot be dropped)."""
+    gripper_start: Vec3 = (1.30, 1.00, HELD_Z)
+    """Grip point (between the finger pads) at reset, m."""
+    object_start_offset: Vec3 = (0.0, 0.0, 0.0)
+    """Object centre minus gripper start at reset ('pushed': in front of the gripper), m."""
+    object_start_range: Vec3 = (0.0, 0.0, 0.0)
+    """Uniform noise ± on the object's start ('pushed' only), m."""
+    goal_center: Vec3 = (1.30, 0.47, OBJECT_Z)
+    """Centre of the goal region, m."""
+    goal_range: Vec3 = (0.20, 0.02, 0.0)
+    """Goal = goal_center ± U(goal_range), m."""
+    workspace_low: Vec3 = (1.05, 0.40, HELD_Z)
+    """Lower corner of the box the commanded target (and the MPC) may reach, m."""
+    workspace_high: Vec3 = (1.55, 1.10, HELD_Z)
+    """Upper corner of that box, m."""
+    distance_threshold: float = 0.05
+    """Success when ‖object − goal‖ < this, m."""
+    object_lost_distance: float = 0.04
+    """A held object farther than this from the grip point counts as lost, m."""
+    timestep: float = 0.002
+    """MuJoCo timestep, s."""
+    substeps: int = 20
+    """Physics steps per control step (20 → 25 Hz, 5 → 100 Hz)."""
+    episode_steps: int = 50
+    """Control steps per episode."""
+    action_scale: float = 0.05
+    """Delta mode: commanded target += action_scale · a[:3], m."""
+    max_lead: float = 0.10
+    """Delta mode: the commanded target stays within this of the hand (per axis), m."""
+    # MPC defaults (SPEC §6).
+    mpc_w_pos: float = 10.0
+    """MPC weight on ‖p − sub-goal‖²."""
+    mpc_w_slack: float = 100.0
+    """MPC weight on ξ²."""
+    mpc_cube_radius: float = 0.11
+    """MPC keep-out radius around cube obstacles (circle planar, sphere 3-D), m."""
+
+    def __post_init__(self):
+        for f in ("gripper_start", "object_start_offset", "object_start_range", "goal_center",
+                  "goal_range", "workspace_low", "workspace_high"):
+            object.__setattr__(self, f, _vec3(f, getattr(self, f)))
+        if self.object_start not in ("held", "pushed"):
+            raise ValueError(f"object_start must be 'held' or 'pushed', got {self.object_start!r}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+        if self.episode_steps < 1:
+            raise ValueError(f"episode_steps must be >= 1, got {self.episode_steps}")
+        for f in ("timestep", "distance_threshold", "action_scale", "max_lead",
+                  "object_lost_distance", "mpc_cube_radius"):
+            v = getattr(self, f)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{f} must be a finite number > 0, got {v!r}")
+        if self.mpc_w_pos < 0 or self.mpc_w_slack <= 0:
+            raise ValueError(f"MPC weights must be w_pos >= 0, w_slack > 0, got {self.mpc_w_pos}, {self.mpc_w_slack}")
+        if min(self.goal_range) < 0 or min(self.object_start_range) < 0:
+            raise ValueError(f"ranges must be >= 0, got goal_range={self.goal_range}, "
+                             f"object_start_range={self.object_start_range}")
+        if any(lo > hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
+            raise ValueError(f"workspace_low {self.workspace_low} exceeds workspace_high {self.workspace_high}")
+        if self.weld and self.object_start != "held":
+            raise ValueError("weld=True needs object_start='held'")
+        names = [o.name for o in self.obstacles]
+        if len(set(names)) != len(names):
+            raise ValueError(f"obstacle names must be distinct, got {names}")
+        # The start must be clear of every obstacle's whole range of motion.
+        for o in self.obstacles:
+            for label, p, half in (("gripper start", self.gripper_start, OBJECT_HALF),
+                                   ("object start", self.object_start_position, OBJECT_HALF)):
+                dx = abs(p[0] - o.center[0]) - o.amplitude
+                gaps = (dx - o.half_size[0] - half, abs(p[1] - o.center[1]) - o.half_size[1] - half,
+                        abs(p[2] - o.center[2]) - o.half_size[2] - half)
+                if max(gaps) < 0:
+                    raise ValueError(f"task {self.name!r}: {label} {p} lies inside the sweep of obstacle "
+                                     f"{o.name!r} (centre {o.center}, half {o.half_size}, travel {o.amplitude:.3f})")
+
+    # Derived values ------------------------------------------------------------------------
+    @property
+    def held(self) -> bool:
+        return self.object_start == "held"
+
+    @property
+    def use_weld(self) -> bool:
+        return (self.held and self.blocked_gripper) if self.weld is None else bool(self.weld)
+
+    @property
+    def num_obstacles(self) -> int:
+        return len(self.obstacles)
+
+    @property
+    def control_dt(self) -> float:
+        """Seconds per control step."""
+        return self.timestep * self.substeps
+
+    @property
+    def object_start_position(self) -> Vec3:
+        return tuple(g + o for g, o in zip(self.gripper_start, self.object_start_offset))  # type: ignore
+
+    @property
+    def observation_size(self) -> int:
+        """25 Fetch entries + 9 per obstacle (centre, half-size, velocity)."""
+        return 25 + 9 * self.num_obstacles
+
+    @property
+    def goal_size(self) -> int:
+        return 3
+
+    @property
+    def action_size(self) -> int:
+        return 4
+
+    @property
+    def max_goal_distance(self) -> float:
+        """Largest distance between an object start and a goal (HGG's max_dist), m."""
+        s = self.object_start_position
+        return math.sqrt(sum((abs(g - p) + r + q) ** 2 for g, p, r, q in
+                             zip(self.goal_center, s, self.goal_range, self.object_start_range)))
+
+    def replace(self, **overrides) -> "TaskSpec":
+        """A copy with fields replaced (validated again)."""
+        valid = {f.name for f in dataclasses.fields(self)}
+        bad = sorted(set(overrides) - valid)
+        if bad:
+            raise ValueError(f"unknown task field(s) {bad}; valid: {sorted(valid)}")
+        return dataclasses.replace(self, **overrides)
+
+
+# The five tasks of SPEC §2 ------------------------------------------------------------------
+_CUBE_HALF = (0.03, 0.03, 0.03)
+_RECT_HALF = (0.12, 0.03, 0.03)
+_PLANAR_RECT_MARGIN = (0.03, 0.048, 0.0)
+
+
+def _square() -> TaskSpec:
+    return TaskSpec(
+        name="DynamicSquareObstacles",
+        obstacles=(
+            ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
+            ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
+        ),
+        mpc_w_slack=100.0,
+    )
+
+
+def _mixed() -> TaskSpec:
+    return TaskSpec(
+        name="DynamicMixedObstacles",
+        obstacles=(
+            ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
+            ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.435), half_size=_RECT_HALF,
+                         shape="rect", mpc_margin=_PLANAR_RECT_MARGIN),
+        ),
+        mpc_w_slack=700.0,
+    )
+
+
+def _rect() -> TaskSpec:
+    return TaskSpec(
+        name="DynamicRectObstacles",
+        obstacles=(
+            ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
+            ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.435), half_size=_RECT_HALF, speed=(0.2, 0.6),
+                         shape="rect", mpc_margin=_PLANAR_RECT_MARGIN),
+        ),
+        blocked_gripper=False,
+        mpc_w_slack=700.0,
+    )
+
+
+def _lifted() -> TaskSpec:
+    return TaskSpec(
+        name="DynamicLiftedObstacles",
+        obstacles=(
+            ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.50), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
+            ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.465), half_size=(0.12, 0.03, 0.06),
+                         speed=(0.2, 0.6), shape="rect", mpc_margin=(0.075, 0.07, 0.02)),
+            ObstacleSpec(name="obstacle2", center=(1.3, 0.60, 0.435), half_size=(0.25, 0.03, 0.03),
+                         shape="rect", mpc_margin=(0.055, 0.05, 0.02)),
+        ),
+        planar=False,
+        blocked_gripper=False,
+        workspace_high=(1.55, 1.10, 0.49),
+        mpc_w_pos=390.0,
+        mpc_w_slack=1000.0,
+    )
+
+
+def _push() -> TaskSpec:
+    return TaskSpec(
+        name="Push",
+        object_start="pushed",
+        object_start_offset=(0.0, -0.15, OBJECT_Z - HELD_Z),
+        object_start_range=(0.10, 0.05, 0.0),
+        goal_center=(1.30, 0.65, OBJECT_Z),
+        goal_range=(0.15, 0.10, 0.0),
+    )
+
+
+def _pushed(base: TaskSpec) -> TaskSpec:
+    return base.replace(name=base.name + "-pushed", object_start="pushed",
+                        object_start_offset=(0.0, -0.07, OBJECT_Z - HELD_Z), blocked_gripper=True, weld=False)
+
+
+_BASE = {t.name: t for t in (_square(), _mixed(), _rect(), _lifted(), _push())}
+_ALL = dict(_BASE)
+for _n in ("DynamicSquareObstacles", "DynamicMixedObstacles", "DynamicRectObstacles"):
+    _p = _pushed(_BASE[_n])
+    _ALL[_p.name] = _p
+
+TASKS: tuple[str, ...] = tuple(_ALL)
+"""Every registered task name (the five of SPEC §2 and the '-pushed' variants)."""
+PAPER_TASKS: tuple[str, ...] = ("DynamicSquareObstacles", "DynamicMixedObstacles",
+                                "DynamicRectObstacles", "DynamicLiftedObstacles")
+
+
+def get_task(name: str, **overrides) -> TaskSpec:
+    """The spec of a registered task, with fields replaced by ``overrides``."""
+    if name not in _ALL:
+        raise ValueError(f"unknown task {name!r}; valid names: {', '.join(TASKS)}")
+    spec = _ALL[name]
+    return spec.replace(**overrides) if overrides else spec
