@@ -1,0 +1,185 @@
+"""Full checkpoints (orbax) and the small policy-only export.
+
+A checkpoint is the whole :class:`~mpchgg_jax.training.TrainState` — actor, critic, targets, Adam
+states, normalisers, the replay buffer, the RNG keys and the counters — plus a JSON fingerprint of
+what the state's shapes and meaning depend on (learner config, env, sizes). Restoring into a
+different setting, or from a damaged or non-finite checkpoint, raises :class:`CheckpointError`
+with the reason. Saves are synchronous: the training cycle donates its state, so an asynchronous
+save could read buffers the next cycle has already overwritten.
+
+The policy export is a folder with ``policy.msgpack`` (actor + normalisers, flax serialisation)
+and ``policy.json`` (format, sizes, the learner config, free metadata such as the task).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from mpchgg_jax.agents.ddpg import DDPGConfig, Policy, make_ddpg
+from mpchgg_jax.configs import config_to_dict
+
+POLICY_FORMAT = "mpchgg_jax.policy/1"
+CHECKPOINT_FORMAT = "mpchgg_jax.train_state/1"
+# Settings that may change between a run and its resumption (they do not touch the state).
+_RESUMABLE = ("num_cycles", "eval_every", "eval_episodes", "checkpoint_every")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, damaged, non-finite or made for another setting."""
+
+
+def _finite(tree) -> list[str]:
+    """Paths of floating leaves holding NaN/inf."""
+    bad = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating) and not bool(jnp.all(jnp.isfinite(leaf))):
+            bad.append(jax.tree_util.keystr(path))
+    return bad
+
+
+def fingerprint(trainer) -> dict:
+    cfg = config_to_dict(trainer.cfg)
+    for k in _RESUMABLE:
+        cfg.pop(k)
+    env = trainer.env
+    return {"format": CHECKPOINT_FORMAT, "env": getattr(env, "name", type(env).__name__),
+            "observation_size": int(env.observation_size), "goal_size": int(env.goal_size),
+            "action_size": int(env.action_size), "episode_steps": trainer.episode_steps,
+            "capacity_episodes": trainer.capacity_episodes, "config": cfg}
+
+
+def _diff(a, b, prefix="") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r} vs now {b!r}"]
+
+
+class CheckpointStore:
+    """The checkpoints of one run folder (the two latest are kept)."""
+
+    def __init__(self, directory: str | Path, trainer, max_to_keep: int = 2):
+        self.directory = Path(directory).absolute()
+        self.trainer = trainer
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                               enable_async_checkpointing=False)
+        self.manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def save(self, state) -> int:
+        """Save ``state`` under its cycle number; refuses non-finite states."""
+        bad = _finite(state)
+        if bad:
+            raise CheckpointError(f"refusing to save a state with non-finite values in {bad[:5]}")
+        step = int(state.cycle)
+        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                        meta=ocp.args.JsonSave(fingerprint(self.trainer))),
+                          force=True)
+        self.manager.wait_until_finished()
+        return step
+
+    def restore(self, step: int | None = None):
+        """The state saved at ``step`` (default: the latest), checked against the trainer."""
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        step = steps[-1] if step is None else step
+        if step not in steps:
+            raise CheckpointError(f"no checkpoint for cycle {step} in {self.directory}; have {steps}")
+        where = self.directory / str(step)
+        try:
+            meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # orbax raises many kinds; the caller needs one
+            raise CheckpointError(f"checkpoint {where} is damaged (metadata unreadable): {e}") from e
+        if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"checkpoint {where} is not a {CHECKPOINT_FORMAT} checkpoint")
+        diff = _diff(meta, fingerprint(self.trainer))
+        if diff:
+            raise CheckpointError(f"checkpoint {where} was made for another setting: " + "; ".join(diff))
+        target = jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0))
+        try:
+            state = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
+        except Exception as e:
+            raise CheckpointError(f"checkpoint {where} is damaged (state unreadable): {e}") from e
+        shapes = jax.tree.map(lambda x: (x.shape, x.dtype), state)
+        if shapes != jax.tree.map(lambda x: (x.shape, x.dtype), target):
+            raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this setting")
+        bad = _finite(state)
+        if bad:
+            raise CheckpointError(f"checkpoint {where} holds non-finite values in {bad[:5]}")
+        return state
+
+    def restore_latest(self):
+        return self.restore(None)
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+# Policy export ---------------------------------------------------------------------------------
+
+class LoadedPolicy(NamedTuple):
+    policy: Policy
+    config: DDPGConfig
+    info: dict  # policy.json
+    ddpg: Any  # the DDPG functions (policy_action, act)
+
+    def action(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """Deterministic π(o, g), (..., obs), (..., 3) -> (..., A) in [-1, 1]."""
+        return self.ddpg.policy_action(self.policy, obs, goal)
+
+
+def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | None = None) -> Path:
+    """Write the actor + normalisers and their config to ``directory`` (replacing an earlier export)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    env = trainer.env
+    info = {"format": POLICY_FORMAT, "observation_size": int(env.observation_size),
+            "goal_size": int(env.goal_size), "action_size": int(env.action_size),
+            "ddpg": config_to_dict(trainer.cfg.ddpg), "meta": meta or {}}
+    # Write then rename, so a crash mid-write never leaves a half policy behind.
+    blob = flax.serialization.to_bytes(jax.device_get(policy))
+    tmp = directory / "policy.msgpack.tmp"
+    tmp.write_bytes(blob)
+    tmp.replace(directory / "policy.msgpack")
+    (directory / "policy.json").write_text(json.dumps(info, indent=2))
+    return directory
+
+
+def load_policy(directory: str | Path) -> LoadedPolicy:
+    """Read a policy export; a damaged, mismatched or non-finite one raises CheckpointError."""
+    directory = Path(directory)
+    try:
+        info = json.loads((directory / "policy.json").read_text())
+        blob = (directory / "policy.msgpack").read_bytes()
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"policy export {directory} is missing or damaged: {e}") from e
+    if info.get("format") != POLICY_FORMAT:
+        raise CheckpointError(f"{directory} is not a {POLICY_FORMAT} export (format {info.get('format')!r})")
+    ddpg_cfg = dict(info["ddpg"])
+    ddpg_cfg["hidden"] = tuple(ddpg_cfg["hidden"])
+    cfg = DDPGConfig(**ddpg_cfg)
+    ddpg = make_ddpg(cfg, info["observation_size"], info["goal_size"], info["action_size"])
+    template = jax.eval_shape(lambda: ddpg.init(jax.random.PRNGKey(0)).policy)
+    template = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
+    try:
+        policy = flax.serialization.from_bytes(template, blob)
+    except Exception as e:
+        raise CheckpointError(f"policy export {directory} is damaged or does not match its config: {e}") from e
+    if jax.tree.map(jnp.shape, policy) != jax.tree.map(jnp.shape, template):
+        raise CheckpointError(f"policy export {directory} holds arrays of other shapes than its config says")
+    bad = _finite(policy)
+    if bad:
+        raise CheckpointError(f"policy export {directory} holds non-finite values in {bad[:5]}")
+    return LoadedPolicy(policy=policy, config=cfg, info=info, ddpg=ddpg)

@@ -1,0 +1,406 @@
+"""The training cycle (paper Algorithm 1 without the HGG step) and the host loop around it.
+
+``make_train(env, cfg)`` returns a :class:`Trainer` of pure, jitted functions:
+
+    state            = trainer.init(key)                         # TrainState
+    starts           = trainer.default_starts(state)             # EpisodeStarts(keys (B,2), goals None)
+    state, m, eps    = trainer.cycle(state, starts)              # one episode on B envs + updates
+    metrics          = trainer.evaluate(state)                   # N deterministic test episodes
+
+A cycle is: reset B envs from ``starts`` (vmapped) → one fixed-length episode (``lax.scan`` over
+T steps, exploration noise, random actions during warm-up) → write the B episodes into the
+device buffer → merge a HER batch of them into the normaliser → ``updates_per_cycle`` DDPG updates
+on HER batches (``lax.scan``). It compiles once; the TrainState (buffer included) is donated.
+
+HGG (mpchgg_jax.goals) plugs in through ``starts``: it may choose which reset keys start each
+env (the initial state is a pure function of the key) and the goal of each, e.g.
+
+    targets = trainer.initial_states(keys_K)                      # K candidate resets
+    sel = select_goals(k, pool, Targets(...), partial(trainer.ddpg.value, state.agent), ...)
+    starts = EpisodeStarts(keys=keys_K[sel.target_index], goals=sel.goals)
+    state, m, episodes = trainer.cycle(state, starts)              # episodes feed pool.insert
+
+or, in the host loop, ``train(..., goal_fn=fn)`` with ``fn(state, starts) -> starts``.
+The env is any object with the TEAM_NOTES API (``reset(key, goal=None)``, ``step``,
+``observation_size``, ``action_size``, ``goal_size``, ``spec.episode_steps``,
+``spec.distance_threshold``): the MJX env and :mod:`mpchgg_jax.envs.point` both fit.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mpchgg_jax.agents import her
+from mpchgg_jax.agents.ddpg import DDPG, DDPGState, make_ddpg
+from mpchgg_jax.buffers import EpisodeBuffer, Episodes, add_episodes, init_buffer
+from mpchgg_jax.configs import TrainConfig, config_to_dict
+
+
+@struct.dataclass
+class EpisodeStarts:
+    """How the B episodes of a cycle start: the hook where HGG replaces goals and initial states."""
+
+    keys: jax.Array  # (B, 2) u32: env.reset keys (the initial state is a function of the key)
+    goals: jax.Array | None  # (B, 3) f32 desired goals, or None for the env's own
+
+
+@struct.dataclass
+class TrainState:
+    agent: DDPGState
+    buffer: EpisodeBuffer
+    key: jax.Array  # (2,) u32: consumed by cycles
+    eval_key: jax.Array  # (2,) u32: fixed; evaluation c uses fold_in(eval_key, c)
+    cycle: jax.Array  # () i32: cycles done
+    env_steps: jax.Array  # () i32: training env steps done
+    best_success: jax.Array  # () f32: best test success so far (-1 before any evaluation)
+
+
+@struct.dataclass
+class CycleMetrics:
+    success: jax.Array  # () f32: fraction of training episodes successful at the last step
+    final_distance: jax.Array  # () f32: mean final ‖achieved − goal‖, m
+    collision_rate: jax.Array  # () f32: fraction of steps that collided
+    episode_return: jax.Array  # () f32: mean undiscounted env reward per episode
+    critic_loss: jax.Array  # () f32: mean over the cycle's updates
+    actor_loss: jax.Array  # () f32
+    q_mean: jax.Array  # () f32
+    target_mean: jax.Array  # () f32
+    finite: jax.Array  # () bool: every loss of the cycle was finite
+
+
+@struct.dataclass
+class EvalMetrics:
+    success: jax.Array  # () f32: fraction of test episodes successful at the last step
+    final_distance: jax.Array  # () f32, m
+    collision_rate: jax.Array  # () f32: fraction of steps that collided
+    episode_return: jax.Array  # () f32
+
+
+class Trainer(NamedTuple):
+    env: Any
+    cfg: TrainConfig
+    ddpg: DDPG
+    episode_steps: int  # T
+    updates_per_cycle: int
+    capacity_episodes: int
+    init: Callable[[jax.Array], TrainState]
+    default_starts: Callable[[TrainState], EpisodeStarts]
+    cycle: Callable[[TrainState, EpisodeStarts], tuple[TrainState, CycleMetrics, Episodes]]
+    evaluate: Callable[[TrainState], EvalMetrics]
+    initial_states: Callable[[jax.Array, jax.Array | None], Any]
+
+    @property
+    def steps_per_cycle(self) -> int:
+        return self.cfg.num_envs * self.episode_steps
+
+    @property
+    def utd(self) -> float:
+        """Replayed samples per collected env step, as run (after rounding the update count)."""
+        return self.updates_per_cycle * self.cfg.batch_size / self.steps_per_cycle
+
+
+def _noisy_observation(key: jax.Array, obs: jax.Array, std: float) -> jax.Array:
+    """Gaussian noise on the object position (entries 3:6) and, consistently, object − grip (6:9)."""
+    if std <= 0:
+        return obs
+    noise = std * jax.random.normal(key, obs.shape[:-1] + (3,))
+    return obs.at[..., 3:6].add(noise).at[..., 6:9].add(noise)
+
+
+def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
+    """Run B envs for ``steps`` steps with ``action_fn(key, obs) -> (actions (B,A), seen obs (B,obs))``.
+
+    Returns the final states and the per-step (obs seen, achieved, action, collision, reward,
+    success) stacked as (T, B, ...). ``env_states`` is batched (B leading).
+    """
+    step = jax.vmap(env.step)
+
+    def body(states, k):
+        actions, seen = action_fn(k, states.obs)
+        nxt = step(states, actions)
+        out = (seen, states.obs.achieved_goal, actions, nxt.info.collision, nxt.reward, nxt.info.is_success)
+        return nxt, out
+
+    return jax.lax.scan(body, env_states, jax.random.split(key, steps))
+
+
+def make_train(env, cfg: TrainConfig) -> Trainer:
+    """Build the jitted pure functions of a run of ``cfg`` on ``env`` (see the module docstring)."""
+    spec = env.spec
+    steps = int(spec.episode_steps)
+    threshold = float(spec.distance_threshold)
+    b = cfg.num_envs
+    obs_size, goal_size, action_size = int(env.observation_size), int(env.goal_size), int(env.action_size)
+    ddpg = make_ddpg(cfg.ddpg, obs_size, goal_size, action_size)
+    capacity = cfg.replay.capacity_episodes(b, steps)
+    if cfg.batch_size > capacity * steps:
+        raise ValueError(f"batch_size {cfg.batch_size} exceeds the replay buffer ({capacity * steps} transitions)")
+    n_updates = cfg.updates_per_cycle(steps)
+    eta = cfg.ddpg.eta
+    reset = jax.vmap(env.reset)
+
+    def init(key: jax.Array) -> TrainState:
+        key_agent, key_train, key_eval = jax.random.split(key, 3)
+        return TrainState(agent=ddpg.init(key_agent),
+                          buffer=init_buffer(capacity, steps, obs_size, goal_size, action_size),
+                          key=key_train, eval_key=key_eval, cycle=jnp.zeros((), jnp.int32),
+                          env_steps=jnp.zeros((), jnp.int32), best_success=jnp.full((), -1.0, jnp.float32))
+
+    def default_starts(state: TrainState) -> EpisodeStarts:
+        # A stream apart from the cycle's own splits of state.key.
+        return EpisodeStarts(keys=jax.random.split(jax.random.fold_in(state.key, 0x5EED), b), goals=None)
+
+    def initial_states(keys: jax.Array, goals: jax.Array | None = None):
+        return reset(keys) if goals is None else reset(keys, goals)
+
+    def collect(state: TrainState, starts: EpisodeStarts, key: jax.Array):
+        key_act, key_noise = jax.random.split(key)
+        states0 = initial_states(starts.keys, starts.goals)
+        warm = state.env_steps < cfg.warmup_steps
+        random_eps = jnp.where(warm, 1.0, cfg.ddpg.random_eps)
+        policy = state.agent.policy
+
+        def action_fn(k, obs):
+            k_noise, k_act = jax.random.split(k)
+            seen = _noisy_observation(k_noise, obs.observation, cfg.obs_noise_std)
+            keys = jax.random.split(k_act, seen.shape[0])
+            act = jax.vmap(lambda o, g, kk: ddpg.act(policy, o, g, kk, True, random_eps))
+            return act(seen, obs.desired_goal, keys), seen
+
+        final, (seen, achieved, actions, collision, reward, success) = rollout(env, states0, action_fn, key_act, steps)
+        last_seen = _noisy_observation(key_noise, final.obs.observation, cfg.obs_noise_std)
+        tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, B, ...) -> (B, T, ...)
+        episodes = Episodes(obs=jnp.concatenate([tb(seen), last_seen[:, None]], axis=1),
+                            achieved=jnp.concatenate([tb(achieved), final.obs.achieved_goal[:, None]], axis=1),
+                            goal=states0.obs.desired_goal, action=tb(actions), collision=tb(collision))
+        final_dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
+        stats = dict(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(final_dist),
+                     collision_rate=jnp.mean(collision.astype(jnp.float32)),
+                     episode_return=jnp.mean(jnp.sum(reward, axis=0)))
+        return episodes, stats
+
+    def cycle(state: TrainState, starts: EpisodeStarts):
+        key, key_collect, key_norm, key_updates = jax.random.split(state.key, 4)
+        episodes, stats = collect(state, starts, key_collect)
+        buffer = add_episodes(state.buffer, episodes)
+        # The normaliser sees what the learner sees: a HER batch of the new episodes (as the original).
+        fresh = EpisodeBuffer(obs=episodes.obs, achieved=episodes.achieved, goal=episodes.goal,
+                              action=episodes.action, collision=episodes.collision,
+                              ptr=jnp.zeros((), jnp.int32), size=jnp.asarray(b, jnp.int32))
+        norm_batch = her.sample(key_norm, fresh, b * steps, cfg.replay.her_ratio, eta, threshold)
+        agent = ddpg.update_normaliser(state.agent, norm_batch.obs, norm_batch.goal)
+
+        def update(agent, k):
+            batch = her.sample(k, buffer, cfg.batch_size, cfg.replay.her_ratio, eta, threshold)
+            return ddpg.update(agent, batch)
+
+        agent, um = jax.lax.scan(update, agent, jax.random.split(key_updates, n_updates))
+        finite = jnp.all(jnp.isfinite(um.critic_loss)) & jnp.all(jnp.isfinite(um.actor_loss))
+        metrics = CycleMetrics(critic_loss=jnp.mean(um.critic_loss), actor_loss=jnp.mean(um.actor_loss),
+                               q_mean=jnp.mean(um.q_mean), target_mean=jnp.mean(um.target_mean),
+                               finite=finite, **stats)
+        new = state.replace(agent=agent, buffer=buffer, key=key, cycle=state.cycle + 1,
+                            env_steps=state.env_steps + b * steps)
+        return new, metrics, episodes
+
+    def evaluate(state: TrainState) -> EvalMetrics:
+        n = cfg.eval_episodes
+        key_reset, key_run = jax.random.split(jax.random.fold_in(state.eval_key, state.cycle))
+        states0 = reset(jax.random.split(key_reset, n))
+        policy = state.agent.policy
+
+        def action_fn(k, obs):
+            return ddpg.policy_action(policy, obs.observation, obs.desired_goal), obs.observation
+
+        final, (_, _, _, collision, reward, success) = rollout(env, states0, action_fn, key_run, steps)
+        dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
+        return EvalMetrics(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(dist),
+                           collision_rate=jnp.mean(collision.astype(jnp.float32)),
+                           episode_return=jnp.mean(jnp.sum(reward, axis=0)))
+
+    return Trainer(env=env, cfg=cfg, ddpg=ddpg, episode_steps=steps, updates_per_cycle=n_updates,
+                   capacity_episodes=capacity, init=jax.jit(init), default_starts=jax.jit(default_starts),
+                   cycle=jax.jit(cycle, donate_argnums=0), evaluate=jax.jit(evaluate),
+                   initial_states=jax.jit(initial_states))
+
+
+# Host loop -----------------------------------------------------------------------------------
+
+class TrainingDiverged(FloatingPointError):
+    """A non-finite loss: the run stops, the last good checkpoint is left as it was."""
+
+
+_COLUMNS = ("cycle", "env_steps", "updates", "wall_s", "env_steps_per_s", "updates_per_s", "train_success",
+            "train_final_distance", "train_collision_rate", "train_episode_return", "critic_loss", "actor_loss",
+            "q_mean", "target_mean", "eval_success", "eval_final_distance", "eval_collision_rate",
+            "eval_episode_return")
+
+
+class RunLog:
+    """metrics.jsonl, metrics.csv and TensorBoard events in a run folder (rows keyed by cycle)."""
+
+    def __init__(self, run_dir: Path, resume_cycle: int | None = None):
+        self.dir = Path(run_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.jsonl = self.dir / "metrics.jsonl"
+        self.csv = self.dir / "metrics.csv"
+        rows = []
+        if resume_cycle is not None and self.jsonl.exists():
+            # Rows past the checkpoint were lost with the killed process' state: drop them.
+            rows = [r for r in map(json.loads, self.jsonl.read_text().splitlines()) if r["cycle"] <= resume_cycle]
+        self.jsonl.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        with self.csv.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=_COLUMNS, restval="", extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+        from tensorboardX import SummaryWriter
+        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=resume_cycle)
+
+    def write(self, row: dict) -> None:
+        with self.jsonl.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        with self.csv.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=_COLUMNS, restval="", extrasaction="ignore").writerow(row)
+        for k, v in row.items():
+            if k != "cycle" and isinstance(v, (int, float)):
+                self.tb.add_scalar(k, v, row["cycle"])
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def _scalars(prefix: str, metrics) -> dict:
+    return {f"{prefix}{f.name}": float(getattr(metrics, f.name)) for f in dataclasses.fields(metrics)
+            if f.name != "finite"}
+
+
+def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None, resume: bool = False,
+          goal_fn: Callable[[TrainState, EpisodeStarts], EpisodeStarts] | None = None,
+          progress: bool = True, stop_after: int | None = None, meta: dict | None = None,
+          state: TrainState | None = None) -> tuple[TrainState, list[dict]]:
+    """Run ``cfg.num_cycles`` cycles with evaluations, logs, checkpoints and the best policy kept.
+
+    Args:
+      trainer: from :func:`make_train`.
+      key: PRNG key of the run (ignored when resuming: the checkpoint holds the RNG state).
+      run_dir: run folder (config.json, metrics.*, tb/, checkpoints/, best_policy/, final_policy/);
+        None keeps everything in memory.
+      resume: continue from the latest checkpoint in ``run_dir`` (bit-identical to an
+        uninterrupted run on the same machine).
+      goal_fn: optional hook ``fn(state, starts) -> starts`` run before every cycle (HGG).
+      progress: show a tqdm bar.
+      stop_after: stop after this cycle (as a kill would; for tests).
+      meta: extra JSON written into the policy exports (e.g. the task name).
+      state: start from this state instead of ``trainer.init(key)``.
+    Returns:
+      The final state and the logged rows.
+    Raises:
+      TrainingDiverged: a loss became non-finite (the message names the cycle).
+    """
+    from mpchgg_jax import checkpoint as ckpt
+
+    cfg = trainer.cfg
+    run_dir = Path(run_dir) if run_dir is not None else None
+    meta = dict(meta or {})
+    meta.setdefault("env", getattr(trainer.env, "name", type(trainer.env).__name__))
+    store = ckpt.CheckpointStore(run_dir / "checkpoints", trainer) if run_dir is not None else None
+    if resume:
+        if store is None:
+            raise ValueError("resume needs a run_dir")
+        state = store.restore_latest()
+    elif state is None:
+        state = trainer.init(key)
+    start_cycle = int(state.cycle)
+    log = None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        config = {"train": config_to_dict(cfg), "meta": meta, "episode_steps": trainer.episode_steps,
+                  "updates_per_cycle": trainer.updates_per_cycle, "utd": trainer.utd,
+                  "capacity_episodes": trainer.capacity_episodes}
+        (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+        log = RunLog(run_dir, resume_cycle=start_cycle if resume else None)
+
+    rows: list[dict] = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=cfg.num_cycles, initial=start_cycle, unit="cycle", dynamic_ncols=True)
+    last = stop_after if stop_after is not None else cfg.num_cycles
+    t_run = time.perf_counter()
+    try:
+        for c in range(start_cycle, min(last, cfg.num_cycles)):
+            t0 = time.perf_counter()
+            starts = trainer.default_starts(state)
+            if goal_fn is not None:
+                starts = goal_fn(state, starts)
+            state, m, _ = trainer.cycle(state, starts)
+            jax.block_until_ready(m)
+            dt = time.perf_counter() - t0
+            cycle_no = c + 1
+            if not bool(m.finite):
+                where = f"; last good checkpoint in {store.directory}" if store is not None else ""
+                raise TrainingDiverged(f"non-finite loss in cycle {cycle_no} (critic {float(m.critic_loss)}, "
+                                       f"actor {float(m.actor_loss)}){where}")
+            row = {"cycle": cycle_no, "env_steps": int(state.env_steps), "updates": int(state.agent.updates),
+                   "wall_s": time.perf_counter() - t_run, "env_steps_per_s": trainer.steps_per_cycle / dt,
+                   "updates_per_s": trainer.updates_per_cycle / dt}
+            row.update({("train_" + k if not k.startswith(("critic", "actor", "q_", "target")) else k): v
+                        for k, v in _scalars("", m).items()})
+            if cycle_no % cfg.eval_every == 0 or cycle_no == cfg.num_cycles:
+                e = trainer.evaluate(state)
+                row.update(_scalars("eval_", e))
+                if row["eval_success"] > float(state.best_success):
+                    state = state.replace(best_success=jnp.asarray(row["eval_success"], jnp.float32))
+                    if run_dir is not None:
+                        ckpt.export_policy(run_dir / "best_policy", state.agent.policy, trainer,
+                                           {**meta, "cycle": cycle_no, "eval_success": row["eval_success"]})
+            rows.append(row)
+            if log is not None:
+                log.write(row)
+            if bar is not None:
+                post = {"sps": f"{row['env_steps_per_s']:.0f}", "succ": f"{row['train_success']:.2f}"}
+                if "eval_success" in row:
+                    post["test"] = f"{row['eval_success']:.2f}"
+                bar.set_postfix(post)
+                bar.update(1)
+            save_now = cfg.checkpoint_every > 0 and cycle_no % cfg.checkpoint_every == 0
+            if store is not None and (save_now or cycle_no == cfg.num_cycles):
+                store.save(state)
+        if run_dir is not None and int(state.cycle) == cfg.num_cycles:
+            ckpt.export_policy(run_dir / "final_policy", state.agent.policy, trainer,
+                               {**meta, "cycle": int(state.cycle)})
+    finally:
+        if bar is not None:
+            bar.close()
+        if log is not None:
+            log.close()
+        if store is not None:
+            store.close()
+    return state, rows
+
+
+def summarise(rows: list[dict]) -> str:
+    """One line per evaluation: cycle, env steps, wall-clock, test success."""
+    lines = []
+    for r in rows:
+        if "eval_success" in r:
+            lines.append(f"cycle {r['cycle']:5d}  steps {r['env_steps']:9d}  wall {r['wall_s']:7.1f}s  "
+                         f"test success {r['eval_success']:.3f}  train success {r['train_success']:.3f}")
+    return "\n".join(lines)
+
+
+def finite_tree(tree) -> bool:
+    """Whether every floating leaf of ``tree`` is finite."""
+    leaves = [np.asarray(x) for x in jax.tree.leaves(tree)]
+    return all(bool(np.all(np.isfinite(x))) for x in leaves if np.issubdtype(x.dtype, np.floating))
+
