@@ -1,5 +1,6 @@
 """mpchgg_jax: MPC-HGG (DDPG + HER + HGG planner, projected-gradient MPC actor) in JAX."""
+from mpchgg_jax.envs.env import Env, State, make_env
 from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec, get_task
 
-__all__ = ["TASKS", "PAPER_TASKS", "TaskSpec", "get_task"]
+__all__ = ["TASKS", "PAPER_TASKS", "TaskSpec", "get_task", "make_env", "Env", "State"]
 __version__ = "0.1.0"

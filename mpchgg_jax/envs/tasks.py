@@ -20,9 +20,9 @@ TABLE_HALF = (0.25, 0.35)
 OBJECT_HALF = 0.025
 OBJECT_MASS = 2.0
 # Height of the object's centre when it rests on the table (and of the grip point when it is held
-# just above it: 2 mm of clearance so that a carried cube does not rub on the table).
+# just above it: 5 mm of clearance so that a carried cube does not rub on the table).
 OBJECT_Z = TABLE_TOP + OBJECT_HALF
-HELD_Z = OBJECT_Z + 0.002
+HELD_Z = OBJECT_Z + 0.005
 
 
 def _vec3(name: str, value) -> Vec3:

@@ -1,0 +1,138 @@
+"""MJCF scene generated from a :class:`TaskSpec`.
+
+Physics choices (why):
+- The gripper is a dynamic body on three slide joints driven by position servos toward the
+  commanded target, so its contacts are real and an obstacle can block it. Gravity is compensated
+  (``gravcomp``) so the servo holds height without steady-state sag; damping is part of the servo
+  (``kv``) and integrated implicitly (``implicitfast``), so stiff gains stay stable at 2 ms.
+- Two box finger pads on slide joints along y squeeze the cube with a capped servo force
+  (``FINGER_FORCE``). Where the object cannot be dropped (blocked-gripper held tasks) a weld holds
+  it; otherwise friction does: stiff position-controlled fingers closing to 6 mm inside the cube
+  (about 180 N per pad), pad friction 2, torsional friction (condim 4) and elliptic cones keep the
+  creep of the friction grasp to about 5 mm over 50 full-speed steps (tested). impratio > 1 made
+  the pad contacts unstable at 2 ms; a light finger (no armature) let the pads tunnel.
+- Obstacles are mocap bodies, their poses written every substep. Contacts see them as moving
+  walls without a velocity, which is what a kinematic obstacle is to the cube.
+- Only the contact pairs that matter are generated (explicit ``<pair>``; every geom has
+  contype = conaffinity = 0): object–table, object–pads, object–palm and every obstacle against
+  object, pads and palm. MJX's contact arrays then have a small fixed size.
+- Boxes only: MJX has no cylinder–box collision.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from mpchgg_jax.envs import tasks as T
+
+# Gripper geometry and servo settings.
+OBJECT_HALF = T.OBJECT_HALF
+PAD_HALF = (0.02, 0.005, 0.02)  # x, y (thickness), z
+PALM_HALF = (0.02, 0.045, 0.008)
+PALM_Z = T.OBJECT_HALF + 0.012  # palm centre above the grip point
+HAND_MASS = 1.0
+PAD_MASS = 0.1
+FINGER_RANGE = (0.005, 0.05)  # inner-face distance from the grip point, m
+FINGER_OPEN = FINGER_RANGE[1]
+FINGER_KP = 30000.0  # N/m: a stiff position-controlled gripper
+FINGER_CLOSED = 0.025 - 0.006  # "closed" target: 6 mm inside the cube's face → ~180 N squeeze per pad
+FINGER_FORCE = 500.0  # N, force cap per pad
+FINGER_ARMATURE = 0.5  # kg, reflected inertia of the finger drive (keeps the pad contact stable at 2 ms)
+HAND_KP = 6000.0  # N/m
+HAND_KV = 280.0  # N·s/m (about critical for hand + cube)
+HAND_FORCE = 100.0  # N per axis: about 30 m/s² with the cube, the MPC model's a_max
+PAD_FRICTION = 2.0
+SOLREF = "0.004 1"  # stiff contacts: a short time constant limits creep of the friction grasp
+SOLIMP = "0.95 0.99 0.001"
+TABLE_FRICTION = 0.5
+OBJECT_FRICTION = 1.0
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.atleast_1d(v))
+
+
+def build_mjcf(spec: T.TaskSpec) -> str:
+    """The MJCF text of a task's scene."""
+    tx, ty = T.TABLE_CENTER
+    hx, hy = T.TABLE_HALF
+    g = np.asarray(spec.gripper_start)
+    o = np.asarray(spec.object_start_position)
+    obstacles = "\n".join(
+        f'    <body name="{ob.name}" mocap="true" pos="{_fmt(ob.center)}">\n'
+        f'      <geom name="{ob.name}" type="box" size="{_fmt(ob.half_size)}" rgba="0.8 0.2 0.2 0.8"/>\n'
+        f'    </body>' for ob in spec.obstacles)
+    pad_pairs = []
+    for other in ("object",):
+        for pad in ("pad_l", "pad_r"):
+            pad_pairs.append(f'    <pair geom1="{pad}" geom2="{other}" condim="4" '
+                             f'friction="{PAD_FRICTION} {PAD_FRICTION} 0.01 0.0001 0.0001"/>')
+    pairs = [f'    <pair geom1="object" geom2="table" condim="3" friction="{TABLE_FRICTION} {TABLE_FRICTION} 0.005 0.0001 0.0001"/>',
+             '    <pair geom1="object" geom2="palm" condim="3"/>', *pad_pairs]
+    for ob in spec.obstacles:
+        for other in ("object", "pad_l", "pad_r", "palm"):
+            pairs.append(f'    <pair geom1="{ob.name}" geom2="{other}" condim="3"/>')
+    weld = (f'  <equality>\n    <weld name="grasp" body1="hand" body2="object" '
+            f'relpose="{_fmt(o - g)} 1 0 0 0" solref="0.01 1"/>\n  </equality>') if spec.use_weld else ""
+    return f"""<mujoco model="{spec.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{spec.timestep}" integrator="implicitfast" cone="elliptic" impratio="1"
+          iterations="10" ls_iterations="8" tolerance="1e-8"/>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <default>
+    <geom contype="0" conaffinity="0"/>
+    <pair solref="{SOLREF}" solimp="{SOLIMP}"/>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1=".2 .3 .4" rgb2=".3 .4 .5" width="64" height="64"/>
+    <material name="grid" texture="grid" texrepeat="8 8"/>
+  </asset>
+  <worldbody>
+    <light pos="1.3 0.75 2.0" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
+    <camera name="top" pos="1.3 0.75 1.6" xyaxes="0 -1 0 1 0 0"/>
+    <camera name="side" pos="2.2 0.75 1.0" xyaxes="0 1 0 -0.45 0 0.9"/>
+    <geom name="floor" type="plane" size="3 3 0.1" material="grid"/>
+    <geom name="table" type="box" pos="{tx} {ty} {T.TABLE_TOP / 2}" size="{hx} {hy} {T.TABLE_TOP / 2}" rgba="0.6 0.5 0.4 1"/>
+    <body name="hand" pos="{_fmt(g)}" gravcomp="1">
+      <joint name="hand_x" type="slide" axis="1 0 0"/>
+      <joint name="hand_y" type="slide" axis="0 1 0"/>
+      <joint name="hand_z" type="slide" axis="0 0 1"/>
+      <geom name="palm" type="box" pos="0 0 {PALM_Z}" size="{_fmt(PALM_HALF)}" mass="{HAND_MASS}" rgba="0.3 0.3 0.3 1"/>
+      <site name="grip" pos="0 0 0" size="0.005" rgba="0 0 1 1"/>
+      <body name="finger_l" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="0 1 0" range="{_fmt(FINGER_RANGE)}" damping="50" armature="{FINGER_ARMATURE}"/>
+        <geom name="pad_l" type="box" pos="0 {PAD_HALF[1]} 0" size="{_fmt(PAD_HALF)}" mass="{PAD_MASS}" rgba="0.2 0.2 0.2 1"/>
+      </body>
+      <body name="finger_r" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="0 -1 0" range="{_fmt(FINGER_RANGE)}" damping="50" armature="{FINGER_ARMATURE}"/>
+        <geom name="pad_r" type="box" pos="0 {-PAD_HALF[1]} 0" size="{_fmt(PAD_HALF)}" mass="{PAD_MASS}" rgba="0.2 0.2 0.2 1"/>
+      </body>
+    </body>
+    <body name="object" pos="{_fmt(o)}">
+      <freejoint name="object"/>
+      <geom name="object" type="box" size="{T.OBJECT_HALF} {T.OBJECT_HALF} {T.OBJECT_HALF}" mass="{T.OBJECT_MASS}" rgba="0.9 0.8 0.1 1"/>
+    </body>
+    <body name="goal" mocap="true" pos="{_fmt(spec.goal_center)}">
+      <site name="goal" type="sphere" size="0.02" rgba="0 0.9 0 0.5"/>
+    </body>
+{obstacles}
+  </worldbody>
+  <actuator>
+    <position name="hand_x" joint="hand_x" kp="{HAND_KP}" kv="{HAND_KV}" forcerange="{-HAND_FORCE} {HAND_FORCE}"/>
+    <position name="hand_y" joint="hand_y" kp="{HAND_KP}" kv="{HAND_KV}" forcerange="{-HAND_FORCE} {HAND_FORCE}"/>
+    <position name="hand_z" joint="hand_z" kp="{HAND_KP}" kv="{HAND_KV}" forcerange="{-HAND_FORCE} {HAND_FORCE}"/>
+    <position name="finger_l" joint="finger_l" kp="{FINGER_KP}" forcerange="{-FINGER_FORCE} {FINGER_FORCE}" ctrlrange="0 {FINGER_OPEN}"/>
+    <position name="finger_r" joint="finger_r" kp="{FINGER_KP}" forcerange="{-FINGER_FORCE} {FINGER_FORCE}" ctrlrange="0 {FINGER_OPEN}"/>
+  </actuator>
+  <contact>
+{chr(10).join(pairs)}
+  </contact>
+{weld}
+</mujoco>
+"""
+
+
+def build_model(spec: T.TaskSpec) -> mujoco.MjModel:
+    """Compile the task's scene with C MuJoCo."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(spec))
