@@ -1,0 +1,40 @@
+"""Shared, session-scoped compiled environments (an MJX compile costs 15–90 s on a CI core)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import pytest
+
+import mpchgg_jax as M
+
+BATCH = 8  # every compiled env test uses this batch size, so each task compiles once
+
+
+@dataclasses.dataclass
+class CompiledEnv:
+    env: M.Env
+    reset: object  # jit(vmap(env.reset)): keys (B,) -> State
+    step: object  # jit(vmap(env.step)): (State, actions (B, 4)) -> State
+    batch: int = BATCH
+
+    def keys(self, seed: int):
+        return jax.random.split(jax.random.key(seed), self.batch)
+
+
+def _compiled(name: str, **kw) -> CompiledEnv:
+    env = M.make_env(name, physics="mjx", **kw)
+    return CompiledEnv(env=env, reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)))
+
+
+@pytest.fixture(scope="session")
+def square_env() -> CompiledEnv:
+    """DynamicSquareObstacles (held, welded cube, two moving cubes) at 25 Hz, delta mode, MJX."""
+    return _compiled("DynamicSquareObstacles")
+
+
+@pytest.fixture(scope="session")
+def push_env() -> CompiledEnv:
+    """Push (object on the table, no obstacles) at 25 Hz, delta mode, MJX."""
+    return _compiled("Push")
