@@ -24,6 +24,7 @@ class Trajectory:
     collision: jax.Array  # (B, T) bool
     object_lost: jax.Array  # (B, T) bool
     is_success: jax.Array  # (B, T) bool
+    qpos: jax.Array  # (B, T+1, nq) physics positions (for rendering)
 
 
 def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], jax.Array], key: jax.Array,
@@ -41,15 +42,17 @@ def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], jax.Array], key: 
         action = jax.vmap(policy)(state.obs.observation, state.obs.desired_goal)
         state = jax.vmap(env.step)(state, action)
         rec = (state.obs.observation[:, 0:3], state.obs.achieved_goal, obst(state), action, state.reward,
-               state.info.collision, state.info.object_lost, state.info.is_success)
+               state.info.collision, state.info.object_lost, state.info.is_success, qpos(state))
         return state, rec
 
+    qpos = jax.vmap(lambda s: env.physics.qpos(s.data))
     final, recs = jax.lax.scan(body, state0, None, length=steps)
-    grip, ag, op, action, reward, coll, lost, succ = (jnp.swapaxes(r, 0, 1) for r in recs)
+    grip, ag, op, action, reward, coll, lost, succ, qp = (jnp.swapaxes(r, 0, 1) for r in recs)
     cat = lambda first, rest: jnp.concatenate([first[:, None], rest], axis=1)  # noqa: E731
     traj = Trajectory(grip=cat(state0.obs.observation[:, 0:3], grip), achieved_goal=cat(state0.obs.achieved_goal, ag),
                       desired_goal=state0.obs.desired_goal, obstacle_pos=cat(obst(state0), op), action=action,
-                      reward=reward, collision=coll, object_lost=lost, is_success=succ)
+                      reward=reward, collision=coll, object_lost=lost, is_success=succ,
+                      qpos=cat(qpos(state0), qp))
     return final, traj
 
 
