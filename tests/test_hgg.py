@@ -14,9 +14,11 @@ from mpchgg_jax.envs.tasks import get_task
 OBS, T, P, K, B = 12, 9, 48, 8, 32
 
 
-def value_fn(w, obs, goal):
-    """A stand-in critic: closes over a (traced) weight, leaves [−50, 0] on both sides."""
-    return 5.0 - w * 60.0 * jnp.linalg.norm(obs[..., :3] - goal, axis=-1)
+def value_fn(w, obs, goal, nan_above=np.inf):
+    """A stand-in critic: closes over a (traced) weight, leaves [−50, 0] on both sides; NaN where
+    goal x > nan_above and +inf where goal y > nan_above + 0.2 (non-finite critic outputs)."""
+    v = 5.0 - w * 60.0 * jnp.linalg.norm(obs[..., :3] - goal, axis=-1)
+    return jnp.where(goal[..., 0] > nan_above, jnp.nan, jnp.where(goal[..., 1] > nan_above + 0.2, jnp.inf, v))
 
 
 def value_np(w, obs, goal):
@@ -37,11 +39,13 @@ def _batch(key, n, scale=0.05):
     return obs, achieved[:, 0], achieved
 
 
-@partial(jax.jit, static_argnums=1)
+@jax.jit
 def _pool(key, n):
+    """A pool with the first n of P slots filled (n traced: one compile for all n)."""
     pool = goals.init_pool(P, OBS, T)
-    obs, init_goal, achieved = _batch(key, n)
-    pool, _ = goals.insert(pool, obs, init_goal, achieved)
+    obs, init_goal, achieved = _batch(key, P)
+    achieved = achieved.at[:, -1].add(0.05)  # every trajectory moved
+    pool, _ = goals.insert(pool, obs, init_goal, achieved, mask=jnp.arange(P) < n)
     return pool
 
 
@@ -56,11 +60,18 @@ def _targets(key, k=K):
 def _select(cfg, num_envs):
     traces = []
 
-    def run(key, pool, targets, w):
+    def run(key, pool, targets, w, nan_above):
         traces.append(1)
-        return goals.select_goals(key, pool, targets, lambda o, g: value_fn(w, o, g), cfg, num_envs)
+        return goals.select_goals(key, pool, targets, lambda o, g: value_fn(w, o, g, nan_above), cfg,
+                                  num_envs)
 
-    return jax.jit(run), traces
+    jitted = jax.jit(run)
+
+    def call(key, pool, targets, w, nan_above=np.inf):
+        # every argument passed explicitly: jit keys its cache on the arguments given
+        return jitted(key, pool, targets, jnp.float32(w), jnp.float32(nan_above))
+
+    return call, traces
 
 
 SELECT, TRACES = _select(CFG, B)
@@ -110,14 +121,15 @@ def test_pool_ring_overwrites_oldest_and_keeps_last_p_of_a_big_batch():
     pool = goals.init_pool(cap, OBS, T)
     obs, g0, ag = _batch(jax.random.key(1), 12)
     ins = jax.jit(goals.insert)
-    pool, _ = ins(pool, obs[:4], g0[:4], ag[:4])
-    pool, _ = ins(pool, obs[4:7], g0[4:7], ag[4:7])  # slots 4, 0, 1
+    idx = np.arange(12)
+    pool, _ = ins(pool, obs, g0, ag, jnp.asarray(idx < 4))
+    pool, _ = ins(pool, obs, g0, ag, jnp.asarray((idx >= 4) & (idx < 7)))  # slots 4, 0, 1
     assert int(pool.count) == cap and int(pool.cursor) == 2
-    np.testing.assert_array_equal(np.asarray(pool.init_goal), np.asarray(g0[jnp.array([5, 6, 2, 3, 4])]))
-    pool, n = ins(goals.init_pool(cap, OBS, T), obs, g0, ag)  # 12 at once into 5 slots
+    np.testing.assert_array_equal(np.asarray(pool.init_goal), np.asarray(g0)[[5, 6, 2, 3, 4]])
+    pool, n = ins(goals.init_pool(cap, OBS, T), obs, g0, ag, jnp.ones(12, bool))  # 12 at once into 5 slots
     assert int(n) == 12 and int(pool.count) == cap and int(pool.inserted) == 12
     # the last five (7..11) land in slots (7..11) % 5
-    np.testing.assert_array_equal(np.asarray(pool.init_goal), np.asarray(g0[jnp.array([10, 11, 7, 8, 9])]))
+    np.testing.assert_array_equal(np.asarray(pool.init_goal), np.asarray(g0)[[10, 11, 7, 8, 9]])
     with pytest.raises(ValueError, match="shape"):
         goals.insert(pool, obs, g0, ag[:, :4])
 
@@ -138,12 +150,17 @@ def test_config_rejects_bad_values(kw, msg):
 def test_config_for_task_and_k():
     spec = get_task("DynamicSquareObstacles")
     cfg = goals.HGGConfig.for_task(spec, pool_size=4096)
+    assert goals.HGGConfig(pool_size=4096).resolve(spec) == cfg
+    with pytest.raises(ValueError, match="resolve"):
+        goals.HGGConfig().lipschitz_scaled
     assert cfg.max_dist == pytest.approx(spec.max_goal_distance)
     assert cfg.lipschitz_scaled == pytest.approx(5.0 / spec.max_goal_distance / 0.02)
     assert cfg.num_targets_for(64) == 64 and cfg.num_targets_for(4096) == 256
     strict = goals.HGGConfig(max_dist=0.5, pool_size=100, num_targets=100, fallback=False)
     with pytest.raises(ValueError, match="K=100"):
-        goals.select_goals(jax.random.key(0), goals.init_pool(50, OBS, T), _targets(jax.random.key(0), 100),
+        goals.select_goals(jax.random.key(0), goals.init_pool(50, OBS, T),
+                           goals.Targets(init_obs=np.zeros((100, OBS)), init_goal=np.zeros((100, 3)),
+                                         goal=np.zeros((100, 3))),
                            lambda o, g: value_fn(1.0, o, g), strict, 128)
 
 
@@ -151,8 +168,8 @@ def test_config_for_task_and_k():
 
 
 @jax.jit
-def _values_and_cost(pool, targets, w):
-    values, bad = goals.pool_values(pool, lambda o, g: value_fn(w, o, g), CFG)
+def _values_and_cost(pool, targets, w, nan_above):
+    values, bad = goals.pool_values(pool, lambda o, g: value_fn(w, o, g, nan_above), CFG)
     return values, bad, goals.cost_matrix(pool, targets, values, CFG)
 
 
@@ -160,7 +177,7 @@ def test_cost_matrix_equals_numpy_reference():
     pool = _pool(jax.random.key(2), 30)  # 30 of 48 slots valid
     targets = _targets(jax.random.key(3))
     w = 1.5  # both clipping bounds are hit
-    values, bad, cost = _values_and_cost(pool, targets, jnp.float32(w))
+    values, bad, cost = _values_and_cost(pool, targets, jnp.float32(w), jnp.float32(np.inf))
     assert int(bad) == 0
     vals = np.asarray(values)
     assert vals.min() == -50.0 and vals.max() == 0.0
@@ -176,19 +193,14 @@ def test_cost_matrix_equals_numpy_reference():
 
 def test_nonfinite_values_are_clipped_and_counted():
     pool = _pool(jax.random.key(4), 30)
-
-    def nan_critic(obs, goal):
-        v = value_fn(1.0, obs, goal)
-        return jnp.where(goal[..., 0] > 0.6, jnp.nan, jnp.where(goal[..., 1] > 0.8, jnp.inf, v))
-
-    values, bad = jax.jit(goals.pool_values, static_argnums=(1, 2))(pool, nan_critic, CFG)
+    cut = 0.6
+    values, bad, _ = _values_and_cost(pool, _targets(jax.random.key(5)), jnp.float32(1.0), jnp.float32(cut))
     ag, valid = np.asarray(pool.achieved), np.asarray(pool.valid)
-    expect = ((ag[..., 0] > 0.6) | (ag[..., 1] > 0.8)) & valid[:, None]
+    expect = ((ag[..., 0] > cut) | (ag[..., 1] > cut + 0.2)) & valid[:, None]
     assert int(bad) == expect.sum() > 0
     assert np.all(np.isfinite(np.asarray(values)))
-    np.testing.assert_array_equal(np.asarray(values)[ag[..., 0] > 0.6], -50.0)
-    sel = jax.jit(goals.select_goals, static_argnums=(3, 4, 5))(jax.random.key(0), pool,
-                                                                 _targets(jax.random.key(5)), nan_critic, CFG, B)
+    np.testing.assert_array_equal(np.asarray(values)[ag[..., 0] > cut], -50.0)  # NaN -> pessimistic
+    sel = SELECT(jax.random.key(0), pool, _targets(jax.random.key(5)), jnp.float32(1.0), jnp.float32(cut))
     assert int(sel.num_nonfinite) == expect.sum() and np.all(np.isfinite(np.asarray(sel.goals)))
 
 

@@ -109,6 +109,18 @@ def test_no_usable_column_degrades_gracefully():
     assert float(out.total_cost) == 0.0
 
 
+def test_scipy_callback_method_agrees_inside_jit_and_vmap():
+    rng = np.random.default_rng(9)
+    cost = jnp.asarray(rng.random((3, 20, 64)), jnp.float32)
+    valid = jnp.asarray(rng.random(64) < 0.8)
+    fn = jax.jit(jax.vmap(lambda c: matching.assign(c, valid, method="scipy")))
+    ours = jax.vmap(lambda c: matching.assign(c, valid))(cost)
+    theirs = fn(cost)
+    np.testing.assert_allclose(np.asarray(theirs.total_cost), np.asarray(ours.total_cost), rtol=1e-5)
+    with pytest.raises(ValueError, match="'nope'"):
+        matching.assign(cost[0], method="nope")
+
+
 def test_x64_matches_scipy_tightly():
     rng = np.random.default_rng(8)
     with jax.enable_x64(True):

@@ -28,6 +28,7 @@ from flax import struct
 from jaxtyping import Array, Float
 
 from mpchgg_jax.goals import matching
+from mpchgg_jax.goals.matching import Method
 from mpchgg_jax.goals.pool import MIN_DISPLACEMENT, TrajectoryPool
 
 ValueFn = Callable[[Array, Array], Array]
@@ -42,8 +43,9 @@ finite value, so it never reaches the solver."""
 class HGGConfig:
     """Hindsight goal generation (SPEC §5, paper eqs. 8–9). Original values by default."""
 
-    max_dist: float
-    """Largest start-to-goal distance of the task (TaskSpec.max_goal_distance), m. Scales L'."""
+    max_dist: float | None = None
+    """Largest start-to-goal distance of the task, m; scales L'. None: take the task's
+    TaskSpec.max_goal_distance (see :meth:`resolve`), which must happen before selection."""
     pool_size: int = 1000
     """P, trajectories kept in the pool. Keep P >= 4·K so the matching has room to choose."""
     num_targets: int = 256
@@ -65,13 +67,16 @@ class HGGConfig:
     """Targets per chunk of the min over time: memory target_chunk·P·(T+1) floats."""
     value_chunk: int = 256
     """Pool trajectories per chunk of critic evaluations: value_chunk·(T+1) critic inputs."""
+    matching: Method = "hungarian"
+    """Assignment solver: 'hungarian' (optax, on device) or 'scipy' (host callback; faster on CPU,
+    a device stall on GPU)."""
 
     def __post_init__(self):
         if not (self.c > 0 and math.isfinite(self.c)):
             raise ValueError(f"HGG c must be > 0 and finite, got c={self.c}")
         if not (self.lipschitz > 0 and math.isfinite(self.lipschitz)):
             raise ValueError(f"HGG L must be > 0 and finite, got lipschitz={self.lipschitz}")
-        if not (self.max_dist > 0 and math.isfinite(self.max_dist)):
+        if self.max_dist is not None and not (self.max_dist > 0 and math.isfinite(self.max_dist)):
             raise ValueError(f"HGG max_dist must be > 0 and finite, got max_dist={self.max_dist}")
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"HGG gamma must be in (0, 1), got gamma={self.gamma}")
@@ -82,6 +87,8 @@ class HGGConfig:
         for name in ("pool_size", "num_targets", "target_chunk", "value_chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HGG {name} must be >= 1, got {name}={getattr(self, name)}")
+        if self.matching not in ("hungarian", "scipy"):
+            raise ValueError(f"HGG matching must be 'hungarian' or 'scipy', got matching={self.matching!r}")
         if self.num_targets > self.pool_size and not self.fallback:
             raise ValueError(f"HGG needs K <= P without fallback, got num_targets (K)={self.num_targets} "
                              f"> pool_size (P)={self.pool_size}")
@@ -89,6 +96,8 @@ class HGGConfig:
     @property
     def lipschitz_scaled(self) -> float:
         """L' = L / max_dist / (1 − γ)."""
+        if self.max_dist is None:
+            raise ValueError("HGGConfig.max_dist is None: call cfg.resolve(task_spec) first")
         return self.lipschitz / self.max_dist / (1.0 - self.gamma)
 
     @property
@@ -108,6 +117,12 @@ class HGGConfig:
         """Config with max_dist from a TaskSpec (its max_goal_distance)."""
         return cls(max_dist=spec.max_goal_distance, **overrides)
 
+    def resolve(self, spec) -> "HGGConfig":
+        """This config, with max_dist taken from the TaskSpec when it was left None."""
+        if self.max_dist is not None:
+            return self
+        return dataclasses.replace(self, max_dist=spec.max_goal_distance)
+
 
 @struct.dataclass
 class Targets:
@@ -116,6 +131,11 @@ class Targets:
     init_obs: Array  # (K, obs_dim) f32 ŝ0 (kept for the caller: episodes start from it)
     init_goal: Array  # (K, 3) f32 m(ŝ0), initial achieved goal
     goal: Array  # (K, 3) f32 ĝ, desired goal
+
+    @classmethod
+    def from_obs(cls, obs) -> "Targets":
+        """From a (K-batched) env observation with .observation, .achieved_goal, .desired_goal."""
+        return cls(init_obs=obs.observation, init_goal=obs.achieved_goal, goal=obs.desired_goal)
 
 
 @struct.dataclass
@@ -213,7 +233,7 @@ def select_goals(key: Array, pool: TrajectoryPool, targets: Targets, value_fn: V
 
     values, num_nonfinite = pool_values(pool, value_fn, cfg)
     cost = cost_matrix(pool, targets, values, cfg)
-    match = matching.assign(cost, pool.valid)
+    match = matching.assign(cost, pool.valid, method=cfg.matching)
 
     j = jnp.maximum(match.col, 0)  # (K,)
     res = jax.vmap(_residual, in_axes=(0, 0, 0, None))(

@@ -19,8 +19,11 @@ Two things the raw solver does not do and :func:`assign` adds:
 
 from __future__ import annotations
 
+from typing import Literal
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
@@ -36,12 +39,28 @@ class Assignment:
     num_matched: Array  # () i32
 
 
-def assign(cost: Float[Array, "K P"], col_valid: Bool[Array, " P"] | None = None) -> Assignment:
+Method = Literal["hungarian", "scipy"]
+
+
+def _scipy_columns(clean: np.ndarray) -> np.ndarray:
+    from scipy.optimize import linear_sum_assignment  # optional dependency, host side only
+
+    rows, cols = linear_sum_assignment(np.asarray(clean, np.float64))
+    col = np.full((clean.shape[0],), -1, np.int32)
+    col[rows] = cols
+    return col
+
+
+def assign(cost: Float[Array, "K P"], col_valid: Bool[Array, " P"] | None = None,
+           method: Method = "hungarian") -> Assignment:
     """Min-cost assignment giving each row a distinct column.
 
     Args:
         cost: (K, P) costs. Non-finite entries count as unusable.
         col_valid: (P,) bool, columns that may be used (valid pool slots). Default: all.
+        method: "hungarian" (optax, on device; the default) or "scipy"
+            (`linear_sum_assignment` through `jax.pure_callback`: a host round trip that stalls the
+            device, but 2-4x faster than the on-device solver when the device is a CPU; needs scipy).
 
     Returns:
         An :class:`Assignment`. When fewer than K columns are usable, the min(K, #usable) matched
@@ -63,8 +82,14 @@ def assign(cost: Float[Array, "K P"], col_valid: Bool[Array, " P"] | None = None
     any_usable = jnp.any(usable)
     big = jnp.where(any_usable, hi + (hi - lo) + 1.0, 0.0)
     clean = jnp.where(usable, cost, big)
-    rows, cols = optax.assignment.hungarian_algorithm(clean)
-    col = jnp.full((num_rows,), -1, jnp.int32).at[rows].set(cols.astype(jnp.int32))
+    if method == "hungarian":
+        rows, cols = optax.assignment.hungarian_algorithm(clean)
+        col = jnp.full((num_rows,), -1, jnp.int32).at[rows].set(cols.astype(jnp.int32))
+    elif method == "scipy":
+        col = jax.pure_callback(_scipy_columns, jax.ShapeDtypeStruct((num_rows,), jnp.int32), clean,
+                                vmap_method="sequential")
+    else:
+        raise ValueError(f"unknown matching method {method!r} (hungarian, scipy)")
     safe = jnp.maximum(col, 0)
     row_ids = jnp.arange(num_rows)
     matched = (col >= 0) & usable[row_ids, safe]
@@ -80,4 +105,4 @@ def assignment_cost(cost: Float[Array, "K P"], col: Int[Array, " K"]) -> Array:
     return jnp.sum(jnp.where(col >= 0, picked, 0.0))
 
 
-jit_assign = jax.jit(assign)
+jit_assign = jax.jit(assign, static_argnames="method")
