@@ -1,0 +1,174 @@
+"""Configuration of the MPC actor (SPEC §6): the NLP, the solver's iteration counts, the actor rules.
+
+Everything here is static (hashable, a jit-time constant). The cost weights are also carried as
+arrays in :class:`CostWeights` so that gradients can reach them (the sweeps' weight tuning).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mpchgg_jax.envs.tasks import TaskSpec
+
+Vec3 = tuple[float, float, float]
+_FAR = 1.0e3  # a workspace bound that never binds, m
+
+
+@struct.dataclass
+class CostWeights:
+    """Cost weights as arrays (differentiable); defaults come from :class:`MPCConfig`."""
+
+    pos: jax.Array  # () f32: weight on ‖p_k − g‖², 1/m²
+    input: jax.Array  # () f32: weight on ‖a_k / a_max‖²
+    slack: jax.Array  # () f32: weight on ξ_k²
+    terminal_vel: jax.Array  # () f32: weight on ‖v_N‖², s²/m²
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MPCConfig:
+    """The MPC problem (SPEC §6, paper eq. 5–8) and how it is solved.
+
+    Problem, with k = 1..N stages, inputs a_0..a_{N−1} and one slack ξ_k per stage::
+
+        min  Σ_k w_pos‖p_k − g‖² + Σ_j w_input‖a_j/a_max‖² + Σ_k w_slack ξ_k² + w_vel‖v_N‖²
+        s.t. p_{k+1} = p_k + Ts v_k + Ts²/2 a_k,  v_{k+1} = v_k + Ts a_k   (exact double integrator)
+             |a_j| ≤ a_max, |v_k| ≤ v_max (per axis), workspace_low ≤ p_k ≤ workspace_high,
+             h_i(p_k, o_ik) ≥ 1 − ξ_k for every obstacle i,  ξ_k ≥ 0
+
+    with h_i = ‖Δ‖²/r² for a 'cube' (circle in the plane, sphere in 3-D) and
+    h_i = S_α(|Δx|/(hx+mx), |Δy|/(hy+my)[, |Δz|/(hz+mz)]) for a 'rect' (smooth max, S_α ≤ max).
+    Planar problems freeze z (no z input, v_z = 0, the goal's z is ignored).
+    """
+
+    horizon: int = 8
+    """N, number of stages."""
+    dt: float = 0.01
+    """Ts, stage length, s."""
+    a_max: float = 30.0
+    """Input bound per axis, m/s²."""
+    v_max: float = 1.0
+    """Velocity bound per axis, m/s."""
+    w_pos: float = 10.0
+    """Weight on ‖p_k − sub-goal‖², 1/m²."""
+    w_input: float = 0.01
+    """Weight on ‖a_j / a_max‖² (dimensionless)."""
+    w_slack: float = 100.0
+    """Weight on ξ_k²."""
+    w_terminal_vel: float = 0.1
+    """Weight on ‖v_N‖², s²/m²."""
+    alpha: float = 6.0
+    """Sharpness α of the smooth max S_α used for 'rect' obstacles."""
+    shapes: tuple[Literal["cube", "rect"], ...] = ("cube", "cube")
+    """How each obstacle is kept out (one entry per obstacle, O of them)."""
+    cube_radius: float = 0.11
+    """Keep-out radius r around 'cube' obstacle centres, m."""
+    margins: tuple[Vec3, ...] | None = None
+    """Per obstacle (mx, my, mz) added to the half-sizes for 'rect' obstacles, m. Default zeros."""
+    planar: bool = True
+    """Freeze z: no z input and no z velocity; obstacle constraints in the xy plane."""
+    workspace_low: Vec3 = (-_FAR, -_FAR, -_FAR)
+    """Lower corner of the box the planned positions must stay in, m."""
+    workspace_high: Vec3 = (_FAR, _FAR, _FAR)
+    """Upper corner of that box, m."""
+    outer_iterations: int = 4
+    """Augmented-Lagrangian outer updates (multipliers of the velocity/workspace bounds)."""
+    inner_iterations: int = 4
+    """Projected Gauss–Newton steps per outer update."""
+    line_search_steps: int = 8
+    """Step lengths tried per Newton step: 1, 1/2, …, 2^{1−steps} (and 0: never ascend)."""
+    penalty_init: float = 100.0
+    """Initial augmented-Lagrangian penalty ρ on the scaled bound constraints."""
+    penalty_growth: float = 10.0
+    """ρ is multiplied by this after each outer update."""
+    penalty_max: float = 1.0e6
+    """Cap on ρ."""
+    damping: float = 1.0e-6
+    """Levenberg damping added to the Gauss–Newton Hessian, relative to its diagonal."""
+    slack_tol: float = 1.0e-3
+    """A plan is feasible when max ξ ≤ this (SPEC §6) …"""
+    violation_tol: float = 1.0e-3
+    """… and the exact violation (see :func:`mpchgg_jax.mpc.problem.exact_violation`) ≤ this."""
+    clamp_bounds: bool = True
+    """After solving, clamp each input so the velocity and workspace bounds hold where they can."""
+
+    def __post_init__(self):
+        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
+        for f in ("dt", "a_max", "v_max", "alpha", "cube_radius", "penalty_init", "slack_tol", "violation_tol"):
+            v = getattr(self, f)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{f} must be a finite number > 0, got {v!r}")
+        for f in ("w_pos", "w_input", "w_terminal_vel", "damping"):
+            v = getattr(self, f)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
+        if not (self.w_slack > 0 and math.isfinite(self.w_slack)):
+            raise ValueError(f"w_slack must be a finite number > 0, got {self.w_slack!r}")
+        if not (self.penalty_growth >= 1 and self.penalty_max >= self.penalty_init):
+            raise ValueError(f"need penalty_growth >= 1 and penalty_max >= penalty_init, got "
+                             f"{self.penalty_growth!r}, {self.penalty_max!r}")
+        for f in ("outer_iterations", "inner_iterations", "line_search_steps"):
+            v = getattr(self, f)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{f} must be an integer >= 1, got {v!r}")
+        shapes = tuple(self.shapes)
+        if any(s not in ("cube", "rect") for s in shapes):
+            raise ValueError(f"shapes must be 'cube' or 'rect', got {shapes!r}")
+        object.__setattr__(self, "shapes", shapes)
+        margins = ((0.0, 0.0, 0.0),) * len(shapes) if self.margins is None else self.margins
+        margins = tuple(tuple(float(x) for x in m) for m in margins)
+        if len(margins) != len(shapes) or any(len(m) != 3 for m in margins):
+            raise ValueError(f"margins must hold one (mx, my, mz) per obstacle ({len(shapes)}), got {self.margins!r}")
+        if any(x < 0 or not math.isfinite(x) for m in margins for x in m):
+            raise ValueError(f"margins must be finite and >= 0, got {margins!r}")
+        object.__setattr__(self, "margins", margins)
+        lo = tuple(float(x) for x in self.workspace_low)
+        hi = tuple(float(x) for x in self.workspace_high)
+        if len(lo) != 3 or len(hi) != 3 or any(a > b for a, b in zip(lo, hi)):
+            raise ValueError(f"workspace bounds inverted or malformed: low={self.workspace_low!r}, "
+                             f"high={self.workspace_high!r}")
+        object.__setattr__(self, "workspace_low", lo)
+        object.__setattr__(self, "workspace_high", hi)
+
+    # Derived values ------------------------------------------------------------------------
+    @property
+    def num_obstacles(self) -> int:
+        return len(self.shapes)
+
+    @property
+    def iterations(self) -> int:
+        """Total Gauss–Newton steps."""
+        return self.outer_iterations * self.inner_iterations
+
+    @property
+    def reach(self) -> float:
+        """N·Ts·v_max: distance within which the actor tracks the final goal itself, m."""
+        return self.horizon * self.dt * self.v_max
+
+    @property
+    def weights(self) -> CostWeights:
+        """The cost weights as f32 arrays."""
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        return CostWeights(pos=f(self.w_pos), input=f(self.w_input), slack=f(self.w_slack),
+                           terminal_vel=f(self.w_terminal_vel))
+
+    def replace(self, **overrides) -> "MPCConfig":
+        """A copy with fields replaced (validated again)."""
+        return dataclasses.replace(self, **overrides)
+
+    @classmethod
+    def from_task(cls, spec: TaskSpec, **overrides) -> "MPCConfig":
+        """The SPEC §6 defaults of a task: weights, keep-out shapes and margins, planar, workspace."""
+        kw = dict(
+            w_pos=spec.mpc_w_pos, w_slack=spec.mpc_w_slack, cube_radius=spec.mpc_cube_radius,
+            shapes=tuple(o.shape for o in spec.obstacles), margins=tuple(o.mpc_margin for o in spec.obstacles),
+            planar=spec.planar, workspace_low=spec.workspace_low, workspace_high=spec.workspace_high,
+        )
+        kw.update(overrides)
+        return cls(**kw)

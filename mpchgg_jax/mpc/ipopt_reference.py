@@ -1,0 +1,101 @@
+"""Reference solver: the identical NLP written in CasADi and solved by IPOPT (float64, host side).
+
+Used by the tests and the benchmarks to judge :func:`mpchgg_jax.mpc.solve`. CasADi is a dev
+dependency, imported here on first use. Unlike the JAX solver this keeps the slack ξ as variables
+and the velocity/workspace bounds as hard constraints (the textbook form of SPEC §6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from mpchgg_jax.mpc.config import MPCConfig
+from mpchgg_jax.mpc.model import rollout_matrices
+
+
+@dataclasses.dataclass
+class ReferenceResult:
+    inputs: np.ndarray  # (H, 3) m/s²
+    slack: np.ndarray  # (H,)
+    cost: float  # IPOPT's objective
+    success: bool  # IPOPT reports a (locally) optimal, feasible point
+    seconds: float  # wall time of the solve call
+    iterations: int
+
+
+class IpoptReference:
+    """Builds the CasADi NLP of a config once; :meth:`solve` takes the same arrays as ``solve``."""
+
+    def __init__(self, config: MPCConfig, *, tol: float = 1e-8, max_iter: int = 1000):
+        import casadi as ca
+
+        self.config = config
+        H, O = config.horizon, config.num_obstacles
+        axes = [0, 1] if config.planar else [0, 1, 2]
+        d = len(axes)
+        self.axes = axes
+        steps, mp, mv = rollout_matrices(H, config.dt)
+        a = ca.SX.sym("a", H, d)
+        xi = ca.SX.sym("xi", H)
+        x0 = ca.SX.sym("x0", 6)
+        goal = ca.SX.sym("goal", 3)
+        cen = ca.SX.sym("cen", H * O * 3)
+        half = ca.SX.sym("half", O * 3)
+        p0 = ca.vertcat(*[x0[i] for i in axes]).T  # (1, d)
+        v0 = ca.vertcat(*[x0[3 + i] for i in axes]).T
+        P = ca.repmat(p0, H, 1) + ca.DM(steps[:, None]) @ v0 + ca.DM(mp) @ a
+        V = ca.repmat(v0, H, 1) + ca.DM(mv) @ a
+        g_rel = ca.vertcat(*[goal[i] for i in axes]).T
+        E = P - ca.repmat(g_rel, H, 1)
+        J = (config.w_pos * ca.sumsqr(E) + config.w_input * ca.sumsqr(a / config.a_max)
+             + config.w_slack * ca.sumsqr(xi) + config.w_terminal_vel * ca.sumsqr(V[H - 1, :]))
+        cons, lbg, ubg = [], [], []
+        lo, hi = np.asarray(config.workspace_low), np.asarray(config.workspace_high)
+        for k in range(H):
+            for j, ax in enumerate(axes):
+                cons += [V[k, j], P[k, j]]
+                lbg += [-config.v_max, lo[ax]]
+                ubg += [config.v_max, hi[ax]]
+            for i, shape in enumerate(config.shapes):
+                delta = [P[k, j] - cen[(k * O + i) * 3 + ax] for j, ax in enumerate(axes)]
+                if shape == "cube":
+                    h = sum(dd * dd for dd in delta) / config.cube_radius ** 2
+                else:
+                    x = [ca.fabs(dd) / (half[i * 3 + ax] + config.margins[i][ax]) for dd, ax in zip(delta, axes)]
+                    e = [ca.exp(config.alpha * xx) for xx in x]
+                    h = sum(xx * ee for xx, ee in zip(x, e)) / sum(e)
+                cons.append(h + xi[k])
+                lbg.append(1.0)
+                ubg.append(ca.inf)
+        z = ca.vertcat(ca.vec(a), xi)
+        nlp = {"x": z, "p": ca.vertcat(x0, goal, cen, half), "f": J, "g": ca.vertcat(*cons)}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": tol,
+                "ipopt.max_iter": max_iter}
+        self._solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
+        self._lbg, self._ubg = np.asarray(lbg), np.asarray(ubg)
+        self._lbx = np.concatenate([np.full(H * d, -config.a_max), np.zeros(H)])
+        self._ubx = np.concatenate([np.full(H * d, config.a_max), np.full(H, np.inf)])
+        self._H, self._d = H, d
+
+    def solve(self, x0, subgoal, obstacle_centers, half_sizes, warm_start=None,
+              slack_start=None) -> ReferenceResult:
+        H, d = self._H, self._d
+        a0 = np.zeros((H, 3)) if warm_start is None else np.asarray(warm_start, np.float64)
+        xi0 = np.zeros(H) if slack_start is None else np.asarray(slack_start, np.float64)
+        z0 = np.concatenate([a0[:, self.axes].ravel(order="F"), xi0])
+        par = np.concatenate([np.asarray(x0, np.float64).ravel(), np.asarray(subgoal, np.float64).ravel(),
+                              np.asarray(obstacle_centers, np.float64).ravel(),
+                              np.asarray(half_sizes, np.float64).ravel()])
+        t = time.perf_counter()
+        out = self._solver(x0=z0, p=par, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        seconds = time.perf_counter() - t
+        stats = self._solver.stats()
+        z = np.asarray(out["x"]).ravel()
+        a = np.zeros((H, 3))
+        a[:, self.axes] = z[: H * d].reshape(d, H).T
+        return ReferenceResult(inputs=a, slack=z[H * d:], cost=float(out["f"]),
+                               success=bool(stats["success"]), seconds=seconds,
+                               iterations=int(stats.get("iter_count", -1)))
