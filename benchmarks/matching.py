@@ -5,7 +5,9 @@
 
 For each size and cost structure it times `mpchgg_jax.goals.assign` (optax's jittable Hungarian
 with the column mask; compile time measured apart) and `scipy.optimize.linear_sum_assignment` on
-the host CPU, on the same matrix, and checks that the totals agree. `uniform` costs are U(0, 1);
+the host CPU, on the same matrix, and checks that the totals agree. `cb-in-jit` is
+`assign(..., method="scipy")`, scipy called from inside a jitted function through
+`jax.pure_callback` (transfers included). `uniform` costs are U(0, 1);
 `hgg` costs have the structure of eq. 8 (distances between 3-d points, many near ties), which is
 harder for the Hungarian method. `--selection` also times the whole `select_goals` step (critic
 over the pool, chunked cost, matching, goals) with a DDPG-sized critic, T = 50.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -39,6 +42,8 @@ def _versions() -> dict:
     dev = jax.devices()[0]
     out["device"] = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     out["host"] = platform.processor() or platform.machine()
+    out["host_cpus"] = os.cpu_count()
+    out["load_avg_1min"] = os.getloadavg()[0]  # other work on the host inflates the CPU timings
     return out
 
 
@@ -88,6 +93,10 @@ def bench_matching(kind: str, k: int, p: int, repeats: int, seed: int) -> dict:
     jax_times = _time(lambda: compiled(cost_d, valid_d), repeats)
     out = compiled(cost_d, valid_d)
 
+    cb = jax.jit(lambda c, v: goals.assign(c, v, method="scipy")).lower(cost_d, valid_d).compile()
+    jax.block_until_ready(cb(cost_d, valid_d))
+    cb_times = _time(lambda: cb(cost_d, valid_d), repeats)
+
     cost64 = cost.astype(np.float64)
     ref = {}
 
@@ -104,6 +113,7 @@ def bench_matching(kind: str, k: int, p: int, repeats: int, seed: int) -> dict:
     j, s = _stats(jax_times), _stats(scipy_times)
     return {"bench": "matching", "kind": kind, "K": k, "P": p, "compile_s": compile_s, "jax": j,
             "scipy": s, "ratio_jax_over_scipy": j["median_s"] / s["median_s"],
+            "scipy_callback_in_jit": _stats(cb_times),
             "total_jax": ours, "total_scipy": ref_total,
             "rel_diff": abs(ours - ref_total) / max(abs(ref_total), 1e-12),
             "distinct": len(set(col.tolist())) == k}
@@ -169,10 +179,11 @@ def main(argv=None):
     sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",") if s]
     env = _versions()
     print(f"device {env['device']}  jax {env['jax_version']}  optax {env['optax_version']}  "
-          f"scipy {env['scipy_version']}  host {env['host']}")
+          f"scipy {env['scipy_version']}  host {env['host']} x{env['host_cpus']} "
+          f"(load {env['load_avg_1min']:.1f})")
     rows = []
     hdr = (f"{'kind':8} {'K':>5} {'P':>6} {'compile s':>9} {'jax ms':>9} {'(min-max)':>17} "
-           f"{'scipy ms':>9} {'(min-max)':>17} {'jax/scipy':>9} {'rel diff':>9}")
+           f"{'scipy ms':>9} {'(min-max)':>17} {'jax/scipy':>9} {'rel diff':>9} {'cb-in-jit ms':>12}")
     print(hdr)
     print("-" * len(hdr))
     for kind in args.kinds.split(","):
@@ -182,7 +193,8 @@ def main(argv=None):
             j, s = r["jax"], r["scipy"]
             print(f"{kind:8} {k:5d} {p:6d} {r['compile_s']:9.2f} {1e3 * j['median_s']:9.2f} "
                   f"{_spread(j):>17} {1e3 * s['median_s']:9.2f} {_spread(s):>17} "
-                  f"{r['ratio_jax_over_scipy']:9.2f} {r['rel_diff']:9.1e}", flush=True)
+                  f"{r['ratio_jax_over_scipy']:9.2f} {r['rel_diff']:9.1e} "
+                  f"{1e3 * r['scipy_callback_in_jit']['median_s']:12.2f}", flush=True)
             if not r["distinct"] or r["rel_diff"] > 1e-4:
                 print(f"  WARNING: assignment distinct={r['distinct']}, rel diff {r['rel_diff']:.2e}")
     if args.selection:
