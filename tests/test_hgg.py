@@ -288,3 +288,29 @@ def test_selection_is_deterministic_and_key_dependent():
     np.testing.assert_array_equal(np.asarray(a.goals), np.asarray(b.goals))
     np.testing.assert_array_equal(np.asarray(a.pool_index), np.asarray(c.pool_index))
     assert not np.array_equal(np.asarray(a.goals), np.asarray(c.goals))
+
+
+@pytest.mark.slow
+def test_full_size_selection_matches_scipy():
+    """K = 256 targets, P = 1024 trajectories of T = 50: the sizes of a real cycle."""
+    k, p, t, obs_dim = 256, 1024, 50, 25
+    cfg = goals.HGGConfig(max_dist=0.6, pool_size=p, num_targets=k)
+    keys = jax.random.split(jax.random.key(50), 5)
+    walk = jnp.cumsum(0.02 * jax.random.normal(keys[0], (p, t + 1, 3)), axis=1)
+    obs = jax.random.uniform(keys[1], (p, obs_dim))
+    pool, _ = goals.insert(goals.init_pool(p, obs_dim, t), obs, walk[:, 0], walk)
+    targets = goals.Targets(init_obs=jax.random.uniform(keys[2], (k, obs_dim)),
+                            init_goal=0.05 * jax.random.normal(keys[3], (k, 3)),
+                            goal=0.3 * jax.random.normal(keys[4], (k, 3)))
+    sel = jax.jit(lambda key, pool, targets: goals.select_goals(
+        key, pool, targets, lambda o, g: value_fn(0.5, o, g), cfg, 1024))(keys[0], pool, targets)
+    ag, g0, o = (np.asarray(x, np.float64) for x in (pool.achieved, pool.init_goal, pool.init_obs))
+    v = np.clip(value_np(0.5, o[:, None, :], ag), -50, 0)
+    tg0, tg = np.asarray(targets.init_goal, np.float64), np.asarray(targets.goal, np.float64)
+    ref = np.stack([cfg.c * np.linalg.norm(tg0[i] - g0, axis=-1)
+                    + np.min(np.linalg.norm(tg[i] - ag, axis=-1) - v / cfg.lipschitz_scaled, axis=-1)
+                    for i in range(k)])
+    rows, cols = linear_sum_assignment(ref)
+    pidx = np.asarray(sel.pool_index)
+    assert len(set(pidx.tolist())) == k and int(sel.num_fallback) == 0
+    assert ref[np.arange(k), pidx].sum() == pytest.approx(ref[rows, cols].sum(), rel=1e-4)

@@ -128,3 +128,12 @@ def test_x64_matches_scipy_tightly():
             out = jax.jit(matching.assign)(jnp.asarray(cost, jnp.float64))
             assert out.total_cost.dtype == jnp.float64
             assert float(out.total_cost) == pytest.approx(_scipy_total(cost), rel=1e-10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape", [(256, 4096), (1024, 4096)])
+def test_full_size_equals_scipy(shape):
+    rng = np.random.default_rng(10)
+    _check(rng.random(shape))
+    a, b = rng.random((shape[0], 3)), rng.random((shape[1], 3))
+    _check(np.linalg.norm(a[:, None] - b[None], axis=-1))
