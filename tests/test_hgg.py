@@ -290,6 +290,22 @@ def test_selection_is_deterministic_and_key_dependent():
     assert not np.array_equal(np.asarray(a.goals), np.asarray(c.goals))
 
 
+def test_selection_vmaps_over_seeds():
+    """jit(vmap(train)) over seeds: each seed's pool and critic give that seed's selection."""
+    pools = jax.tree.map(lambda *x: jnp.stack(x), _pool(jax.random.key(60), 30), _pool(jax.random.key(61), 5))
+    targets = _targets(jax.random.key(62))
+    ws = jnp.array([0.5, 1.0], jnp.float32)
+    keys = jax.random.split(jax.random.key(63))
+    run = jax.jit(jax.vmap(lambda key, pool, w: goals.select_goals(
+        key, pool, targets, lambda o, g: value_fn(w, o, g), CFG, B)))
+    both = run(keys, pools, ws)
+    for s in range(2):
+        one = SELECT(keys[s], jax.tree.map(lambda x: x[s], pools), targets, ws[s])
+        np.testing.assert_array_equal(np.asarray(both.pool_index[s]), np.asarray(one.pool_index))
+        np.testing.assert_allclose(np.asarray(both.goals[s]), np.asarray(one.goals), rtol=1e-6, atol=1e-6)
+    assert np.asarray(both.num_fallback).tolist() == [0, K - 5]
+
+
 @pytest.mark.slow
 def test_full_size_selection_matches_scipy():
     """K = 256 targets, P = 1024 trajectories of T = 50: the sizes of a real cycle."""
