@@ -68,8 +68,8 @@ class HGGConfig:
     value_chunk: int = 256
     """Pool trajectories per chunk of critic evaluations: value_chunk·(T+1) critic inputs."""
     matching: Method = "hungarian"
-    """Assignment solver: 'hungarian' (optax, on device) or 'scipy' (host callback; faster on CPU,
-    a device stall on GPU)."""
+    """Assignment solver: 'hungarian' (optax, on device) or 'scipy' (host callback: an exact
+    cross-check that stalls the device; not faster inside jit on the CPU host measured)."""
 
     def __post_init__(self):
         if not (self.c > 0 and math.isfinite(self.c)):

@@ -59,8 +59,9 @@ def assign(cost: Float[Array, "K P"], col_valid: Bool[Array, " P"] | None = None
         cost: (K, P) costs. Non-finite entries count as unusable.
         col_valid: (P,) bool, columns that may be used (valid pool slots). Default: all.
         method: "hungarian" (optax, on device; the default) or "scipy"
-            (`linear_sum_assignment` through `jax.pure_callback`: a host round trip that stalls the
-            device, but 2-4x faster than the on-device solver when the device is a CPU; needs scipy).
+            (`linear_sum_assignment` through `jax.pure_callback`: exact, needs scipy, a host round
+            trip that stalls the device; measured on a 2-core CPU host it was no faster than the
+            on-device solver inside jit, so it serves as a cross-check, not a speed-up).
 
     Returns:
         An :class:`Assignment`. When fewer than K columns are usable, the min(K, #usable) matched
