@@ -1,0 +1,246 @@
+"""Env control steps/s against the number of envs, next to the physics limits, in the same run.
+
+    python benchmarks/env_throughput.py [--physics mjx|native] [--tasks Push,DynamicLiftedObstacles]
+        [--batches 1,64,1024,4096,16384] [--mjx-batches ...] [--substeps 20] [--steps 20]
+        [--repeats 5] [--threads N] [--json PATH]
+
+Per task (training control rate: ``--substeps`` physics steps a control step) and batch size B:
+
+- ``env mjx``: ``jit(lax.scan(vmap(env.step)))`` over ``--steps`` control steps of random delta
+  actions, MJX backend (obstacle motion, observations, rewards, collision flags included);
+- ``raw mjx``: the same model and substeps through bare ``mjx.step`` (vmapped, scanned), constant
+  control per control step, no obstacles moved: the physics limit. ``ovh`` = env time / raw − 1
+  (target ≤ 15 %);
+- ``C 1thr``: C MuJoCo stepping the same MJCF on one CPU thread (``mujoco.rollout`` on the
+  calling thread, no Python per step), control steps/s — measured once per task;
+- with ``--physics native``: ``env nat``, the same jitted env rollout with the native backend
+  (batched C MuJoCo, ``--threads`` rollout threads), ``raw nat`` its host rollouts alone (no JAX),
+  ``nat/mjx`` = env nat / env mjx (target ≥ 10× on a CPU) and ``nat/ideal`` = env nat / (threads ×
+  C 1thr) (target ≥ 0.8).
+
+Compile time is reported apart (``lower().compile()``); run times are the median of repeats (the
+spread min–max in the JSON), every output blocked on. Default batches: 1, 16, 64, 256 on a CPU;
+1, 64, 1k, 4k, 16k on an accelerator. On a CPU that other jobs share, note the load average (it is
+in the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.rollout
+import numpy as np
+from mujoco import mjx
+
+import mpchgg_jax as M
+from mpchgg_jax.envs import native, scene
+
+
+def _versions() -> dict:
+    dev = jax.devices()[0]
+    out = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax_version": jax.__version__,
+           "mujoco_version": mujoco.__version__, "python_version": platform.python_version(),
+           "host": platform.processor() or platform.machine(), "host_cpus": os.cpu_count(),
+           "usable_cores": native.available_cores()}
+    try:
+        from importlib.metadata import version  # noqa: PLC0415
+        out["mujoco_mjx_version"] = version("mujoco-mjx")
+        out["jaxlib_version"] = version("jaxlib")
+    except Exception:  # noqa: BLE001 - a version we cannot read is just not reported
+        pass
+    return out
+
+
+def _block(tree):
+    return jax.tree.map(lambda x: x.block_until_ready() if isinstance(x, jax.Array) else x, tree)
+
+
+def _time(fn, repeats: int, budget_s: float) -> dict:
+    """Median and spread of ``fn()`` (blocked) over repeats; fewer repeats when a call is slow."""
+    t0 = time.perf_counter()
+    _block(fn())
+    first = time.perf_counter() - t0
+    n = max(1, min(repeats, math.ceil(budget_s / max(first, 1e-9))))
+    times = [first]
+    for _ in range(n - 1):
+        t0 = time.perf_counter()
+        _block(fn())
+        times.append(time.perf_counter() - t0)
+    if len(times) > 2:
+        times = times[1:]  # the first call may carry one-off costs (allocations, thread start-up)
+    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "repeats": len(times)}
+
+
+def _env_rollout(env, batch: int, steps: int, seed: int = 0):
+    """(compiled jit(scan(vmap(step))), its arguments, compile seconds)."""
+    key_reset, key_act = jax.random.split(jax.random.key(seed))
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(key_reset, batch))
+    actions = jax.random.uniform(key_act, (steps, batch, env.action_size), minval=-1.0, maxval=1.0)
+
+    def run(state, actions):
+        def body(s, a):
+            return jax.vmap(env.step)(s, a), None
+        return jax.lax.scan(body, state, actions)[0]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(state, actions).compile()
+    return compiled, (state, actions), time.perf_counter() - t0
+
+
+def _raw_mjx(env, batch: int, steps: int, substeps: int):
+    """Bare mjx.step on the env's model: (compiled, args, compile s)."""
+    model = mjx.put_model(env.mj_model, impl="jax")
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
+    data = state.data
+    if not isinstance(data, mjx.Data):  # the env runs natively: build MJX data from its qpos
+        qpos, qvel = env.physics.qpos(data), env.physics.qvel(data)
+        data = jax.vmap(lambda q, v: mjx.make_data(model, impl="jax").replace(qpos=q, qvel=v))(qpos, qvel)
+    nu = env.mj_model.nu
+    # Hand targets within ±2 cm of the start, fingers closed (as the env's blocked gripper).
+    hand = 0.02 * jax.random.uniform(jax.random.key(1), (steps, batch, 3), minval=-1.0, maxval=1.0)
+    ctrls = jnp.concatenate([hand, jnp.full((steps, batch, nu - 3), scene.FINGER_CLOSED)], -1)
+
+    def run(d, ctrls):
+        def control_step(d, c):
+            d = d.replace(ctrl=c)
+
+            def sub(d, _):
+                return jax.vmap(lambda x: mjx.step(model, x))(d), None
+            return jax.lax.scan(sub, d, None, length=substeps)[0], None
+        return jax.lax.scan(control_step, d, ctrls)[0]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(data, ctrls).compile()
+    return compiled, (data, ctrls), time.perf_counter() - t0
+
+
+def _c_one_thread(env, steps: int, substeps: int, batch: int = 16) -> dict:
+    """C MuJoCo on the calling thread: control steps/s of the env's MJCF (held cube, random ctrl)."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
+    qpos = np.asarray(env.physics.qpos(st.data), np.float64)
+    nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    state0 = np.zeros((batch, nstate))
+    for i in range(batch):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = qpos[i]
+        mujoco.mj_getState(m, d, state0[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    rng = np.random.default_rng(0)
+    ctrl = np.zeros((batch, steps, m.nu))
+    ctrl[..., :3] = rng.uniform(-0.02, 0.02, (batch, steps, 3))
+    ctrl[..., 3:] = scene.FINGER_CLOSED
+    control = np.repeat(ctrl, substeps, axis=1)
+    pool = mujoco.rollout.Rollout(nthread=0)
+
+    def run():
+        return pool.rollout(m, d, state0, control)
+
+    t = _time(run, 5, 3.0)
+    pool.close()
+    return {**t, "steps_per_s": batch * steps / t["median_s"]}
+
+
+def _raw_native(env, batch: int, steps: int) -> dict:
+    """The native backend's host rollouts alone (no JAX): control steps/s."""
+    ph = env.physics
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
+    state = np.asarray(st.data.state).view(np.float64).reshape(batch, -1).copy()
+    warm = np.zeros((batch, ph.model.nv))
+    nu, nm, s = ph.model.nu, ph.model.nmocap, env.spec.substeps
+    mocap = np.tile(mujoco.MjData(ph.model).mocap_pos, (batch, s, 1, 1))  # obstacles at their centres
+    control = np.zeros((batch, s, nu + 3 * nm))
+    control[..., 3:nu] = scene.FINGER_CLOSED
+    control[..., nu:] = mocap.reshape(batch, s, -1)
+
+    def run():
+        for _ in range(steps):
+            out, _ = ph.rollout(state, warm, control)
+        return out
+
+    t = _time(run, 5, 3.0)
+    return {**t, "steps_per_s": batch * steps / t["median_s"]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--physics", choices=("mjx", "native"), default="mjx",
+                   help="native: also time the native (batched C MuJoCo) backend beside MJX")
+    p.add_argument("--tasks", default="Push,DynamicLiftedObstacles")
+    p.add_argument("--batches", default=None, help="comma-separated env counts")
+    p.add_argument("--mjx-batches", default=None, help="batches for the MJX columns (default: --batches)")
+    p.add_argument("--substeps", type=int, default=20, help="physics steps per control step (20 = 25 Hz)")
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed call")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--budget", type=float, default=20.0, help="seconds of repeats per measurement, at most")
+    p.add_argument("--threads", type=int, default=None, help="native rollout threads (default: usable cores)")
+    p.add_argument("--json", default=None, help="write the rows here")
+    args = p.parse_args(argv)
+
+    cpu = jax.default_backend() == "cpu"
+    batches = [int(b) for b in (args.batches or ("1,16,64,256" if cpu else "1,64,1024,4096,16384")).split(",")]
+    mjx_batches = set(int(b) for b in args.mjx_batches.split(",")) if args.mjx_batches else set(batches)
+    info = _versions()
+    threads = native.resolve_num_threads(args.threads)
+    print(f"# {info['device']}  jax {info['jax_version']}  mujoco {info['mujoco_version']}  "
+          f"mjx {info.get('mujoco_mjx_version')}  cores {info['usable_cores']}  native threads {threads}  "
+          f"load avg {os.getloadavg()[0]:.2f}")
+    rows = []
+    header = (f"{'task':24s} {'B':>6s} {'env mjx':>9s} {'raw mjx':>9s} {'ovh':>6s} {'C 1thr':>8s} "
+              f"{'env nat':>9s} {'raw nat':>9s} {'nat/mjx':>8s} {'nat/ideal':>9s}  compile s (env mjx/raw/nat)")
+    print(header)
+    for task in args.tasks.split(","):
+        env_m = M.make_env(task, physics="mjx", substeps=args.substeps)
+        env_n = (M.make_env(task, physics="native", substeps=args.substeps, num_threads=threads)
+                 if args.physics == "native" else None)
+        c1 = _c_one_thread(env_m, args.steps, args.substeps)
+        for b in batches:
+            row = {"task": task, "batch": b, "substeps": args.substeps, "steps": args.steps,
+                   "c_one_thread_steps_per_s": c1["steps_per_s"], "c_one_thread": c1,
+                   "load_avg_1min_start": os.getloadavg()[0], **info}
+            if b in mjx_batches:
+                fn, a, ct = _env_rollout(env_m, b, args.steps)
+                t = _time(lambda: fn(*a), args.repeats, args.budget)
+                row.update(env_mjx=t, env_mjx_steps_per_s=b * args.steps / t["median_s"], env_mjx_compile_s=ct)
+                fn, a, ct = _raw_mjx(env_m, b, args.steps, args.substeps)
+                t = _time(lambda: fn(*a), args.repeats, args.budget)
+                row.update(raw_mjx=t, raw_mjx_steps_per_s=b * args.steps / t["median_s"], raw_mjx_compile_s=ct)
+                row["mjx_overhead"] = row["env_mjx"]["median_s"] / row["raw_mjx"]["median_s"] - 1
+            if env_n is not None:
+                fn, a, ct = _env_rollout(env_n, b, args.steps)
+                t = _time(lambda: fn(*a), args.repeats, args.budget)
+                row.update(env_native=t, env_native_steps_per_s=b * args.steps / t["median_s"],
+                           env_native_compile_s=ct, native_threads=threads)
+                r = _raw_native(env_n, b, args.steps)
+                row.update(raw_native=r, raw_native_steps_per_s=r["steps_per_s"])
+                row["native_over_ideal"] = row["env_native_steps_per_s"] / (threads * c1["steps_per_s"])
+                if "env_mjx_steps_per_s" in row:
+                    row["native_over_mjx"] = row["env_native_steps_per_s"] / row["env_mjx_steps_per_s"]
+            row["load_avg_1min_end"] = os.getloadavg()[0]
+            rows.append(row)
+            g = lambda k, fmt="9.0f": format(row[k], fmt) if k in row else format("-", ">" + fmt[0])  # noqa: E731
+            comp = "/".join(f"{row[k]:.1f}" if k in row else "-" for k in
+                            ("env_mjx_compile_s", "raw_mjx_compile_s", "env_native_compile_s"))
+            ovh = f"{100 * row['mjx_overhead']:5.0f}%" if "mjx_overhead" in row else f"{'-':>6s}"
+            ratio = f"{row['native_over_mjx']:7.1f}x" if "native_over_mjx" in row else f"{'-':>8s}"
+            ideal = f"{row['native_over_ideal']:9.2f}" if "native_over_ideal" in row else f"{'-':>9s}"
+            print(f"{task:24s} {b:6d} {g('env_mjx_steps_per_s')} {g('raw_mjx_steps_per_s')} {ovh} "
+                  f"{c1['steps_per_s']:8.0f} {g('env_native_steps_per_s')} {g('raw_native_steps_per_s')} "
+                  f"{ratio} {ideal}  {comp}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+        print(f"# wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
