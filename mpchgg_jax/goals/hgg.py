@@ -169,13 +169,14 @@ def pool_values(pool: TrajectoryPool, value_fn: ValueFn, cfg: HGGConfig) -> tupl
         return value_fn(obs_t, achieved).astype(jnp.float32)
 
     raw = jax.lax.map(one, (pool.init_obs, pool.achieved), batch_size=cfg.value_chunk)
-    bad = ~jnp.isfinite(raw) & pool.valid[:, None]
+    bad = ~jnp.isfinite(raw) & pool.valid[:, None]  # (P, T+1)
     values = jnp.nan_to_num(raw, nan=lo, posinf=hi, neginf=lo)
     return jnp.clip(values, lo, hi), jnp.sum(bad).astype(jnp.int32)
 
 
 def _residual(goal: Array, achieved: Array, values: Array, lipschitz_scaled: float) -> Array:
     """‖ĝ − m(s_t)‖ − V/L' for one target goal (3,) against achieved (..., T+1, 3) -> (..., T+1)."""
+    goal = jnp.reshape(goal, (1,) * (achieved.ndim - 1) + goal.shape)
     return jnp.linalg.norm(achieved - goal, axis=-1) - values / lipschitz_scaled
 
 
@@ -193,7 +194,7 @@ def cost_matrix(pool: TrajectoryPool, targets: Targets, values: Float[Array, "P 
 
     def row(args):
         init_goal, goal = args  # (3,), (3,)
-        start = cfg.c * jnp.linalg.norm(pool.init_goal - init_goal, axis=-1)  # (P,)
+        start = cfg.c * jnp.linalg.norm(pool.init_goal - init_goal[None, :], axis=-1)  # (P,)
         return start + jnp.min(_residual(goal, pool.achieved, values, lip), axis=-1)
 
     cost = jax.lax.map(row, (targets.init_goal.astype(jnp.float32), targets.goal.astype(jnp.float32)),
