@@ -261,6 +261,8 @@ def test_empty_and_small_pool_fall_back_to_targets():
     rows, cols = linear_sum_assignment(ref)
     assert float(sel.match_cost) == pytest.approx(ref[rows, cols].sum(), rel=1e-4)
     assert len(TRACES) == 1, "jitted selection retraced"
+    m = goals.selection_metrics(sel, pool)
+    assert int(m["hgg/num_fallback"]) == K - 3 and int(m["hgg/pool_count"]) == 3
 
 
 def test_more_targets_than_pool_slots_with_fallback():

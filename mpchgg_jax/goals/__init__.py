@@ -1,12 +1,12 @@
 """HGG (SPEC §5): achieved-trajectory pool, eq.-8 cost, min-cost matching, goal selection."""
 
 from mpchgg_jax.goals.hgg import (INVALID_COST, HGGConfig, Selection, Targets, ValueFn, cost_matrix,
-                                  pool_values, select_goals)
+                                  pool_values, select_goals, selection_metrics)
 from mpchgg_jax.goals.matching import Assignment, assign, assignment_cost
 from mpchgg_jax.goals.pool import MIN_DISPLACEMENT, TrajectoryPool, admissible, init_pool, insert
 
 __all__ = [
     "INVALID_COST", "MIN_DISPLACEMENT", "Assignment", "HGGConfig", "Selection", "Targets",
     "TrajectoryPool", "ValueFn", "admissible", "assign", "assignment_cost", "cost_matrix",
-    "init_pool", "insert", "pool_values", "select_goals",
+    "init_pool", "insert", "pool_values", "select_goals", "selection_metrics",
 ]

@@ -262,3 +262,15 @@ def select_goals(key: Array, pool: TrajectoryPool, targets: Targets, value_fn: V
         match_cost=match.total_cost,
         goal_distance=jnp.mean(dist),
     )
+
+
+def selection_metrics(sel: Selection, pool: TrajectoryPool) -> dict[str, Array]:
+    """Scalars to log each cycle (the curriculum's distance to the targets among them)."""
+    return {
+        "hgg/goal_distance": sel.goal_distance,
+        "hgg/num_fallback": sel.num_fallback,
+        "hgg/num_nonfinite_values": sel.num_nonfinite,
+        "hgg/match_cost": sel.match_cost,
+        "hgg/pool_count": pool.count,
+        "hgg/mean_time_index": jnp.sum(jnp.maximum(sel.time_index, 0)) / jnp.maximum(jnp.sum(sel.matched), 1),
+    }
