@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 import flax.serialization
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 from mpchgg_jax.agents.ddpg import DDPGConfig, Policy, make_ddpg
@@ -35,13 +36,16 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, damaged, non-finite or made for another setting."""
 
 
+@jax.jit
+def _finite_leaves(tree):
+    return jax.tree.map(lambda x: jnp.all(jnp.isfinite(x)) if jnp.issubdtype(x.dtype, jnp.floating)
+                        else jnp.ones((), bool), tree)
+
+
 def _finite(tree) -> list[str]:
-    """Paths of floating leaves holding NaN/inf."""
-    bad = []
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating) and not bool(jnp.all(jnp.isfinite(leaf))):
-            bad.append(jax.tree_util.keystr(path))
-    return bad
+    """Paths of floating leaves holding NaN/inf (one compiled check per tree structure, on device)."""
+    flags = jax.device_get(_finite_leaves(tree))
+    return [jax.tree_util.keystr(path) for path, ok in jax.tree_util.tree_flatten_with_path(flags)[0] if not ok]
 
 
 def fingerprint(trainer) -> dict:
@@ -49,10 +53,11 @@ def fingerprint(trainer) -> dict:
     for k in _RESUMABLE:
         cfg.pop(k)
     env = trainer.env
-    return {"format": CHECKPOINT_FORMAT, "env": getattr(env, "name", type(env).__name__),
+    # Through JSON, so that tuples compare equal to the lists a restored fingerprint holds.
+    return json.loads(json.dumps({"format": CHECKPOINT_FORMAT, "env": getattr(env, "name", type(env).__name__),
             "observation_size": int(env.observation_size), "goal_size": int(env.goal_size),
             "action_size": int(env.action_size), "episode_steps": trainer.episode_steps,
-            "capacity_episodes": trainer.capacity_episodes, "config": cfg}
+            "capacity_episodes": trainer.capacity_episodes, "config": cfg}))
 
 
 def _diff(a, b, prefix="") -> list[str]:
@@ -118,7 +123,9 @@ class CheckpointStore:
         bad = _finite(state)
         if bad:
             raise CheckpointError(f"checkpoint {where} holds non-finite values in {bad[:5]}")
-        return state
+        # Orbax hands back arrays committed to a device, fresh states are uncommitted: jit keys its
+        # cache on that, so without this the first cycle after a resume would compile again.
+        return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
 
     def restore_latest(self):
         return self.restore(None)
@@ -134,10 +141,11 @@ class LoadedPolicy(NamedTuple):
     config: DDPGConfig
     info: dict  # policy.json
     ddpg: Any  # the DDPG functions (policy_action, act)
+    jit_action: Any  # jit(ddpg.policy_action)
 
     def action(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
         """Deterministic π(o, g), (..., obs), (..., 3) -> (..., A) in [-1, 1]."""
-        return self.ddpg.policy_action(self.policy, obs, goal)
+        return self.jit_action(self.policy, obs, goal)
 
 
 def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | None = None) -> Path:
@@ -182,4 +190,4 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
     bad = _finite(policy)
     if bad:
         raise CheckpointError(f"policy export {directory} holds non-finite values in {bad[:5]}")
-    return LoadedPolicy(policy=policy, config=cfg, info=info, ddpg=ddpg)
+    return LoadedPolicy(policy=policy, config=cfg, info=info, ddpg=ddpg, jit_action=jax.jit(ddpg.policy_action))

@@ -99,6 +99,15 @@ class Trainer(NamedTuple):
     evaluate: Callable[[TrainState], EvalMetrics]
     initial_states: Callable[[jax.Array, jax.Array | None], Any]
 
+    def with_schedule(self, **fields) -> "Trainer":
+        """The same compiled functions with other host-loop settings (num_cycles, eval_every,
+        checkpoint_every): these never enter the jitted code, so nothing recompiles."""
+        allowed = {"num_cycles", "eval_every", "checkpoint_every"}
+        bad = sorted(set(fields) - allowed)
+        if bad:
+            raise ValueError(f"with_schedule changes only {sorted(allowed)}, got {bad}")
+        return self._replace(cfg=self.cfg.replace(**fields))
+
     @property
     def steps_per_cycle(self) -> int:
         return self.cfg.num_envs * self.episode_steps

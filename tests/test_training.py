@@ -1,0 +1,183 @@
+"""The training cycle and host loop on the point env: compile once, determinism, resume, NaN, learning."""
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpchgg_jax import checkpoint as ckpt
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.envs.point import make_point_env
+from mpchgg_jax.training import EpisodeStarts, TrainingDiverged, make_train, train
+
+
+class CountingEnv:
+    """The point env, counting how often reset/step are traced (or called eagerly)."""
+
+    def __init__(self, env):
+        self._env = env
+        self.traces = {"reset": 0, "step": 0}
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, key, goal=None):
+        self.traces["reset"] += 1
+        return self._env.reset(key, goal)
+
+    def step(self, state, action):
+        self.traces["step"] += 1
+        return self._env.step(state, action)
+
+
+# One setting for every test here (the learning check's), so that each function compiles once.
+ENV = CountingEnv(make_point_env("Point", episode_steps=25))
+CFG = TrainConfig(num_envs=16, batch_size=128, utd=16.0, num_cycles=30, warmup_steps=800, eval_every=10,
+                  eval_episodes=100, checkpoint_every=0, replay=ReplayConfig(size=20_000),
+                  ddpg=DDPGConfig(hidden=(64, 64, 64)))
+TRAINER = make_train(ENV, CFG)
+SHORT = TRAINER.with_schedule(num_cycles=6, eval_every=3, checkpoint_every=2)
+B, T = CFG.num_envs, 25
+_TIMING = ("wall_s", "env_steps_per_s", "updates_per_s")
+
+
+def _assert_trees_equal(a, b):
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+
+
+def _rows(path):
+    return [{k: v for k, v in json.loads(line).items() if k not in _TIMING}
+            for line in (path / "metrics.jsonl").read_text().splitlines()]
+
+
+def _run(key, n):
+    state = TRAINER.init(key)
+    for _ in range(n):
+        state, metrics, _ = TRAINER.cycle(state, TRAINER.default_starts(state))
+    return state, metrics
+
+
+def test_cycle_compiles_once_and_counts():
+    state, _ = _run(jax.random.PRNGKey(0), 1)
+    TRAINER.evaluate(state)
+    sizes = TRAINER.cycle._cache_size(), TRAINER.evaluate._cache_size()
+    traces = dict(ENV.traces)
+    for _ in range(3):
+        state, metrics, _ = TRAINER.cycle(state, TRAINER.default_starts(state))
+        TRAINER.evaluate(state)
+    assert (TRAINER.cycle._cache_size(), TRAINER.evaluate._cache_size()) == sizes
+    assert ENV.traces == traces  # the env was not traced again
+    assert int(state.cycle) == 4 and int(state.env_steps) == 4 * B * T
+    assert int(state.agent.updates) == 4 * TRAINER.updates_per_cycle and int(state.buffer.size) == 4 * B
+    assert bool(metrics.finite)
+
+
+def test_same_seed_identical_different_seed_differs():
+    a, _ = _run(jax.random.PRNGKey(1), 2)
+    b, _ = _run(jax.random.PRNGKey(1), 2)
+    c, _ = _run(jax.random.PRNGKey(2), 2)
+    _assert_trees_equal(a, b)
+    assert not np.array_equal(a.agent.actor["params"]["MLP_0"]["Dense_0"]["kernel"],
+                              c.agent.actor["params"]["MLP_0"]["Dense_0"]["kernel"])
+
+
+def test_episodes_hold_the_terminal_observation_and_given_goals():
+    state = TRAINER.init(jax.random.PRNGKey(3))
+    starts = TRAINER.default_starts(state)
+    goals = jnp.stack([jnp.linspace(1.1, 1.5, B), jnp.linspace(0.5, 1.0, B), jnp.full(B, 0.427)], -1)
+    keys = np.asarray(starts.keys)
+    state, _, eps = TRAINER.cycle(state, EpisodeStarts(keys=starts.keys, goals=goals))
+    np.testing.assert_array_equal(eps.goal, goals)
+    # The initial state is a function of the reset key: same keys, same starts (HGG relies on this).
+    s0 = TRAINER.initial_states(jnp.asarray(keys), goals)
+    np.testing.assert_array_equal(eps.achieved[:, 0], s0.obs.achieved_goal)
+    # Slot T is the real last observation: achieved goal after the final action.
+    assert eps.obs.shape == (B, T + 1, ENV.observation_size)
+    np.testing.assert_array_equal(eps.obs[:, -1, 0:3], eps.achieved[:, -1])
+
+
+def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
+    key = jax.random.PRNGKey(4)
+    full, _ = train(SHORT, key, run_dir=tmp_path / "full", progress=False)
+    # "Killed" after cycle 5: cycle 5 was logged but its state lost; the checkpoint is cycle 4.
+    train(SHORT, key, run_dir=tmp_path / "killed", progress=False, stop_after=5)
+    store = ckpt.CheckpointStore(tmp_path / "killed" / "checkpoints", TRAINER)
+    assert store.steps()[-1] == 4
+    store.close()
+    sizes = SHORT.cycle._cache_size(), SHORT.evaluate._cache_size()
+    resumed, _ = train(SHORT, jax.random.PRNGKey(999), run_dir=tmp_path / "killed", resume=True, progress=False)
+    assert (SHORT.cycle._cache_size(), SHORT.evaluate._cache_size()) == sizes  # a restored state does not recompile
+    _assert_trees_equal(full, resumed)
+    assert _rows(tmp_path / "full") == _rows(tmp_path / "killed")
+    for name in ("config.json", "metrics.csv", "best_policy/policy.json", "final_policy/policy.msgpack"):
+        assert (tmp_path / "killed" / name).exists(), name
+    # The policy export reproduces the trained actor.
+    loaded = ckpt.load_policy(tmp_path / "full" / "final_policy")
+    obs, goal = jnp.ones((3, ENV.observation_size)), jnp.ones((3, 3))
+    np.testing.assert_array_equal(loaded.action(obs, goal), TRAINER.ddpg.policy_action(full.agent.policy, obs, goal))
+
+
+def test_nan_loss_stops_naming_the_cycle_and_keeps_last_checkpoint(tmp_path):
+    trainer = SHORT
+
+    def poison(state, starts):  # a goal hook (as HGG's) that feeds NaN goals from cycle 5 on
+        g = jnp.full((B, 3), jnp.where(state.cycle >= 4, jnp.nan, 0.5))
+        return starts.replace(goals=g)
+
+    with pytest.raises(TrainingDiverged, match="cycle 5"):
+        train(trainer, jax.random.PRNGKey(5), run_dir=tmp_path, goal_fn=poison, progress=False)
+    store = ckpt.CheckpointStore(tmp_path / "checkpoints", trainer)
+    assert store.steps()[-1] == 4
+    state = store.restore_latest()
+    assert int(state.cycle) == 4
+    np.testing.assert_array_equal(state.buffer.goal[:4 * B], np.full((4 * B, 3), 0.5, np.float32))
+    # Saving a non-finite state is refused; one written anyway is refused on restore.
+    bad = state.replace(agent=state.agent.replace(critic=jax.tree.map(lambda x: x * jnp.nan, state.agent.critic)))
+    with pytest.raises(ckpt.CheckpointError, match="non-finite"):
+        store.save(bad)
+    store.manager.save(7, args=ckpt.ocp.args.Composite(state=ckpt.ocp.args.StandardSave(bad),
+                                                       meta=ckpt.ocp.args.JsonSave(ckpt.fingerprint(trainer))))
+    store.manager.wait_until_finished()
+    with pytest.raises(ckpt.CheckpointError, match="non-finite"):
+        store.restore(7)
+    store.close()
+
+
+def test_mismatched_and_corrupt_checkpoints_give_clear_errors(tmp_path):
+    state, _ = _run(jax.random.PRNGKey(6), 1)
+    store = ckpt.CheckpointStore(tmp_path / "ck", TRAINER)
+    store.save(state)
+    store.close()
+    other = make_train(ENV, CFG.replace(ddpg=DDPGConfig(hidden=(16, 16))))  # never compiled: restore checks first
+    with pytest.raises(ckpt.CheckpointError, match="another setting.*hidden"):
+        ckpt.CheckpointStore(tmp_path / "ck", other).restore_latest()
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint"):
+        ckpt.CheckpointStore(tmp_path / "empty", TRAINER).restore_latest()
+    for f in (tmp_path / "ck" / "1").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"\x00garbage")
+    with pytest.raises(ckpt.CheckpointError, match="damaged"):
+        ckpt.CheckpointStore(tmp_path / "ck", TRAINER).restore_latest()
+    ckpt.export_policy(tmp_path / "pol", state.agent.policy, TRAINER)
+    (tmp_path / "pol" / "policy.msgpack").write_bytes(b"\x93garbage")
+    with pytest.raises(ckpt.CheckpointError, match="damaged"):
+        ckpt.load_policy(tmp_path / "pol")
+
+
+def test_point_env_learns_within_a_minute():
+    """CI learning check: success of the deterministic policy rises by a margin with a fixed seed."""
+    t0 = time.perf_counter()
+    trainer = TRAINER
+    state = trainer.init(jax.random.PRNGKey(0))
+    before = float(trainer.evaluate(state).success)
+    state, rows = train(trainer, jax.random.PRNGKey(0), progress=False)
+    after = rows[-1]["eval_success"]
+    elapsed = time.perf_counter() - t0
+    print(f"point env: success {before:.2f} -> {after:.2f} in {elapsed:.1f}s; "
+          f"curve {[(r['env_steps'], r['eval_success']) for r in rows if 'eval_success' in r]}")
+    assert before <= 0.15
+    assert after >= before + 0.45
+    assert elapsed < 90
