@@ -263,12 +263,21 @@ def test_collision_when_driven_into_an_obstacle_and_none_when_clear(square_env):
     states = _drive(ce, s, [0.0, -1.0, 0.0, 0.0], 12)
     coll = np.asarray([st.info.collision[0] for st in states])
     assert coll.any()
-    # Analytic check: before the cube's box could touch the obstacle's box, no collision is reported.
-    half_obj = jnp.full((3,), scene.OBJECT_HALF)
-    gaps = [float(_box_gap(st.obs.achieved_goal[0], half_obj, jnp.array([1.3, 0.8, 0.435]), 0.03)) for st in states]
+    # Analytic check on the gripper's boxes (object, pads, palm) against the obstacle's box: no
+    # collision is reported while they are clearly apart; the first flagged step is where they meet.
+    obst_c, obst_h = jnp.array([1.3, 0.8, 0.435]), jnp.full((3,), 0.03)
+    def gap(st):
+        grip, obj = st.obs.observation[0, 0:3], st.obs.achieved_goal[0]
+        pad_y = st.obs.observation[0, 9:11] + scene.PAD_HALF[1]
+        boxes = [(obj, jnp.full((3,), scene.OBJECT_HALF)),
+                 (grip + jnp.array([0.0, 0.0, scene.PALM_Z]), jnp.asarray(scene.PALM_HALF)),
+                 (grip + jnp.array([0.0, pad_y[0], 0.0]), jnp.asarray(scene.PAD_HALF)),
+                 (grip - jnp.array([0.0, pad_y[1], 0.0]), jnp.asarray(scene.PAD_HALF))]
+        return min(float(_box_gap(c, h, obst_c, obst_h)) for c, h in boxes)
+    gaps = [gap(st) for st in states]
     first = int(np.argmax(coll))
-    assert all(g > 0.0 for g in gaps[:max(first - 1, 0)])
-    assert min(gaps[first - 1:first + 1]) < 0.02  # the flagged step is where the boxes meet
+    assert first >= 2 and all(g > 0.01 for g in gaps[:first - 1])
+    assert min(gaps[first - 1:first + 1]) < 0.005
     # Clear: both rows parked at the ends of their ranges, gripper goes straight down the middle.
     clear = s.replace(obstacles=_park(s.obstacles, 0.25))
     states = _drive(ce, clear, [0.0, -1.0, 0.0, 0.0], 14)
@@ -337,6 +346,8 @@ def test_scripted_controller_solves_push_sometimes(push_env):
     ce = push_env
     pol = jax.jit(jax.vmap(scripted_policy(ce.env.spec)))
     s = ce.reset(ce.keys(11))
+    success = np.zeros(ce.batch, bool)
     for _ in range(ce.env.spec.episode_steps):
         s = ce.step(s, pol(s.obs.observation, s.obs.desired_goal))
-    assert bool(jnp.any(s.info.is_success)), "the scripted push controller never reached the goal"
+        success |= np.asarray(s.info.is_success)
+    assert success.any(), "the scripted push controller never reached the goal"

@@ -58,7 +58,10 @@ def push_policy(spec: TaskSpec, obs: jax.Array, goal: jax.Array) -> jax.Array:
     aligned = jnp.linalg.norm(grip[:2] - behind) < 0.02
     lateral = jnp.abs(jnp.cross(jnp.append(direction, 0.0), jnp.append(grip[:2] - obj[:2], 0.0))[2])
     on_line = (lateral < 0.015) & (jnp.dot(grip[:2] - obj[:2], direction) < 0)
-    xy = jnp.where(aligned | on_line, goal[:2] - 0.045 * direction, behind)
+    # Grip-to-object-centre distance when a pad face touches the cube: pad (0.035) + half cube.
+    xy = jnp.where(aligned | on_line, goal[:2] - 0.06 * direction, behind)
+    there = jnp.linalg.norm(obj[:2] - goal[:2]) < 0.5 * spec.distance_threshold
+    xy = jnp.where(there, grip[:2], xy)  # stop pushing once the object is at the goal
     return _delta(spec, grip, jnp.concatenate([xy, grip[2:3]]), -1.0)
 
 
