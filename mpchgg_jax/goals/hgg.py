@@ -14,6 +14,17 @@ V does not depend on the target, so it is evaluated once per (j, t): P·(T+1) cr
 chunks of `value_chunk` trajectories. The K×P×(T+1) residual tensor is never materialised: the
 min over t is taken `target_chunk` targets at a time. Everything here is pure and jittable with
 static shapes; the config is static.
+
+Inside a jitted training cycle (B envs, K = cfg.num_targets_for(B); the env's initial state is a
+function of its reset key only, so a target's ŝ0 is reproduced from its key with another goal):
+
+    k_targets, k_select = jax.random.split(key)
+    keys_k = jax.random.split(k_targets, K)
+    targets = Targets.from_obs(jax.vmap(env.reset)(keys_k).obs)        # K target tasks
+    sel = select_goals(k_select, pool, targets, partial(ddpg.value, agent), cfg, B)
+    starts = EpisodeStarts(keys=keys_k[sel.target_index], goals=sel.goals)
+    ... run the B episodes from `starts`, then
+    pool, _ = insert(pool, episodes.obs[:, 0], episodes.achieved[:, 0], episodes.achieved)
 """
 
 from __future__ import annotations
@@ -166,7 +177,9 @@ def pool_values(pool: TrajectoryPool, value_fn: ValueFn, cfg: HGGConfig) -> tupl
     def one(args):
         obs, achieved = args  # (obs_dim,), (T+1, 3)
         obs_t = jnp.broadcast_to(obs, (achieved.shape[0],) + obs.shape)
-        return value_fn(obs_t, achieved).astype(jnp.float32)
+        v = value_fn(obs_t, achieved)
+        # A critic head of shape (..., 1) is accepted too; anything else fails here, at trace time.
+        return jnp.reshape(v, achieved.shape[:-1]).astype(jnp.float32)
 
     raw = jax.lax.map(one, (pool.init_obs, pool.achieved), batch_size=cfg.value_chunk)
     bad = ~jnp.isfinite(raw) & pool.valid[:, None]  # (P, T+1)
