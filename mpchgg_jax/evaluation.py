@@ -1,0 +1,82 @@
+"""The evaluation protocol of SPEC §7, on recorded episodes.
+
+Success with collision tolerance N: an episode fails once its number of collision **events**
+(onsets of runs of colliding steps) exceeds N; it succeeds at the first step that reaches the
+goal, provided it has not failed before (at that step included). Every N is scored from the same
+rollouts. All methods run on the same physical clock (2.4 s by default): HGG at its training
+rate (25 Hz, 60 steps), MPC and MPC-HGG at 100 Hz (240 steps).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+PAPER_CLOCK_S = 2.4
+"""The evaluation episode length in seconds (SPEC §7)."""
+
+PAPER_RESULTS = {
+    # task: method: (N = 0, 1, 2) success rates, paper Table/Fig. (SPEC §7).
+    "DynamicSquareObstacles": {"hgg": (0.75, 0.82, 0.85), "mpc": (0.70, 0.82, 0.83), "mpc_hgg": (1.0, 1.0, 1.0)},
+    "DynamicMixedObstacles": {"hgg": (0.35, 0.82, 0.90), "mpc": (0.30, 0.30, 0.30), "mpc_hgg": (1.0, 1.0, 1.0)},
+    "DynamicRectObstacles": {"hgg": (0.30, 0.60, 0.80), "mpc": (0.82, 0.90, 0.92), "mpc_hgg": (1.0, 1.0, 1.0)},
+    "DynamicLiftedObstacles": {"hgg": (0.30, 0.60, 0.80), "mpc": (0.0, 0.0, 0.0), "mpc_hgg": (1.0, 1.0, 1.0)},
+}
+
+
+def steps_for_clock(control_dt: float, clock_s: float = PAPER_CLOCK_S) -> int:
+    """Control steps that cover ``clock_s`` seconds at ``control_dt`` s per step (25 Hz → 60, 100 Hz → 240)."""
+    if not (control_dt > 0 and clock_s > 0):
+        raise ValueError(f"control_dt and clock_s must be > 0, got {control_dt}, {clock_s}")
+    return int(math.ceil(clock_s / control_dt - 1e-9))
+
+
+def collision_onsets(collision: jax.Array) -> jax.Array:
+    """(..., T) bool → (..., T) bool: True where a run of colliding steps starts (an event)."""
+    prev = jnp.concatenate([jnp.zeros_like(collision[..., :1]), collision[..., :-1]], axis=-1)
+    return collision & ~prev
+
+
+def score(collision: jax.Array, success: jax.Array, tolerances=(0, 1, 2), control_dt: float = 1.0) -> dict:
+    """Score episodes under each collision tolerance.
+
+    Args:
+      collision: (E, T) bool, step t collided (in any of its substeps).
+      success: (E, T) bool, the goal is reached after step t.
+      tolerances: collision-event tolerances N.
+      control_dt: seconds per step (for time to goal).
+    Returns:
+      dict with, per N, ``success@N`` (E,) bool; and per episode ``events`` (E,) i32, ``collision_steps``
+      (E,) i32, ``first_success`` (E,) i32 step index (T if never), ``time_to_goal`` (E,) f32 s (nan if never).
+    """
+    collision = jnp.asarray(collision, bool)
+    success = jnp.asarray(success, bool)
+    if collision.shape != success.shape or collision.ndim != 2:
+        raise ValueError(f"collision and success must both be (E, T), got {collision.shape} and {success.shape}")
+    steps = collision.shape[1]
+    events_so_far = jnp.cumsum(collision_onsets(collision), axis=1)
+    first = jnp.where(jnp.any(success, axis=1), jnp.argmax(success, axis=1), steps)
+    at_first = jnp.take_along_axis(events_so_far, jnp.minimum(first, steps - 1)[:, None], axis=1)[:, 0]
+    out = {}
+    for n in tolerances:
+        if int(n) < 0:
+            raise ValueError(f"collision tolerances must be >= 0, got {n}")
+        out[f"success@{int(n)}"] = (first < steps) & (at_first <= int(n))
+    out["events"] = events_so_far[:, -1]
+    out["collision_steps"] = jnp.sum(collision, axis=1)
+    out["first_success"] = first
+    out["time_to_goal"] = jnp.where(first < steps, (first + 1) * control_dt, jnp.nan)
+    return out
+
+
+def summarise(scores: dict, tolerances=(0, 1, 2)) -> dict[str, float]:
+    """Means over episodes of :func:`score`'s output (time to goal over successful episodes)."""
+    out = {f"success@{n}": float(jnp.mean(scores[f"success@{n}"])) for n in tolerances}
+    out["collision_events"] = float(jnp.mean(scores["events"]))
+    out["collision_steps"] = float(jnp.mean(scores["collision_steps"]))
+    out["collision_free"] = float(jnp.mean(scores["events"] == 0))
+    ttg = scores["time_to_goal"]
+    out["time_to_goal"] = float(jnp.nanmean(ttg)) if bool(jnp.any(jnp.isfinite(ttg))) else float("nan")
+    return out
