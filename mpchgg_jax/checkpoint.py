@@ -48,13 +48,19 @@ def _finite(tree) -> list[str]:
     return [jax.tree_util.keystr(path) for path, ok in jax.tree_util.tree_flatten_with_path(flags)[0] if not ok]
 
 
+def env_name(env) -> str:
+    """The task name of an env with the TEAM_NOTES API."""
+    spec = getattr(env, "spec", None)
+    return getattr(spec, "name", None) or getattr(env, "name", type(env).__name__)
+
+
 def fingerprint(trainer) -> dict:
     cfg = config_to_dict(trainer.cfg)
     for k in _RESUMABLE:
         cfg.pop(k)
     env = trainer.env
     # Through JSON, so that tuples compare equal to the lists a restored fingerprint holds.
-    return json.loads(json.dumps({"format": CHECKPOINT_FORMAT, "env": getattr(env, "name", type(env).__name__),
+    return json.loads(json.dumps({"format": CHECKPOINT_FORMAT, "env": env_name(env),
             "observation_size": int(env.observation_size), "goal_size": int(env.goal_size),
             "action_size": int(env.action_size), "episode_steps": trainer.episode_steps,
             "capacity_episodes": trainer.capacity_episodes, "config": cfg}))

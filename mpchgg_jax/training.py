@@ -156,6 +156,10 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         raise ValueError(f"batch_size {cfg.batch_size} exceeds the replay buffer ({capacity * steps} transitions)")
     n_updates = cfg.updates_per_cycle(steps)
     eta = cfg.ddpg.eta
+    env_eta = getattr(env, "eta", None)
+    if env_eta is not None and float(env_eta) != eta:
+        raise ValueError(f"the env's collision reward eta={env_eta!r} differs from the learner's {eta!r}; "
+                         "build the env with the same eta")
     reset = jax.vmap(env.reset)
 
     def init(key: jax.Array) -> TrainState:
@@ -321,7 +325,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
     cfg = trainer.cfg
     run_dir = Path(run_dir) if run_dir is not None else None
     meta = dict(meta or {})
-    meta.setdefault("env", getattr(trainer.env, "name", type(trainer.env).__name__))
+    meta.setdefault("env", ckpt.env_name(trainer.env))
     store = ckpt.CheckpointStore(run_dir / "checkpoints", trainer) if run_dir is not None else None
     if resume:
         if store is None:

@@ -1,0 +1,109 @@
+"""Train the MPC-HGG planner's learner (DDPG + HER) on a task.
+
+    python experiments/train.py                          # the small CPU default (Push)
+    python experiments/train.py paper --task DynamicSquareObstacles --seed 1
+    python experiments/train.py cpu --task Point --num-envs 16 --num-cycles 30 --out runs
+    python experiments/train.py cpu --resume --out runs  # continue the run folder out/<task>-s<seed>
+
+The run folder holds config.json, metrics.jsonl/.csv, tb/ (TensorBoard), checkpoints/ (full state,
+for --resume), best_policy/ (best test success) and final_policy/.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Args:
+    """Train DDPG + HER on one task; every learner setting below can be overridden."""
+
+    task: str = "Push"
+    """Task: 'Point' (the pure-JAX point env, seconds on a CPU) or a registered MJX task
+    (mpchgg_jax.TASKS). A registered name with the prefix 'Point:' runs the point env with that
+    task's obstacles."""
+    seed: int = 0
+    """Seed of the run (the only place a seed becomes a key)."""
+    out: Path = Path("runs")
+    """Parent folder of the run folder."""
+    run_name: str | None = None
+    """Run folder name under --out. Default: <task>-s<seed>."""
+    resume: bool = False
+    """Continue the run folder from its latest checkpoint (bit-identical to an uninterrupted run)."""
+    physics: Literal["auto", "mjx", "native"] = "auto"
+    """MJX env physics backend ('auto': native MuJoCo on CPU when available, else MJX)."""
+    episode_steps: int | None = None
+    """Override the task's episode length T, control steps."""
+    progress: bool = True
+    """Show a progress bar."""
+    train: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()
+    """Learner and schedule."""
+
+
+PRESETS = {
+    "cpu": ("Small CPU default (the README's main job): 8 envs, UTD 8, 200 cycles.",
+            Args(task="Push", train=TrainConfig(num_envs=8, batch_size=256, utd=8.0, num_cycles=200,
+                                                 warmup_steps=4000, eval_every=10, eval_episodes=50,
+                                                 checkpoint_every=20, replay=ReplayConfig(size=200_000)))),
+    "paper": ("The original's schedule: 50 episodes per cycle, 400 cycles (1M steps), UTD ≈ 102, batch 256.",
+              Args(task="DynamicSquareObstacles",
+                   train=TrainConfig(num_envs=50, batch_size=256, utd=102.4, num_cycles=400,
+                                     warmup_steps=10_000, eval_every=20, eval_episodes=100,
+                                     checkpoint_every=20, replay=ReplayConfig(size=500_000)))),
+    "gpu": ("Many envs, large batches, low UTD (one GPU): 2048 envs, batch 4096, UTD 4.",
+            Args(task="Push", physics="mjx",
+                 train=TrainConfig(num_envs=2048, batch_size=4096, utd=4.0, num_cycles=10,
+                                   warmup_steps=10_000, eval_every=1, eval_episodes=100, checkpoint_every=5,
+                                   replay=ReplayConfig(size=1_000_000, min_cycles=5),
+                                   ddpg=DDPGConfig()))),
+}
+
+
+def make_task_env(args: Args):
+    """The env of ``args.task`` with the learner's collision reward."""
+    overrides = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
+    eta = args.train.ddpg.eta
+    if args.task == "Point" or args.task.startswith("Point:"):
+        from mpchgg_jax.envs.point import make_point_env
+        name = "Point" if args.task == "Point" else args.task.split(":", 1)[1]
+        return make_point_env(name, eta=eta, **overrides)
+    from mpchgg_jax import make_env
+    return make_env(args.task, eta=eta, physics=args.physics, **overrides)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0] not in PRESETS and argv[0] not in ("-h", "--help")):
+        argv = ["cpu"] + argv  # the CPU preset is the default
+    args = tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__)
+    import jax
+
+    from mpchgg_jax.training import make_train, summarise, train
+
+    env = make_task_env(args)
+    trainer = make_train(env, args.train)
+    run_dir = args.out / (args.run_name or f"{args.task.replace(':', '-')}-s{args.seed}")
+    print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
+          f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
+          f"buffer {trainer.capacity_episodes} episodes; device {jax.devices()[0].device_kind}; run {run_dir}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
+    t0 = time.perf_counter()
+    _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
+                    progress=args.progress, meta={"task": args.task, "seed": args.seed})
+    print(summarise(rows))
+    print(f"done in {time.perf_counter() - t0:.1f}s: {run_dir}")
+    return run_dir
+
+
+if __name__ == "__main__":
+    main()
