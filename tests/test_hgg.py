@@ -270,9 +270,11 @@ def test_more_targets_than_pool_slots_with_fallback():
     pool = goals.init_pool(6, OBS, T)
     obs, g0, ag = _batch(jax.random.key(13), 10)
     pool, _ = goals.insert(pool, obs, g0, ag)
-    select, _ = _select(cfg, 16)
+    select, _ = _select(cfg, 13)  # B not a multiple of K: blocks of 1 or 2 envs per target
     sel = select(jax.random.key(14), pool, _targets(jax.random.key(15)), jnp.float32(1.0))
     assert int(sel.num_fallback) == K - 6 and np.asarray(sel.matched).sum() == 6
+    t_of_env = np.asarray(sel.target_index)
+    assert np.all(np.diff(t_of_env) >= 0) and set(np.bincount(t_of_env, minlength=K).tolist()) == {1, 2}
 
 
 def test_jitted_selection_compiles_once():
