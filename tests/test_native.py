@@ -24,6 +24,7 @@ from mpchgg_jax.envs import native
 from mpchgg_jax.envs.native import NativeGradientError, NativePhysics
 
 TASK = "DynamicSquareObstacles"  # the task of conftest's square_env (MJX)
+BATCH = 8  # conftest's batch: the native env's jitted reset/step compile once for every test
 POS = np.r_[0:9, 9:11]  # grip, object, object − grip, fingers
 VEL = np.r_[14:25]  # object, grip, finger velocities (m/s)
 
@@ -166,23 +167,21 @@ def test_rebuilt_warm_start_matches_c_mujoco(nat, episodes):
     np.testing.assert_allclose(rebuilt, d.qacc_warmstart, rtol=1e-9, atol=1e-9)
 
 
-def test_one_host_call_per_batched_step_and_thread_count_invariance(episodes):
+def test_one_host_call_per_batched_step_and_thread_count_invariance(nat):
     """vmap makes one callback for the whole batch; 1 and 2 threads give bit-identical states."""
-    keys = jax.random.split(jax.random.key(5), 6)
-    actions = _actions(6, 3, 6)
-    finals = []
-    for threads in (1, 2):
-        e = _Native(TASK, num_threads=threads)
-        calls = []
-        host = e.env.physics._host_step
-        e.env.physics._host_step = lambda *a, _h=host: (calls.append(a[2].shape), _h(*a))[1]
-        s = e.reset(keys)
-        for a in actions:
-            s = e.step(s, a)
-        assert calls == [(6, e.env.physics.model.nu)] * 3, calls
-        finals.append(jax.tree.map(np.asarray, s.data))
-    for a, b in zip(jax.tree.leaves(finals[0]), jax.tree.leaves(finals[1])):
-        np.testing.assert_array_equal(a, b)
+    one = M.make_env(TASK, physics="native", num_threads=1)
+    calls = []
+    host = one.physics._host_step
+    one.physics._host_step = lambda *a: (calls.append(a[2].shape), host(*a))[1]  # before tracing
+    step1 = jax.jit(jax.vmap(one.step))
+    keys = jax.random.split(jax.random.key(5), BATCH)
+    s1, s2 = nat.reset(keys), nat.reset(keys)
+    for a in _actions(6, 3, BATCH):
+        s1, s2 = step1(s1, a), nat.step(s2, a)
+    assert calls == [(BATCH, one.physics.model.nu)] * 3, calls
+    assert nat.env.physics.num_threads != 1 or native.available_cores() == 1
+    for a, b in zip(jax.tree.leaves(s1.data), jax.tree.leaves(s2.data)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_jitted_scan_rollout_compiles_once_and_resumes_exactly(nat):
@@ -198,8 +197,8 @@ def test_jitted_scan_rollout_compiles_once_and_resumes_exactly(nat):
         return jax.lax.scan(body, state, actions)
 
     run = jax.jit(rollout)
-    s0 = nat.reset(jax.random.split(jax.random.key(1), 4))
-    acts = _actions(2, 10, 4)
+    s0 = nat.reset(jax.random.split(jax.random.key(1), BATCH))
+    acts = _actions(2, 10, BATCH)
     s_full, obs_full = run(s0, acts)
     s_half, _ = run(s0, acts[:5])
     # Resume from a host copy of the state (as a checkpoint would): bit-identical continuation.
@@ -215,8 +214,8 @@ def test_jitted_scan_rollout_compiles_once_and_resumes_exactly(nat):
 
 
 def test_same_key_bit_identical(nat):
-    keys = jax.random.split(jax.random.key(9), 3)
-    acts = _actions(3, 4, 3)
+    keys = jax.random.split(jax.random.key(9), BATCH)
+    acts = _actions(3, 4, BATCH)
     runs = [_episode(nat.step, nat.reset(keys), acts)[1] for _ in range(2)]
     np.testing.assert_array_equal(runs[0], runs[1])
 
