@@ -11,7 +11,8 @@ import pytest
 from mpchgg_jax import checkpoint as ckpt
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
-from mpchgg_jax.training import EpisodeStarts, TrainingDiverged, make_train, train
+from mpchgg_jax.envs.reward import compute_reward
+from mpchgg_jax.training import EpisodeStarts, TrainingDiverged, _noisy_observation, make_train, train
 
 
 class CountingEnv:
@@ -180,4 +181,44 @@ def test_point_env_learns_within_a_minute():
           f"curve {[(r['env_steps'], r['eval_success']) for r in rows if 'eval_success' in r]}")
     assert before <= 0.15
     assert after >= before + 0.45
-    assert elapsed < 90
+    assert elapsed < 60
+
+
+# The point env: the TEAM_NOTES API, SPEC §3 reward, collisions ------------------------------------
+
+POINT_OBSTACLES = make_point_env("DynamicSquareObstacles", episode_steps=10)
+
+
+def test_point_env_follows_the_env_api_and_reward():
+    env = POINT_OBSTACLES
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    keys = jax.random.split(jax.random.PRNGKey(7), 64)
+    s = reset(keys)
+    assert s.obs.observation.shape == (64, env.spec.observation_size) == (64, 25 + 9 * 2)
+    assert s.obs.achieved_goal.shape == s.obs.desired_goal.shape == (64, 3)
+    goals = jnp.tile(jnp.asarray([[1.3, 0.5, 0.427]]), (64, 1))
+    s_goal = reset(keys, goals)
+    np.testing.assert_array_equal(s_goal.obs.observation, s.obs.observation)  # start independent of goal
+    np.testing.assert_array_equal(s_goal.obs.desired_goal, goals)
+    collided = 0
+    for t in range(env.spec.episode_steps):  # drive straight through the obstacles' lane
+        s = step(s, jnp.tile(jnp.asarray([[0.0, -1.0, 0.0, 0.0]]), (64, 1)))
+        expect = compute_reward(s.obs.achieved_goal, s.obs.desired_goal, s.info.collision, env.eta,
+                                env.spec.distance_threshold)
+        np.testing.assert_array_equal(s.reward, expect)
+        collided += int(jnp.sum(s.info.collision))
+        assert bool(jnp.all(jnp.isfinite(s.obs.observation)))
+    assert collided > 0  # some episodes hit a moving cube
+    assert bool(jnp.all(s.truncated)) and int(s.step[0]) == env.spec.episode_steps
+    nan = step(s, jnp.full((64, 4), jnp.nan))
+    assert bool(jnp.all(nan.info.nonfinite_action)) and bool(jnp.all(jnp.isfinite(nan.obs.observation)))
+
+
+def test_observation_noise_moves_object_position_and_relative_together():
+    obs = jnp.zeros((5, 43))
+    noisy = _noisy_observation(jax.random.PRNGKey(8), obs, 0.01)
+    np.testing.assert_array_equal(noisy[:, 3:6], noisy[:, 6:9])
+    assert float(jnp.std(noisy[:, 3:6])) > 0.003
+    np.testing.assert_array_equal(noisy[:, :3], 0.0)
+    np.testing.assert_array_equal(noisy[:, 9:], 0.0)
+    assert _noisy_observation(jax.random.PRNGKey(8), obs, 0.0) is obs
