@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Literal
 
 
 def _finite(name: str, value: float) -> None:
@@ -95,8 +96,17 @@ class ReplayConfig:
     """The buffer holds at least this many cycles of B episodes (so it scales with num_envs)."""
     her_ratio: float = 0.8
     """Fraction of sampled transitions whose goal is relabelled with a 'future' achieved goal."""
+    priority: Literal["uniform", "energy"] = "uniform"
+    """Episode sampling: 'uniform' (HER) or 'energy' (energy-based prioritisation, EBP)."""
+    energy_clip: float = 0.5
+    """EBP: clip of each transition's energy increase, J/kg."""
 
     def __post_init__(self):
+        if self.priority not in ("uniform", "energy"):
+            raise ValueError(f"priority must be 'uniform' or 'energy', got {self.priority!r}")
+        _finite("energy_clip", self.energy_clip)
+        if self.energy_clip <= 0:
+            raise ValueError(f"energy_clip must be > 0, got {self.energy_clip!r}")
         if self.size < 1:
             raise ValueError(f"replay size must be >= 1 transition, got {self.size!r}")
         if self.min_cycles < 1:

@@ -42,7 +42,7 @@ from flax import struct
 
 from mpchgg_jax.agents import her
 from mpchgg_jax.agents.ddpg import DDPG, DDPGState, make_ddpg
-from mpchgg_jax.buffers import EpisodeBuffer, Episodes, add_episodes, init_buffer
+from mpchgg_jax.buffers import EpisodeBuffer, Episodes, add_episodes, init_buffer, trajectory_energy
 from mpchgg_jax.configs import TrainConfig, config_to_dict
 
 
@@ -155,6 +155,7 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
     if cfg.batch_size > capacity * steps:
         raise ValueError(f"batch_size {cfg.batch_size} exceeds the replay buffer ({capacity * steps} transitions)")
     n_updates = cfg.updates_per_cycle(steps)
+    prioritise = cfg.replay.priority == "energy"
     eta = cfg.ddpg.eta
     env_eta = getattr(env, "eta", None)
     if env_eta is not None and float(env_eta) != eta:
@@ -193,9 +194,10 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         final, (seen, achieved, actions, collision, reward, success) = rollout(env, states0, action_fn, key_act, steps)
         last_seen = _noisy_observation(key_noise, final.obs.observation, cfg.obs_noise_std)
         tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, B, ...) -> (B, T, ...)
-        episodes = Episodes(obs=jnp.concatenate([tb(seen), last_seen[:, None]], axis=1),
-                            achieved=jnp.concatenate([tb(achieved), final.obs.achieved_goal[:, None]], axis=1),
-                            goal=states0.obs.desired_goal, action=tb(actions), collision=tb(collision))
+        achieved = jnp.concatenate([tb(achieved), final.obs.achieved_goal[:, None]], axis=1)
+        episodes = Episodes(obs=jnp.concatenate([tb(seen), last_seen[:, None]], axis=1), achieved=achieved,
+                            goal=states0.obs.desired_goal, action=tb(actions), collision=tb(collision),
+                            energy=trajectory_energy(achieved, float(spec.control_dt), cfg.replay.energy_clip))
         final_dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
         stats = dict(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(final_dist),
                      collision_rate=jnp.mean(collision.astype(jnp.float32)),
@@ -208,13 +210,13 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         buffer = add_episodes(state.buffer, episodes)
         # The normaliser sees what the learner sees: a HER batch of the new episodes (as the original).
         fresh = EpisodeBuffer(obs=episodes.obs, achieved=episodes.achieved, goal=episodes.goal,
-                              action=episodes.action, collision=episodes.collision,
+                              action=episodes.action, collision=episodes.collision, energy=episodes.energy,
                               ptr=jnp.zeros((), jnp.int32), size=jnp.asarray(b, jnp.int32))
         norm_batch = her.sample(key_norm, fresh, b * steps, cfg.replay.her_ratio, eta, threshold)
         agent = ddpg.update_normaliser(state.agent, norm_batch.obs, norm_batch.goal)
 
         def update(agent, k):
-            batch = her.sample(k, buffer, cfg.batch_size, cfg.replay.her_ratio, eta, threshold)
+            batch = her.sample(k, buffer, cfg.batch_size, cfg.replay.her_ratio, eta, threshold, prioritise)
             return ddpg.update(agent, batch)
 
         agent, um = jax.lax.scan(update, agent, jax.random.split(key_updates, n_updates))

@@ -35,3 +35,15 @@ def test_ring_overwrites_oldest_and_counts_size():
 def test_capacity_must_be_a_multiple_of_the_batch():
     with pytest.raises(ValueError, match="multiple"):
         add_episodes(init_buffer(5, T, 2, 3, 4), _episodes(2, 1))
+
+
+def test_trajectory_energy_by_hand():
+    from mpchgg_jax.buffers import trajectory_energy
+    dt = 0.04
+    ach = jnp.asarray([[0.0, 0.0, 0.0], [0.0, 0.0, 0.01], [0.0, 0.0, 0.01]])
+    # Step 1: lifted 1 cm (g·0.01) at 0.25 m/s (½·0.25²); step 2: at rest (energy falls: clipped to 0).
+    expect = 9.81 * 0.01 + 0.5 * 0.25 ** 2
+    assert float(trajectory_energy(ach, dt, 0.5)) == pytest.approx(expect, rel=1e-5)
+    assert float(trajectory_energy(ach, dt, 0.1)) == pytest.approx(0.1, rel=1e-6)
+    assert float(trajectory_energy(jnp.zeros((4, 3)), dt, 0.5)) == 0.0
+    assert trajectory_energy(jnp.zeros((2, 5, 4, 3)), dt, 0.5).shape == (2, 5)

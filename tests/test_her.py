@@ -9,7 +9,7 @@ from mpchgg_jax.agents import her
 from mpchgg_jax.buffers import Episodes, add_episodes, init_buffer
 
 T, OBS, ETA, THR = 5, 4, -4.0, 0.05
-SAMPLE = jax.jit(her.sample, static_argnums=(2,), static_argnames=("her_ratio", "eta", "threshold"))
+SAMPLE = jax.jit(her.sample, static_argnums=(2,), static_argnames=("her_ratio", "eta", "threshold", "prioritise"))
 
 
 def _buffer(achieved, goal, collision, obs=None):
@@ -116,3 +116,17 @@ def test_jitted_sampler_equals_python_reference_on_the_same_key():
     ref = _reference(k_sample, buf, 300, 0.8)
     for name in ("obs", "goal", "action", "reward", "next_obs"):
         np.testing.assert_array_equal(np.asarray(getattr(batch, name)), ref[name], err_msg=name)
+
+
+def test_energy_prioritisation_draws_episodes_by_energy():
+    buf = _buffer(np.zeros((4, T + 1, 3)), np.zeros((4, 3)), np.zeros((4, T), bool))
+    buf = buf.replace(energy=jnp.asarray([0.0, 1.0, 3.0, 0.0]))
+    d = her.draw(jax.random.PRNGKey(5), buf.size, T, 20_000, 0.8, buf.energy)
+    freq = np.bincount(np.asarray(d.episode), minlength=4) / 20_000
+    np.testing.assert_allclose(freq, [0.0, 0.25, 0.75, 0.0], atol=0.015)
+    # Only stored episodes are drawn, and all-zero energies mean uniform over them.
+    half = buf.replace(size=jnp.asarray(2, jnp.int32), energy=jnp.zeros(4))
+    d = her.draw(jax.random.PRNGKey(6), half.size, T, 4000, 0.8, half.energy)
+    assert set(np.unique(np.asarray(d.episode))) == {0, 1}
+    batch = SAMPLE(jax.random.PRNGKey(7), buf, 64, her_ratio=0.8, eta=ETA, threshold=THR, prioritise=True)
+    assert set(np.unique(np.asarray(batch.obs[:, 0]).astype(int))) <= {1, 2}

@@ -31,10 +31,24 @@ class HERDraws:
     future_u: jax.Array  # (N,) f32 in [0, 1)
 
 
-def draw(key: jax.Array, size: jax.Array, episode_steps: int, batch_size: int, her_ratio: float) -> HERDraws:
-    """The random choices of :func:`sample` for ``size`` stored episodes."""
+def draw(key: jax.Array, size: jax.Array, episode_steps: int, batch_size: int, her_ratio: float,
+         energy: jax.Array | None = None) -> HERDraws:
+    """The random choices of :func:`sample` for ``size`` stored episodes.
+
+    With ``energy`` (capacity,) episodes are drawn with probability ∝ energy (EBP; uniform among
+    the stored ones while all energies are 0), else uniformly.
+    """
     key_ep, key_t, key_her, key_future = jax.random.split(key, 4)
-    episode = jax.random.randint(key_ep, (batch_size,), 0, jnp.maximum(size, 1))
+    if energy is None:
+        episode = jax.random.randint(key_ep, (batch_size,), 0, jnp.maximum(size, 1))
+    else:
+        # Inverse CDF, O(capacity + N log capacity); Gumbel-max would draw N × capacity numbers.
+        stored = jnp.arange(energy.shape[0]) < jnp.maximum(size, 1)
+        weight = jnp.where(stored, jnp.maximum(energy, 0.0) + 1e-8, 0.0)
+        cdf = jnp.cumsum(weight)
+        u = jax.random.uniform(key_ep, (batch_size,)) * cdf[-1]
+        episode = jnp.searchsorted(cdf, u, side="right").astype(jnp.int32)
+        episode = jnp.minimum(episode, jnp.maximum(size, 1) - 1)
     t = jax.random.randint(key_t, (batch_size,), 0, episode_steps)
     relabel = jax.random.uniform(key_her, (batch_size,)) < her_ratio
     future_u = jax.random.uniform(key_future, (batch_size,))
@@ -48,10 +62,13 @@ def future_index(t: jax.Array, future_u: jax.Array, episode_steps: int) -> jax.A
 
 
 def sample(key: jax.Array, buffer: EpisodeBuffer, batch_size: int, her_ratio: float, eta: float,
-           threshold: float) -> Transition:
-    """A batch of N = ``batch_size`` HER-relabelled transitions from ``buffer`` (jittable)."""
+           threshold: float, prioritise: bool = False) -> Transition:
+    """A batch of N = ``batch_size`` HER-relabelled transitions from ``buffer`` (jittable).
+
+    ``prioritise``: draw episodes ∝ their stored trajectory energy (EBP) instead of uniformly.
+    """
     steps = buffer.episode_steps
-    d = draw(key, buffer.size, steps, batch_size, her_ratio)
+    d = draw(key, buffer.size, steps, batch_size, her_ratio, buffer.energy if prioritise else None)
     e, t = d.episode, d.t
     t_future = future_index(t, d.future_u, steps)
     goal = jnp.where(d.relabel[:, None], buffer.achieved[e, t_future], buffer.goal[e])
