@@ -12,15 +12,18 @@ T steps, exploration noise, random actions during warm-up) → write the B episo
 device buffer → merge a HER batch of them into the normaliser → ``updates_per_cycle`` DDPG updates
 on HER batches (``lax.scan``). It compiles once; the TrainState (buffer included) is donated.
 
-HGG (mpchgg_jax.goals) plugs in through ``starts``: it may choose which reset keys start each
-env (the initial state is a pure function of the key) and the goal of each, e.g.
+HGG (mpchgg_jax.goals) plugs in in one of two ways. Inside the compiled cycle, as a
+:class:`GoalHook` given to ``make_train(env, cfg, goal_hook)``: its state (the trajectory pool)
+lives in ``TrainState.goals`` and is checkpointed with everything else; ``select`` runs before the
+episode and may replace each env's reset key (the initial state is a pure function of the key)
+and goal, ``observe`` sees the finished episodes. Or from the host, through ``starts``:
 
     targets = trainer.initial_states(keys_K)                      # K candidate resets
     sel = select_goals(k, pool, Targets(...), partial(trainer.ddpg.value, state.agent), ...)
     starts = EpisodeStarts(keys=keys_K[sel.target_index], goals=sel.goals)
     state, m, episodes = trainer.cycle(state, starts)              # episodes feed pool.insert
 
-or, in the host loop, ``train(..., goal_fn=fn)`` with ``fn(state, starts) -> starts``.
+(``train(..., goal_fn=fn)`` calls ``fn(state, starts) -> starts`` before every cycle.)
 The env is any object with the TEAM_NOTES API (``reset(key, goal=None)``, ``step``,
 ``observation_size``, ``action_size``, ``goal_size``, ``spec.episode_steps``,
 ``spec.distance_threshold``): the MJX env and :mod:`mpchgg_jax.envs.point` both fit.
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -63,6 +67,23 @@ class TrainState:
     cycle: jax.Array  # () i32: cycles done
     env_steps: jax.Array  # () i32: training env steps done
     best_success: jax.Array  # () f32: best test success so far (-1 before any evaluation)
+    goals: Any = None  # the GoalHook's state (e.g. HGG's trajectory pool), None without a hook
+
+
+class GoalHook(NamedTuple):
+    """Goal selection run inside the compiled cycle (HGG), its state carried and checkpointed.
+
+    init(key) -> hook state;
+    select(key, hook_state, value_fn, starts) -> (hook_state, starts, info): choose each env's
+        reset key and goal before the episode; ``value_fn(obs, goal) -> V`` is the current critic at
+        the actor's action (HGG's ValueFn); ``info`` is a dict of scalars, logged as goal_<name>;
+    observe(hook_state, episodes) -> hook_state: see the cycle's episodes (e.g. pool insertion).
+    All three are traced into the cycle, so they must be jittable with static shapes.
+    """
+
+    init: Callable[[jax.Array], Any]
+    select: Callable[[jax.Array, Any, Callable, "EpisodeStarts"], tuple[Any, "EpisodeStarts", dict]]
+    observe: Callable[[Any, Episodes], Any]
 
 
 @struct.dataclass
@@ -76,6 +97,7 @@ class CycleMetrics:
     q_mean: jax.Array  # () f32
     target_mean: jax.Array  # () f32
     finite: jax.Array  # () bool: every loss of the cycle was finite
+    goal_info: dict  # scalars from GoalHook.select ({} without a hook)
 
 
 @struct.dataclass
@@ -143,8 +165,11 @@ def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
     return jax.lax.scan(body, env_states, jax.random.split(key, steps))
 
 
-def make_train(env, cfg: TrainConfig) -> Trainer:
-    """Build the jitted pure functions of a run of ``cfg`` on ``env`` (see the module docstring)."""
+def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trainer:
+    """Build the jitted pure functions of a run of ``cfg`` on ``env`` (see the module docstring).
+
+    ``goal_hook``: optional in-jit goal selection (HGG), applied to the ``starts`` of every cycle.
+    """
     spec = env.spec
     steps = int(spec.episode_steps)
     threshold = float(spec.distance_threshold)
@@ -168,7 +193,8 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         return TrainState(agent=ddpg.init(key_agent),
                           buffer=init_buffer(capacity, steps, obs_size, goal_size, action_size),
                           key=key_train, eval_key=key_eval, cycle=jnp.zeros((), jnp.int32),
-                          env_steps=jnp.zeros((), jnp.int32), best_success=jnp.full((), -1.0, jnp.float32))
+                          env_steps=jnp.zeros((), jnp.int32), best_success=jnp.full((), -1.0, jnp.float32),
+                          goals=None if goal_hook is None else goal_hook.init(jax.random.fold_in(key, 0x60A1)))
 
     def default_starts(state: TrainState) -> EpisodeStarts:
         # A stream apart from the cycle's own splits of state.key.
@@ -206,7 +232,14 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
 
     def cycle(state: TrainState, starts: EpisodeStarts):
         key, key_collect, key_norm, key_updates = jax.random.split(state.key, 4)
+        goals, goal_info = state.goals, {}
+        if goal_hook is not None:
+            value_fn = functools.partial(ddpg.value, state.agent)
+            goals, starts, goal_info = goal_hook.select(jax.random.fold_in(state.key, 0x60A1), goals,
+                                                        value_fn, starts)
         episodes, stats = collect(state, starts, key_collect)
+        if goal_hook is not None:
+            goals = goal_hook.observe(goals, episodes)
         buffer = add_episodes(state.buffer, episodes)
         # The normaliser sees what the learner sees: a HER batch of the new episodes (as the original).
         fresh = EpisodeBuffer(obs=episodes.obs, achieved=episodes.achieved, goal=episodes.goal,
@@ -223,9 +256,9 @@ def make_train(env, cfg: TrainConfig) -> Trainer:
         finite = jnp.all(jnp.isfinite(um.critic_loss)) & jnp.all(jnp.isfinite(um.actor_loss))
         metrics = CycleMetrics(critic_loss=jnp.mean(um.critic_loss), actor_loss=jnp.mean(um.actor_loss),
                                q_mean=jnp.mean(um.q_mean), target_mean=jnp.mean(um.target_mean),
-                               finite=finite, **stats)
+                               finite=finite, goal_info=dict(goal_info), **stats)
         new = state.replace(agent=agent, buffer=buffer, key=key, cycle=state.cycle + 1,
-                            env_steps=state.env_steps + b * steps)
+                            env_steps=state.env_steps + b * steps, goals=goals)
         return new, metrics, episodes
 
     def evaluate(state: TrainState) -> EvalMetrics:
@@ -296,7 +329,7 @@ class RunLog:
 
 def _scalars(prefix: str, metrics) -> dict:
     return {f"{prefix}{f.name}": float(getattr(metrics, f.name)) for f in dataclasses.fields(metrics)
-            if f.name != "finite"}
+            if f.name not in ("finite", "goal_info")}
 
 
 def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None, resume: bool = False,
@@ -371,6 +404,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
                    "updates_per_s": trainer.updates_per_cycle / dt}
             row.update({("train_" + k if not k.startswith(("critic", "actor", "q_", "target")) else k): v
                         for k, v in _scalars("", m).items()})
+            row.update({f"goal_{k}": float(v) for k, v in m.goal_info.items() if jnp.ndim(v) == 0})
             if cycle_no % cfg.eval_every == 0 or cycle_no == cfg.num_cycles:
                 e = trainer.evaluate(state)
                 row.update(_scalars("eval_", e))

@@ -222,3 +222,45 @@ def test_observation_noise_moves_object_position_and_relative_together():
     np.testing.assert_array_equal(noisy[:, :3], 0.0)
     np.testing.assert_array_equal(noisy[:, 9:], 0.0)
     assert _noisy_observation(jax.random.PRNGKey(8), obs, 0.0) is obs
+
+
+# The HGG hook: mpchgg_jax.goals inside the compiled cycle -------------------------------------------
+
+def _hgg_hook(env, num_envs):
+    """A GoalHook running HGG (pool, eq.-8 matching, goal selection) inside the cycle."""
+    from mpchgg_jax.goals import HGGConfig, Targets, init_pool, insert, select_goals
+    from mpchgg_jax.training import GoalHook
+
+    hcfg = HGGConfig(max_dist=env.spec.max_goal_distance, pool_size=32, num_targets=4)
+    k = min(num_envs, hcfg.num_targets)
+
+    def init(key):
+        return init_pool(hcfg.pool_size, env.observation_size, env.spec.episode_steps)
+
+    def select(key, pool, value_fn, starts):
+        keys = starts.keys[:k]  # K candidate target tasks
+        s0 = jax.vmap(env.reset)(keys)
+        targets = Targets(init_obs=s0.obs.observation, init_goal=s0.obs.achieved_goal, goal=s0.obs.desired_goal)
+        sel = select_goals(key, pool, targets, value_fn, hcfg, num_envs)
+        return pool, EpisodeStarts(keys=keys[sel.target_index], goals=sel.goals), \
+            {"fallback": sel.num_fallback, "distance": sel.goal_distance}
+
+    def observe(pool, episodes):
+        return insert(pool, episodes.obs[:, 0], episodes.achieved[:, 0], episodes.achieved)[0]
+
+    return GoalHook(init=init, select=select, observe=observe)
+
+
+def test_hgg_goal_hook_runs_inside_the_cycle_and_is_checkpointed(tmp_path):
+    env = make_point_env("Point", episode_steps=10)
+    cfg = TrainConfig(num_envs=8, batch_size=64, utd=2.0, num_cycles=4, warmup_steps=0, eval_every=2,
+                      eval_episodes=8, checkpoint_every=2, replay=ReplayConfig(size=2000),
+                      ddpg=DDPGConfig(hidden=(32, 32)))
+    trainer = make_train(env, cfg, goal_hook=_hgg_hook(env, cfg.num_envs))
+    state, rows = train(trainer, jax.random.PRNGKey(9), run_dir=tmp_path, progress=False)
+    assert trainer.cycle._cache_size() == 1
+    assert int(state.goals.inserted) > 0 and int(state.goals.count) > 0  # the pool saw the episodes
+    assert "goal_fallback" in rows[0] and rows[0]["goal_fallback"] == 4  # empty pool: every target falls back
+    assert rows[-1]["goal_fallback"] < 4  # later cycles match pool trajectories
+    restored = ckpt.CheckpointStore(tmp_path / "checkpoints", trainer).restore_latest()
+    _assert_trees_equal(restored.goals, state.goals)
