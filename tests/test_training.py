@@ -264,3 +264,35 @@ def test_hgg_goal_hook_runs_inside_the_cycle_and_is_checkpointed(tmp_path):
     assert rows[-1]["goal_fallback"] < 4  # later cycles match pool trajectories
     restored = ckpt.CheckpointStore(tmp_path / "checkpoints", trainer).restore_latest()
     _assert_trees_equal(restored.goals, state.goals)
+
+
+@pytest.mark.slow
+def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """A real kill -9 of experiments/train.py mid-run, then --resume: same policy and log as a clean run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "train.py"
+    common = [sys.executable, str(script), "cpu", "--task", "Point", "--episode-steps", "25", "--num-envs", "16",
+              "--batch-size", "128", "--utd", "16", "--num-cycles", "60", "--warmup-steps", "800",
+              "--eval-every", "10", "--eval-episodes", "50", "--checkpoint-every", "5", "--ddpg.hidden", "64", "64",
+              "--no-progress", "--out", str(tmp_path)]
+    subprocess.run(common + ["--run-name", "clean"], check=True, capture_output=True)
+    proc = subprocess.Popen(common + ["--run-name", "killed"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpts = tmp_path / "killed" / "checkpoints"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        done = [int(p.name) for p in ckpts.glob("*") if p.name.isdigit()] if ckpts.exists() else []
+        if done and max(done) >= 15:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "killed" / "final_policy").exists(), "the run finished before the kill"
+    subprocess.run(common + ["--run-name", "killed", "--resume"], check=True, capture_output=True)
+    for name in ("final_policy/policy.msgpack", "best_policy/policy.msgpack"):
+        assert (tmp_path / "clean" / name).read_bytes() == (tmp_path / "killed" / name).read_bytes(), name
+    assert _rows(tmp_path / "clean") == _rows(tmp_path / "killed")
