@@ -154,10 +154,11 @@ class TrainConfig:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs!r}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size!r}")
-        max_capacity = max(self.replay.size, self.replay.min_cycles * self.num_envs)
-        if self.batch_size > max_capacity:
-            raise ValueError(f"batch_size {self.batch_size!r} exceeds the replay buffer "
-                             f"({max_capacity} transitions)")
+        # A lower bound on the capacity (T is the env's); make_train checks the exact one.
+        min_capacity = max(self.replay.size, self.replay.min_cycles * self.num_envs)
+        if self.batch_size > min_capacity:
+            raise ValueError(f"batch_size {self.batch_size!r} exceeds the replay buffer (replay.size="
+                             f"{self.replay.size} transitions, min_cycles·num_envs={min_capacity} episodes)")
         _finite("utd", self.utd)
         if self.utd <= 0:
             raise ValueError(f"utd must be > 0, got {self.utd!r}")

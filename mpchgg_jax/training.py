@@ -366,7 +366,12 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         if store is None:
             raise ValueError("resume needs a run_dir")
         state = store.restore_latest()
-    elif state is None:
+    elif store is not None and store.steps():
+        steps = store.steps()
+        store.close()
+        raise ValueError(f"{run_dir} already holds checkpoints (cycles {steps}): resume it, or "
+                         "start the new run in another folder")
+    if state is None:
         state = trainer.init(key)
     start_cycle = int(state.cycle)
     log = None

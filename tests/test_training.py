@@ -112,6 +112,8 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     resumed, _ = train(SHORT, jax.random.PRNGKey(999), run_dir=tmp_path / "killed", resume=True, progress=False)
     assert (SHORT.cycle._cache_size(), SHORT.evaluate._cache_size()) == sizes  # a restored state does not recompile
     _assert_trees_equal(full, resumed)
+    with pytest.raises(ValueError, match="already holds checkpoints"):  # a fresh run never mixes with an old one
+        train(SHORT, key, run_dir=tmp_path / "full", progress=False)
     assert _rows(tmp_path / "full") == _rows(tmp_path / "killed")
     for name in ("config.json", "metrics.csv", "best_policy/policy.json", "final_policy/policy.msgpack"):
         assert (tmp_path / "killed" / name).exists(), name
