@@ -99,3 +99,96 @@ class IpoptReference:
         return ReferenceResult(inputs=a, slack=z[H * d:], cost=float(out["f"]),
                                success=bool(stats["success"]), seconds=seconds,
                                iterations=int(stats.get("iter_count", -1)))
+
+
+def same_side(p_a: np.ndarray, p_b: np.ndarray, centers: np.ndarray, config: MPCConfig) -> bool:
+    """Whether two plans (H, 3) pass every obstacle on the same side.
+
+    For each obstacle, at the stage where plan ``b`` comes closest (in keep-out ratio), the signs of
+    the offsets to the centre along the axes where either plan is offset by more than 30 % of the
+    keep-out size must agree.
+    """
+    axes = [0, 1] if config.planar else [0, 1, 2]
+    for i, shape in enumerate(config.shapes):
+        size = np.full(3, config.cube_radius) if shape == "cube" else None
+        if size is None:
+            size = np.asarray(config.margins[i]) + 0.03  # only a scale for the sign test
+        da = (p_a - centers[:, i]) / size
+        db = (p_b - centers[:, i]) / size
+        k = int(np.argmin(np.max(np.abs(db[:, axes]), axis=1)))
+        for ax in axes:
+            if max(abs(da[k, ax]), abs(db[k, ax])) > 0.3 and np.sign(da[k, ax]) != np.sign(db[k, ax]):
+                return False
+    return True
+
+
+def compare(scenarios, solutions, config: MPCConfig, *, cost_floor: float = 1e-2) -> dict:
+    """Solve each scenario with IPOPT from the same (zero) initial guess and compare with ``solutions``.
+
+    Args:
+      scenarios: a batched :class:`~mpchgg_jax.mpc.scenarios.Scenario` (numpy or jax arrays).
+      solutions: the batched :class:`~mpchgg_jax.mpc.solver.Solution` of the JAX solver.
+
+    Returns a dict of per-scenario numpy arrays: ``gap`` (relative cost gap, floor ``cost_floor``),
+    ``ipopt_feasible``, ``jax_feasible``, ``same_side``, ``ipopt_seconds``, ``jax_violation``,
+    ``jax_max_abs_input``, ``ipopt_cost``, ``jax_cost``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from mpchgg_jax.mpc import model, problem
+
+    sc = jax.tree.map(np.asarray, scenarios)
+    sol = jax.tree.map(np.asarray, solutions)
+    ref = IpoptReference(config)
+    mask = problem.axis_mask(config)
+
+    @jax.jit
+    def evaluate(x0, goal, centers, half, a):
+        # IPOPT's inputs scored by the same cost/violation code as the JAX plan (slack = required).
+        p, v = model.rollout(x0[:3], x0[3:] * mask, a, config.dt)
+        xi = problem.required_slack(p, centers, half, config)
+        g = jnp.where(mask > 0, goal, x0[:3])
+        return (problem.cost(p, v, a, xi, g, config.weights, config),
+                problem.exact_violation(p, v, a, centers, half, config), jnp.max(xi), p)
+
+    n = sc.x0.shape[0]
+    out = {k: np.zeros(n) for k in ("gap", "ipopt_cost", "ipopt_seconds")}
+    out.update({k: np.zeros(n, bool) for k in ("ipopt_feasible", "same_side")})
+    for k in range(n):
+        r = ref.solve(sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k])
+        c, viol, xi, p = evaluate(*(jnp.asarray(x, jnp.float32) for x in
+                                    (sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k], r.inputs)))
+        c = float(c)
+        out["ipopt_cost"][k] = c
+        out["ipopt_seconds"][k] = r.seconds
+        out["ipopt_feasible"][k] = r.success and float(xi) <= config.slack_tol and float(viol) <= config.violation_tol
+        out["gap"][k] = (float(sol.cost[k]) - c) / max(abs(c), cost_floor)
+        out["same_side"][k] = same_side(sol.positions[k], np.asarray(p), sc.centers[k], config)
+    out["jax_cost"] = sol.cost
+    out["jax_feasible"] = sol.feasible
+    out["jax_violation"] = sol.max_violation
+    out["jax_max_abs_input"] = np.abs(sol.inputs).max(axis=(1, 2))
+    return out
+
+
+def summarise(stats: dict) -> dict:
+    """Headline numbers of :func:`compare`: gaps on pairs both feasible and on the same side."""
+    both = stats["ipopt_feasible"] & stats["jax_feasible"]
+    pairs = both & stats["same_side"]
+    gap = stats["gap"][pairs]
+    ipf = stats["ipopt_feasible"]
+    return {
+        "n": int(len(stats["gap"])),
+        "ipopt_feasible_rate": float(ipf.mean()),
+        "jax_feasible_rate": float(stats["jax_feasible"].mean()),
+        "jax_feasible_given_ipopt_feasible": float(stats["jax_feasible"][ipf].mean()) if ipf.any() else float("nan"),
+        "violation_ok_given_ipopt_feasible": float((stats["jax_violation"][ipf] <= 1e-3).mean()) if ipf.any() else float("nan"),
+        "different_side_rate": float(1.0 - stats["same_side"][both].mean()) if both.any() else float("nan"),
+        "gap_median": float(np.median(gap)) if gap.size else float("nan"),
+        "gap_p95": float(np.percentile(gap, 95)) if gap.size else float("nan"),
+        "gap_max": float(gap.max()) if gap.size else float("nan"),
+        "gap_all_median": float(np.median(stats["gap"])),
+        "gap_all_p95": float(np.percentile(stats["gap"], 95)),
+        "ipopt_ms_median": float(np.median(stats["ipopt_seconds"]) * 1e3),
+    }
