@@ -48,6 +48,8 @@ class Args:
     """Transitions per gradient update."""
     utd: float = 8.0
     """Replayed samples per collected env step."""
+    update_unroll: int = 1
+    """Updates unrolled per iteration of the update scan."""
     episode_steps: int | None = None
     """Override the task's T, control steps."""
     repeats: int = 5
@@ -86,6 +88,7 @@ def _stats(times):
 
 def measure(env, args: Args, b: int) -> dict:
     cfg = TrainConfig(num_envs=b, batch_size=args.batch_size, utd=args.utd, warmup_steps=0,
+                      update_unroll=args.update_unroll,
                       replay=ReplayConfig(size=max(100_000, 4 * args.batch_size), min_cycles=4))
     tr = make_train(env, cfg)
     steps, ddpg = tr.episode_steps, tr.ddpg
@@ -115,11 +118,13 @@ def measure(env, args: Args, b: int) -> dict:
     def updates(agent, buffer, key):
         def body(agent, k):
             return ddpg.update(agent, her.sample(k, buffer, cfg.batch_size, ratio, eta, thr))
-        return jax.lax.scan(body, agent, jax.random.split(key, tr.updates_per_cycle))
+        return jax.lax.scan(body, agent, jax.random.split(key, tr.updates_per_cycle),
+                            unroll=min(cfg.update_unroll, tr.updates_per_cycle))
 
     compile_collect, collect_times = _time(lambda: collect(state), args.repeats)
     compile_updates, update_times = _time(lambda: updates(state.agent, state.buffer, state.key), args.repeats)
     row = {"task": args.task, "B": b, "T": steps, "batch_size": cfg.batch_size, "utd": tr.utd,
+           "update_unroll": cfg.update_unroll,
            "updates_per_cycle": tr.updates_per_cycle, "compile_cycle_s": compile_cycle - min(cycle_times),
            "cycle": _stats(cycle_times), "collect": _stats(collect_times), "updates": _stats(update_times),
            "compile_collect_s": compile_collect - min(collect_times),

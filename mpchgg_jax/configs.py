@@ -145,6 +145,9 @@ class TrainConfig:
     """Test episodes per evaluation (N, run in parallel)."""
     checkpoint_every: int = 50
     """Save a full checkpoint every this many cycles (0: only at the end)."""
+    update_unroll: int = 1
+    """Gradient updates unrolled per iteration of the update loop (lax.scan unroll): more compile
+    time, less loop overhead (1.0–1.5× on the shared 2-core CPU at 5: measure before relying on it)."""
     obs_noise_std: float = 0.0
     """Sim-to-real measure: std of Gaussian noise on the observed object position during training
     (SPEC §2 layout: entries 3:6 and, consistently, 6:9), m. 0 disables it."""
@@ -171,6 +174,8 @@ class TrainConfig:
                              f"{self.eval_episodes!r}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
+        if self.update_unroll < 1:
+            raise ValueError(f"update_unroll must be >= 1, got {self.update_unroll!r}")
         _finite("obs_noise_std", self.obs_noise_std)
         if self.obs_noise_std < 0:
             raise ValueError(f"obs_noise_std must be >= 0, got {self.obs_noise_std!r}")

@@ -252,7 +252,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trai
             batch = her.sample(k, buffer, cfg.batch_size, cfg.replay.her_ratio, eta, threshold, prioritise)
             return ddpg.update(agent, batch)
 
-        agent, um = jax.lax.scan(update, agent, jax.random.split(key_updates, n_updates))
+        agent, um = jax.lax.scan(update, agent, jax.random.split(key_updates, n_updates),
+                                 unroll=min(cfg.update_unroll, n_updates))
         finite = jnp.all(jnp.isfinite(um.critic_loss)) & jnp.all(jnp.isfinite(um.actor_loss))
         metrics = CycleMetrics(critic_loss=jnp.mean(um.critic_loss), actor_loss=jnp.mean(um.actor_loss),
                                q_mean=jnp.mean(um.q_mean), target_mean=jnp.mean(um.target_mean),
