@@ -80,3 +80,40 @@ def summarise(scores: dict, tolerances=(0, 1, 2)) -> dict[str, float]:
     ttg = scores["time_to_goal"]
     out["time_to_goal"] = float(jnp.nanmean(ttg)) if bool(jnp.any(jnp.isfinite(ttg))) else float("nan")
     return out
+
+
+def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0, uses_mpc: bool = True) -> dict[str, float]:
+    """:func:`summarise` of an episode record (``mpchgg_jax.policies.EpisodeRecord``), plus the MPC rates.
+
+    Adds ``mpc_infeasible`` (fraction of steps whose solve was infeasible), ``mpc_fallback`` (played
+    an older plan), ``mpc_decelerate`` (no plan left), ``nonfinite_actions`` (steps), ``episodes`` and
+    ``steps``. The MPC rates are NaN for a method without MPC.
+    """
+    out = summarise(score(record.collision, record.success, tolerances, control_dt), tolerances)
+    nan = float("nan")
+    out["mpc_infeasible"] = float(jnp.mean(~record.feasible)) if uses_mpc else nan
+    out["mpc_fallback"] = float(jnp.mean(record.fallback)) if uses_mpc else nan
+    out["mpc_decelerate"] = float(jnp.mean(record.decelerate)) if uses_mpc else nan
+    out["nonfinite_actions"] = float(jnp.sum(record.nonfinite))
+    out["episodes"] = float(record.collision.shape[0])
+    out["steps"] = float(record.collision.shape[1])
+    return out
+
+
+def aggregate_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Mean and (population) std over runs of each metric: ``{"mean": {...}, "std": {...}}``.
+
+    NaN entries (e.g. time to goal of a run without a success) are left out of that metric.
+    """
+    if not runs:
+        raise ValueError("aggregate_runs needs at least one run")
+    mean, std = {}, {}
+    for k in runs[0]:
+        vals = [float(r[k]) for r in runs if math.isfinite(float(r[k]))]
+        if vals:
+            m = sum(vals) / len(vals)
+            mean[k] = m
+            std[k] = math.sqrt(sum((v - m) ** 2 for v in vals) / len(vals))
+        else:
+            mean[k] = std[k] = float("nan")
+    return {"mean": mean, "std": std}

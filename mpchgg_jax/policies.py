@@ -1,0 +1,321 @@
+"""The three evaluated methods behind one interface (SPEC §7, paper §V, Algorithm 2).
+
+* ``hgg`` — the trained planner acts directly (delta actions) at its training rate (25 Hz);
+* ``mpc`` — the MPC actor tracks the final goal (position actions) at 100 Hz;
+* ``mpc_hgg`` — the planner is queried **every** control step at 100 Hz, its action becomes the
+  sub-goal grip + 0.05·a_RL (or the goal once it is within N·Ts·v_max), and the MPC actor turns it
+  into a position action with the fallback rules of Algorithm 2. The planner was trained at 25 Hz;
+  its observation is in m/s, so the same physical state gives it the same numbers at 100 Hz.
+
+A policy is a pair of pure functions on **one** env (vmap outside)::
+
+    policy = make_policy("mpc_hgg", spec, planner=planner, predictor="true", control_dt=0.01)
+    carry = policy.init()
+    action, carry, info = policy.step(carry, env_state)     # info: PolicyInfo
+
+``env_state`` is any state of the TEAM_NOTES env API (the MJX/native env or the point env): the
+policy reads ``obs.observation``, ``obs.desired_goal`` and, for the true-motion predictor,
+``obstacles`` and ``time`` (the simulator's future obstacle motion, as the original did).
+
+:func:`make_episode_runner` runs all episodes of a run as one jitted, vmapped ``lax.scan`` and
+returns an :class:`EpisodeRecord` (per-step flags, paths, sub-goals, plans, predictions).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mpchgg_jax import mpc
+from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec
+from mpchgg_jax.evaluation import PAPER_CLOCK_S, steps_for_clock
+from mpchgg_jax.mpc import prediction
+
+METHODS = ("hgg", "mpc", "mpc_hgg")
+"""The evaluated methods (SPEC §7)."""
+PREDICTORS = ("true", "constant_velocity")
+"""Obstacle predictors of the MPC: the simulator's true future motion (paper) or constant velocity."""
+HGG_RATE_HZ = 25.0
+"""The planner's training (and HGG evaluation) control rate."""
+MPC_RATE_HZ = 100.0
+"""The MPC and MPC-HGG evaluation control rate."""
+
+Planner = Callable[[jax.Array, jax.Array], jax.Array]
+"""π(observation (obs,), goal (3,)) -> action (4,) in [−1, 1]."""
+
+
+@struct.dataclass
+class PolicyInfo:
+    """What one policy step did (MPC fields are neutral for ``hgg``)."""
+
+    rl_action: jax.Array  # (4,) f32: the planner's action (zeros for mpc)
+    subgoal: jax.Array  # (3,) f32: the MPC's tracked sub-goal, m (the planner's target for hgg)
+    feasible: jax.Array  # () bool: this step's MPC solve was feasible (True for hgg)
+    fallback: jax.Array  # () bool: played a step of an older feasible plan
+    decelerate: jax.Array  # () bool: no plan left, commanded the current position
+    since_feasible: jax.Array  # () i32: control steps since the last feasible plan, after this step
+    plan: jax.Array  # (H, 3) f32: this step's solved plan positions p_1..p_N, m
+    predicted: jax.Array  # (H, O, 3) f32: predicted obstacle centres at t + k·Ts, m
+    max_slack: jax.Array  # () f32: max ξ of this solve
+
+
+class Policy(NamedTuple):
+    """An evaluated method: ``init() -> carry``, ``step(carry, env_state) -> (action, carry, info)``."""
+
+    method: str
+    predictor: str
+    action_mode: str  # the env action mode it needs: 'delta' (hgg) or 'position' (mpc, mpc_hgg)
+    control_dt: float  # s per control step it is meant to run at
+    horizon: int  # H of the MPC (for the record shapes)
+    actor_config: mpc.ActorConfig | None
+    init: Callable[[], Any]
+    step: Callable[[Any, Any], tuple[jax.Array, Any, PolicyInfo]]
+
+
+def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, **mpc_overrides) -> mpc.ActorConfig:
+    """The SPEC §6 actor of a task at ``control_dt`` (MPC defaults from the task spec)."""
+    return mpc.ActorConfig(mpc=mpc.MPCConfig.from_task(spec, **mpc_overrides), control_dt=control_dt)
+
+
+def predict_obstacles(env_state, config: mpc.MPCConfig, predictor: str) -> tuple[jax.Array, jax.Array]:
+    """(H, O, 3) predicted centres and (O, 3) half-sizes of one env state."""
+    if predictor == "true":
+        return prediction.true_motion(env_state.obstacles, env_state.time, config), env_state.obstacles.half_size
+    if predictor == "constant_velocity":
+        return prediction.constant_velocity(env_state.obs.observation, config)
+    raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+
+
+def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, predictor: str = "true",
+                control_dt: float | None = None, actor_config: mpc.ActorConfig | None = None) -> Policy:
+    """One of :data:`METHODS` as a :class:`Policy` on one env.
+
+    Args:
+      method: 'hgg', 'mpc' or 'mpc_hgg'.
+      spec: the task (its MPC defaults, obstacle count).
+      planner: π(obs, goal) -> (4,) — needed by 'hgg' and 'mpc_hgg'.
+      predictor: 'true' or 'constant_velocity' (MPC methods).
+      control_dt: s per control step; default 1/25 for hgg, 1/100 for the MPC methods.
+      actor_config: the MPC actor; default :func:`default_actor_config` at ``control_dt``.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if predictor not in PREDICTORS:
+        raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+    if method in ("hgg", "mpc_hgg") and planner is None:
+        raise ValueError(f"method {method!r} needs a planner (a trained policy); 'mpc' does not")
+    if control_dt is None:
+        control_dt = 1.0 / (HGG_RATE_HZ if method == "hgg" else MPC_RATE_HZ)
+    if actor_config is None:
+        actor_config = default_actor_config(spec, control_dt)
+    H = actor_config.mpc.horizon
+    O = spec.num_obstacles
+    if actor_config.mpc.num_obstacles != O:
+        raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} has {O}")
+
+    if method == "hgg":
+        def init():
+            return jnp.zeros((), jnp.int32)
+
+        def step(carry, env_state):
+            obs, goal = env_state.obs.observation, env_state.obs.desired_goal
+            a = jnp.clip(planner(obs, goal), -1.0, 1.0).astype(jnp.float32)
+            true = jnp.ones((), bool)
+            info = PolicyInfo(rl_action=a, subgoal=obs[0:3] + spec.action_scale * a[:3], feasible=true,
+                              fallback=~true, decelerate=~true, since_feasible=jnp.zeros((), jnp.int32),
+                              plan=jnp.zeros((H, 3), jnp.float32), predicted=jnp.zeros((H, O, 3), jnp.float32),
+                              max_slack=jnp.zeros((), jnp.float32))
+            return a, carry + 1, info
+
+        return Policy(method=method, predictor=predictor, action_mode="delta", control_dt=float(control_dt),
+                      horizon=H, actor_config=None, init=init, step=step)
+
+    def init():
+        return mpc.init_state(actor_config)
+
+    def step(carry: mpc.ActorState, env_state):
+        obs, goal = env_state.obs.observation, env_state.obs.desired_goal
+        centers, half = predict_obstacles(env_state, actor_config.mpc, predictor)
+        if method == "mpc":
+            rl = jnp.zeros((4,), jnp.float32)
+            action, carry, ai = mpc.mpc_only_step(carry, obs, goal, centers, half, actor_config)
+        else:
+            rl = jnp.clip(planner(obs, goal), -1.0, 1.0).astype(jnp.float32)
+            action, carry, ai = mpc.step(carry, obs, goal, rl, centers, half, actor_config)
+        info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
+                          decelerate=ai.decelerate, since_feasible=carry.since_feasible,
+                          plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
+        return action, carry, info
+
+    return Policy(method=method, predictor=predictor, action_mode="position", control_dt=float(control_dt),
+                  horizon=H, actor_config=actor_config, init=init, step=step)
+
+
+# Environments on the same clock -------------------------------------------------------------
+
+def method_env_overrides(method: str, spec: TaskSpec, clock_s: float = PAPER_CLOCK_S,
+                         hgg_rate_hz: float = HGG_RATE_HZ, mpc_rate_hz: float = MPC_RATE_HZ) -> dict:
+    """make_env overrides putting ``method`` on the shared clock: substeps, episode_steps, action_mode."""
+    rate = hgg_rate_hz if method == "hgg" else mpc_rate_hz
+    substeps = round(1.0 / (rate * spec.timestep))
+    if substeps < 1 or abs(substeps * spec.timestep * rate - 1.0) > 1e-6:
+        raise ValueError(f"{rate} Hz is not a whole number of {spec.timestep} s physics steps")
+    return dict(substeps=substeps, episode_steps=steps_for_clock(substeps * spec.timestep, clock_s),
+                action_mode="delta" if method == "hgg" else "position")
+
+
+def make_eval_env(task: str, method: str, *, clock_s: float = PAPER_CLOCK_S, physics: str = "auto",
+                  hgg_rate_hz: float = HGG_RATE_HZ, mpc_rate_hz: float = MPC_RATE_HZ):
+    """The env of ``task`` for ``method`` on the shared clock.
+
+    ``task`` is a registered task, or ``'Point:<task>'`` for the pure-JAX point env with that
+    task's obstacles (seconds on a CPU; for tests and smoke runs, not for results).
+    """
+    from mpchgg_jax.envs.tasks import get_task  # noqa: PLC0415
+    if task.startswith("Point:"):
+        from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
+        name = task.split(":", 1)[1]
+        base = get_task(name) if name != "Point" else make_point_env("Point").spec
+        return make_point_env(name, **method_env_overrides(method, base, clock_s, hgg_rate_hz, mpc_rate_hz))
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; valid: {', '.join(TASKS)} (or 'Point:<task>')")
+    from mpchgg_jax import make_env  # noqa: PLC0415
+    spec = get_task(task)
+    return make_env(task, physics=physics, **method_env_overrides(method, spec, clock_s, hgg_rate_hz, mpc_rate_hz))
+
+
+# Batched episodes ---------------------------------------------------------------------------
+
+@struct.dataclass
+class EpisodeRecord:
+    """E episodes of T control steps (index 0 of the paths is the reset state)."""
+
+    collision: jax.Array  # (E, T) bool
+    success: jax.Array  # (E, T) bool: goal reached after step t
+    nonfinite: jax.Array  # (E, T) bool: the action had NaN/inf
+    action: jax.Array  # (E, T, 4) f32
+    feasible: jax.Array  # (E, T) bool
+    fallback: jax.Array  # (E, T) bool
+    decelerate: jax.Array  # (E, T) bool
+    since_feasible: jax.Array  # (E, T) i32
+    max_slack: jax.Array  # (E, T) f32
+    subgoal: jax.Array  # (E, T, 3) f32, m
+    plan: jax.Array  # (E, T, H, 3) f32, m
+    predicted: jax.Array  # (E, T, H, O, 3) f32, m
+    grip: jax.Array  # (E, T+1, 3) f32, m
+    achieved: jax.Array  # (E, T+1, 3) f32, m
+    obstacle_pos: jax.Array  # (E, T+1, O, 3) f32, m
+    goal: jax.Array  # (E, 3) f32, m
+
+
+def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
+    return prediction.obstacles_from_observation(observation, num_obstacles)[0]
+
+
+def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int | None = None):
+    """``run(key) -> EpisodeRecord``: E episodes reset from ``key``, one jitted vmapped scan.
+
+    The env must be on the policy's control rate and action mode (see :func:`make_eval_env`).
+    """
+    if getattr(env, "action_mode", policy.action_mode) != policy.action_mode:
+        raise ValueError(f"method {policy.method!r} needs an env in {policy.action_mode!r} mode, "
+                         f"got {env.action_mode!r}")
+    if abs(env.spec.control_dt - policy.control_dt) > 1e-9:
+        raise ValueError(f"method {policy.method!r} runs at {policy.control_dt} s per step, the env at "
+                         f"{env.spec.control_dt} s (build it with make_eval_env)")
+    steps = env.spec.episode_steps if num_steps is None else int(num_steps)
+    E, O = int(num_episodes), env.spec.num_obstacles
+
+    def run(key: jax.Array) -> EpisodeRecord:
+        states = jax.vmap(env.reset)(jax.random.split(key, E))
+        carry = jax.vmap(lambda _: policy.init())(jnp.arange(E))
+
+        def body(c, _):
+            s, pc = c
+            action, pc, info = jax.vmap(policy.step)(pc, s)
+            s = jax.vmap(env.step)(s, action)
+            rec = (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
+                   s.obs.observation[:, 0:3], s.obs.achieved_goal,
+                   jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation))
+            return (s, pc), rec
+
+        _, (coll, succ, nonfin, action, info, grip, ach, opos) = jax.lax.scan(body, (states, carry), None,
+                                                                              length=steps)
+        tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, E, ...) -> (E, T, ...)
+        cat = lambda first, rest: jnp.concatenate([first[:, None], tb(rest)], axis=1)  # noqa: E731
+        o0 = states.obs.observation
+        return EpisodeRecord(
+            collision=tb(coll), success=tb(succ), nonfinite=tb(nonfin), action=tb(action),
+            feasible=tb(info.feasible), fallback=tb(info.fallback), decelerate=tb(info.decelerate),
+            since_feasible=tb(info.since_feasible), max_slack=tb(info.max_slack), subgoal=tb(info.subgoal),
+            plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, 0:3], grip),
+            achieved=cat(states.obs.achieved_goal, ach),
+            obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal)
+
+    return jax.jit(run)
+
+
+# Planner checkpoints ------------------------------------------------------------------------
+
+def _train_hint(task: str) -> str:
+    t = task if task in PAPER_TASKS or task.startswith("Point:") else "DynamicSquareObstacles"
+    preset = "cpu" if t.startswith("Point:") else "paper"
+    return (f"train one with `python experiments/train.py {preset} --task {t} --out runs` "
+            f"(its run folder runs/{t.replace(':', '-')}-s0 holds best_policy/), or the whole study with "
+            f"`python experiments/reproduce.py`")
+
+
+def resolve_policy_dir(path: str | Path, task: str) -> Path:
+    """A policy export folder from a path that is one, or a run folder holding best_policy/."""
+    path = Path(str(path).format(task=task.replace(":", "-")))
+    for cand in (path, path / "best_policy", path / "final_policy"):
+        if (cand / "policy.json").is_file():
+            return cand
+    raise FileNotFoundError(f"no planner checkpoint for {task} at {path} (looked for policy.json there and in "
+                            f"best_policy/, final_policy/); {_train_hint(task)}")
+
+
+def checkpoint_task(info: dict) -> str | None:
+    """The task a policy export was trained on (its meta 'task', else 'env')."""
+    meta = info.get("meta") or {}
+    return meta.get("task") or meta.get("env")
+
+
+def load_planner(path: str | Path, task: str, observation_size: int):
+    """Load a policy export for ``task``: ``(planner, loaded)`` with ``planner(obs, goal) -> (4,)``.
+
+    Raises FileNotFoundError (with how to train one) when there is none, and ValueError naming both
+    sides when it was trained for another task or observation size.
+    """
+    from mpchgg_jax import checkpoint as ckpt  # noqa: PLC0415
+    directory = resolve_policy_dir(path, task)
+    info = json.loads((directory / "policy.json").read_text())
+    trained = checkpoint_task(info)
+    if trained is not None and trained != task:
+        raise ValueError(f"checkpoint {directory} was trained for task {trained!r}, but this evaluates {task!r}; "
+                         f"pass that task's checkpoint ({_train_hint(task)})")
+    if int(info.get("observation_size", -1)) != int(observation_size):
+        raise ValueError(f"checkpoint {directory} takes observations of size {info.get('observation_size')} "
+                         f"(task {trained!r}), but {task!r} gives size {observation_size}")
+    loaded = ckpt.load_policy(directory)
+    planner = functools.partial(loaded.ddpg.policy_action, loaded.policy)
+    return planner, loaded
+
+
+def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...] = (64, 64)) -> Planner:
+    """A randomly initialised planner (zero-mean normalisers), for tests and latency benchmarks."""
+    from mpchgg_jax.agents.ddpg import make_ddpg  # noqa: PLC0415
+    from mpchgg_jax.configs import DDPGConfig  # noqa: PLC0415
+    ddpg = make_ddpg(DDPGConfig(hidden=tuple(hidden)), observation_size, 3, 4)
+    return functools.partial(ddpg.policy_action, ddpg.init(key).policy)
+
+
+__all__ = ["METHODS", "PREDICTORS", "Policy", "PolicyInfo", "EpisodeRecord", "make_policy", "make_eval_env",
+           "make_episode_runner", "method_env_overrides", "load_planner", "random_planner", "default_actor_config",
+           "predict_obstacles", "resolve_policy_dir", "checkpoint_task"]
