@@ -1,0 +1,171 @@
+"""Evaluate HGG, MPC and MPC-HGG with the protocol of SPEC §7 and write the table and figures.
+
+    python experiments/evaluate.py --methods mpc --tasks DynamicSquareObstacles --episodes 50 --runs 1
+    python experiments/evaluate.py --checkpoint 'runs/{task}-s0' --tasks all --out runs/eval
+    python experiments/evaluate.py --tasks Point:DynamicSquareObstacles --checkpoint runs/Point-DynamicSquareObstacles-s0
+
+All methods run on the same physical clock (2.4 s): HGG at 25 Hz (60 steps, delta actions), MPC and
+MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes from the same keys for
+every method (paired comparison) and runs them as one vmapped batch. Every tolerance N is scored
+from the same rollouts. The MPC methods run with each ``--predictor``; HGG has no predictor.
+``--checkpoint`` is a policy export or a run folder holding best_policy/; ``{task}`` in it is
+replaced by the task name (':' → '-').
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Args:
+    """Evaluation protocol settings (SPEC §7)."""
+
+    methods: tuple[Literal["hgg", "mpc", "mpc_hgg"], ...] = ("hgg", "mpc", "mpc_hgg")
+    """Methods: hgg (the planner acts directly), mpc (MPC toward the final goal), mpc_hgg."""
+    tasks: tuple[str, ...] = ("all",)
+    """Tasks: registered names, 'all' (the four paper tasks), or 'Point:<task>' (the point env, for smoke runs)."""
+    tolerances: tuple[int, ...] = (0, 1, 2)
+    """Collision-event tolerances N (the original code used 0 2 4)."""
+    predictor: tuple[Literal["true", "constant_velocity"], ...] = ("true", "constant_velocity")
+    """Obstacle predictors of the MPC methods (true motion is the paper's table)."""
+    episodes: int = 200
+    """Episodes per run (one vmapped batch)."""
+    runs: int = 3
+    """Runs (seeds) per method and task; mean ± std over runs."""
+    seed: int = 0
+    """Seed of run 0; run r uses fold_in(key(seed), r)."""
+    checkpoint: str | None = None
+    """Planner: a policy export folder, or a run folder with best_policy/; '{task}' is filled in."""
+    variant: str = ""
+    """Label of the planner in the table (e.g. 'eta=-4')."""
+    clock_s: float = 2.4
+    """Episode length in seconds for every method."""
+    physics: Literal["auto", "mjx", "native"] = "auto"
+    """Env physics backend ('auto': native C MuJoCo on CPU, MJX on GPU)."""
+    out: Path = Path("runs/eval")
+    """Folder for results.json, results.md and the figures."""
+    figures: bool = True
+    """Write the bar charts and the Fig.-7-like episode picture."""
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.runs < 1:
+            raise ValueError(f"episodes and runs must be >= 1, got {self.episodes}, {self.runs}")
+        if any(n < 0 for n in self.tolerances):
+            raise ValueError(f"tolerances must be >= 0, got {self.tolerances}")
+        if not self.methods or not self.predictor:
+            raise ValueError("give at least one method and one predictor")
+
+
+def expand_tasks(tasks) -> list[str]:
+    from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS  # noqa: PLC0415
+    out: list[str] = []
+    for t in tasks:
+        names = list(PAPER_TASKS) if t == "all" else [t]
+        for n in names:
+            base = n.split(":", 1)[1] if n.startswith("Point:") else n
+            if base not in TASKS and base != "Point":
+                raise SystemExit(f"unknown task {n!r}; valid: all, {', '.join(TASKS)}, or Point:<task>")
+            if n not in out:
+                out.append(n)
+    return out
+
+
+def _planners(args: Args, tasks: list[str]) -> dict:
+    """task -> planner; fails before any rollout when a checkpoint is missing or does not fit."""
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+    need = [m for m in args.methods if m in ("hgg", "mpc_hgg")]
+    if not need:
+        return {}
+    planners = {}
+    for task in tasks:
+        if args.checkpoint is None:
+            raise SystemExit(f"methods {need} need a trained planner: pass --checkpoint (a policy export or a run "
+                             f"folder, '{{task}}' is filled in); {P._train_hint(task)}")
+        env = P.make_eval_env(task, need[0], clock_s=args.clock_s, physics=args.physics)
+        try:
+            planners[task], _ = P.load_planner(args.checkpoint, task, env.observation_size)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"error: {e}") from e
+    return planners
+
+
+def evaluate(args: Args) -> tuple[dict, dict]:
+    """Run the protocol; returns (results, episodes for the figures)."""
+    import jax  # noqa: PLC0415
+    import mujoco  # noqa: PLC0415
+
+    from mpchgg_jax import evaluation as E  # noqa: PLC0415
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import report as R  # noqa: PLC0415
+
+    tasks = expand_tasks(args.tasks)
+    planners = _planners(args, tasks)
+    entries, episodes, timing = [], {}, {}
+    for task in tasks:
+        t_task = time.perf_counter()
+        figure_rec = None
+        for method in args.methods:
+            env = P.make_eval_env(task, method, clock_s=args.clock_s, physics=args.physics)
+            for pred in (["true"] if method == "hgg" else list(args.predictor)):
+                policy = P.make_policy(method, env.spec, planner=planners.get(task), predictor=pred,
+                                       control_dt=env.spec.control_dt)
+                run = P.make_episode_runner(env, policy, args.episodes)
+                summaries, t0 = [], time.perf_counter()
+                compiled = run.lower(jax.random.key(0)).compile()
+                t_compile = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                for r in range(args.runs):
+                    rec = jax.block_until_ready(compiled(jax.random.fold_in(jax.random.key(args.seed), r)))
+                    summaries.append(E.summarise_record(rec, args.tolerances, env.spec.control_dt,
+                                                        uses_mpc=method != "hgg"))
+                    if r == 0 and pred == "true" and method in ("mpc", "mpc_hgg") and \
+                            (figure_rec is None or method == "mpc_hgg"):
+                        # Keep only a few episodes for the picture.
+                        figure_rec = (env.spec, jax.tree.map(lambda x: x[: min(16, args.episodes)], rec),
+                                      f"{R.METHOD_NAMES[method]} on {task}")
+                t_run = time.perf_counter() - t0
+                extra = {"compile_s": t_compile, "run_s": t_run, "steps": env.spec.episode_steps,
+                         "control_dt": env.spec.control_dt}
+                entries.append(R.make_entry(task, method, pred, summaries, variant=args.variant, extra=extra))
+                m = entries[-1]["mean"]
+                print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
+                      + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
+                      + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
+                      + f"  ttg {m['time_to_goal']:.2f}s  [compile {t_compile:.1f}s, {args.runs}×{args.episodes} eps "
+                      f"{t_run:.1f}s]", flush=True)
+        if figure_rec is not None:
+            episodes[task] = figure_rec
+        timing[task] = time.perf_counter() - t_task
+    meta = {"clock_s": args.clock_s, "episodes": args.episodes, "runs": args.runs, "seed": args.seed,
+            "checkpoint": args.checkpoint, "variant": args.variant, "methods": list(args.methods),
+            "predictors": list(args.predictor), "physics": args.physics, "task_wall_s": timing,
+            "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+            "jax": jax.__version__, "mujoco": mujoco.__version__, "python": platform.python_version(),
+            "argv": sys.argv[1:]}
+    return R.make_results(entries, args.tolerances, meta), episodes
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    from mpchgg_jax import report as R  # noqa: PLC0415
+    results, episodes = evaluate(args)
+    paths = R.write_report(args.out, results, episodes if args.figures else None) if args.figures else None
+    if paths is None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "results.json").write_text(json.dumps(R._clean(results), indent=1, allow_nan=False))
+    print(R.markdown_table(results))
+    print(f"wrote {args.out}/results.json, results.md" + (f" and {len(paths['figures'])} figures" if paths else ""))
+    return results
+
+
+if __name__ == "__main__":
+    main()

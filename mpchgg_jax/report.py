@@ -1,0 +1,222 @@
+"""Results of the evaluation protocol as JSON, a markdown table next to the paper's numbers, and figures.
+
+A result is one *entry* per (task, method, predictor, planner variant) with the per-run summaries
+of :func:`mpchgg_jax.evaluation.summarise_record` and their mean ± std over runs::
+
+    entry = make_entry("DynamicSquareObstacles", "mpc", "true", [summary_run0, summary_run1])
+    results = make_results([entry, ...], tolerances=(0, 1, 2), meta={...})
+    write_report(folder, results, episodes={"DynamicSquareObstacles": (spec, record)})
+
+The library never parses argv; ``write_report`` is the one function here that writes files (the
+experiments call it with the folder they were given).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpchgg_jax.evaluation import PAPER_RESULTS, aggregate_runs
+
+RESULTS_FORMAT = "mpchgg_jax.results/1"
+METHOD_NAMES = {"hgg": "HGG", "mpc": "MPC", "mpc_hgg": "MPC-HGG"}
+PREDICTOR_NAMES = {"true": "true motion", "constant_velocity": "const. velocity", None: "—"}
+PAPER_CLAIM_LATENCY_MS = 3.0
+"""The paper's step latency claim, '< 3 ms per timestep' (§V)."""
+
+
+def make_entry(task: str, method: str, predictor: str | None, runs: list[dict], *, variant: str = "",
+               extra: dict | None = None) -> dict:
+    """One table row: per-run summaries, their mean/std and the paper's success rates (N = 0, 1, 2)."""
+    agg = aggregate_runs(runs)
+    paper = PAPER_RESULTS.get(task, {}).get(method)
+    return {"task": task, "method": method, "predictor": None if method == "hgg" else predictor,
+            "variant": variant, "runs": [dict(r) for r in runs], "mean": agg["mean"], "std": agg["std"],
+            "paper": list(paper) if paper is not None else None, **(extra or {})}
+
+
+def make_results(entries: list[dict], tolerances=(0, 1, 2), meta: dict | None = None) -> dict:
+    return {"format": RESULTS_FORMAT, "tolerances": [int(n) for n in tolerances], "meta": dict(meta or {}),
+            "entries": list(entries)}
+
+
+def merge_results(results: list[dict]) -> dict:
+    """Concatenate the entries of several results (same tolerances), later ones replacing equal keys."""
+    if not results:
+        raise ValueError("merge_results needs at least one result")
+    tol = results[0]["tolerances"]
+    rows: dict[tuple, dict] = {}
+    for r in results:
+        if r["tolerances"] != tol:
+            raise ValueError(f"cannot merge results with tolerances {r['tolerances']} and {tol}")
+        for e in r["entries"]:
+            rows[(e["task"], e["method"], e["predictor"], e.get("variant", ""))] = e
+    meta = {}
+    for r in results:
+        meta.update(r.get("meta", {}))
+    return make_results(list(rows.values()), tol, meta)
+
+
+def _clean(x: Any) -> Any:
+    """NaN/inf → None so that the JSON is strict."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _num(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def load_results(path: str | Path) -> dict:
+    r = json.loads(Path(path).read_text())
+    if r.get("format") != RESULTS_FORMAT:
+        raise ValueError(f"{path} is not a {RESULTS_FORMAT} file (format {r.get('format')!r})")
+    for e in r["entries"]:
+        for part in ("mean", "std"):
+            e[part] = {k: _num(v) for k, v in e[part].items()}
+    return r
+
+
+def _pm(mean: float, std: float, digits: int = 2) -> str:
+    if not math.isfinite(mean):
+        return "—"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _sort_key(e: dict):
+    from mpchgg_jax.envs.tasks import PAPER_TASKS  # noqa: PLC0415
+    t = PAPER_TASKS.index(e["task"]) if e["task"] in PAPER_TASKS else len(PAPER_TASKS)
+    m = list(METHOD_NAMES).index(e["method"]) if e["method"] in METHOD_NAMES else 9
+    p = {None: 0, "true": 0, "constant_velocity": 1}.get(e["predictor"], 2)
+    return (t, e["task"], e.get("variant", ""), m, p)
+
+
+def markdown_table(results: dict) -> str:
+    """Mean ± std over runs of success@N, next to the paper's, plus collisions, MPC infeasibility, time to goal."""
+    tol = results["tolerances"]
+    head = (["task", "method", "predictor", "planner"] + [f"success N={n}" for n in tol]
+            + ["paper N=0/1/2", "Δ N=0 vs paper", "collision events / ep", "steps in collision / ep",
+               "collision-free eps", "MPC infeasible steps", "time to goal (s)", "episodes × runs"])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e in sorted(results["entries"], key=_sort_key):
+        m, s = e["mean"], e["std"]
+        paper = e.get("paper")
+        row = [e["task"], METHOD_NAMES.get(e["method"], e["method"]), PREDICTOR_NAMES.get(e["predictor"], str(e["predictor"])),
+               e.get("variant") or "—"]
+        row += [_pm(m.get(f"success@{n}", float("nan")), s.get(f"success@{n}", float("nan"))) for n in tol]
+        row.append(" / ".join(f"{v:.2f}" for v in paper) if paper else "—")
+        if paper and "success@0" in m and math.isfinite(m["success@0"]):
+            row.append(f"{m['success@0'] - paper[0]:+.2f}")
+        else:
+            row.append("—")
+        row += [_pm(m["collision_events"], s["collision_events"]), _pm(m["collision_steps"], s["collision_steps"], 1),
+                _pm(m["collision_free"], s["collision_free"]),
+                _pm(m.get("mpc_infeasible", float("nan")), s.get("mpc_infeasible", float("nan")), 3),
+                _pm(m["time_to_goal"], s["time_to_goal"]),
+                f"{int(m.get('episodes', 0))} × {len(e['runs'])}"]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def success_figures(results: dict, predictor: str = "true", variant: str | None = None) -> dict:
+    """task -> bar chart of success against N for each method (``predictor`` for the MPC methods)."""
+    from mpchgg_jax.plotting import plot_success_bars  # noqa: PLC0415
+    tol = results["tolerances"]
+    by_task: dict[str, dict] = {}
+    for e in results["entries"]:
+        if e["predictor"] not in (None, predictor):
+            continue
+        if variant is not None and e.get("variant", "") != variant:
+            continue
+        by_task.setdefault(e["task"], {})[e["method"]] = e
+    figs = {}
+    for task, rows in by_task.items():
+        ours = {m: ([e["mean"].get(f"success@{n}", float("nan")) for n in tol],
+                    [e["std"].get(f"success@{n}", 0.0) for n in tol]) for m, e in rows.items()}
+        paper = {m: e["paper"] for m, e in rows.items() if e.get("paper")}
+        label = f"{task} ({PREDICTOR_NAMES[predictor]}{', ' + variant if variant else ''})"
+        figs[task] = plot_success_bars(task, ours, paper, tol, title=label)
+    return figs
+
+
+def panel_steps(record, episode: int = 0, panels: int = 4) -> list[int]:
+    """Evenly spaced steps of one episode up to its first success (or its end)."""
+    succ = np.asarray(record.success[episode])
+    T = succ.shape[0]
+    end = int(np.argmax(succ)) if succ.any() else T - 1
+    end = max(end, panels - 1)
+    return sorted({int(round(x)) for x in np.linspace(min(2, end), end, panels)})
+
+
+def episode_figure(spec, record, episode: int = 0, steps=None, title=None):
+    """A Fig.-7-like top-down picture of episode ``episode`` of an :class:`EpisodeRecord`."""
+    from mpchgg_jax.plotting import plot_mpc_episode  # noqa: PLC0415
+    steps = panel_steps(record, episode) if steps is None else steps
+    r = lambda x: np.asarray(x[episode])  # noqa: E731
+    return plot_mpc_episode(spec, r(record.grip), r(record.goal), r(record.obstacle_pos), r(record.subgoal),
+                            r(record.plan), r(record.predicted), steps, collision=r(record.collision), title=title)
+
+
+def pick_episode(record) -> int:
+    """An instructive episode: a success that came close to an obstacle (most fallback steps), else 0."""
+    succ = np.asarray(record.success).any(axis=1)
+    events = np.asarray(record.collision).sum(axis=1)
+    busy = np.asarray(record.fallback).sum(axis=1) + np.asarray(~record.feasible).sum(axis=1)
+    ok = np.where(succ & (events == 0))[0]
+    if ok.size:
+        return int(ok[np.argmax(busy[ok])])
+    return 0
+
+
+def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120) -> dict:
+    """Write results.json, results.md, success_<task>[_cv].png and episode_<task>.png into ``folder``.
+
+    ``episodes``: task -> (spec, EpisodeRecord, title) of an MPC(-HGG) run to draw like Fig. 7.
+    Returns {"json", "markdown", "figures": [...]} paths.
+    """
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    figures = []
+    predictors = sorted({e["predictor"] for e in results["entries"] if e["predictor"]})
+    variants = sorted({e.get("variant", "") for e in results["entries"]})
+    for pred in predictors or ["true"]:
+        for var in variants:
+            for task, fig in success_figures(results, pred, var).items():
+                suffix = ("" if pred == "true" else "_cv") + (f"_{var}" if var else "")
+                path = folder / f"success_{task}{suffix}.png".replace(":", "-").replace("=", "")
+                fig.savefig(path, dpi=dpi, bbox_inches="tight")
+                plt.close(fig)
+                figures.append(path)
+    for task, (spec, record, title) in (episodes or {}).items():
+        ep = pick_episode(record)
+        fig = episode_figure(spec, record, ep, title=f"{title} (episode {ep})")
+        path = folder / f"episode_{task}.png".replace(":", "-")
+        fig.savefig(path, dpi=dpi, bbox_inches="tight")
+        plt.close(fig)
+        figures.append(path)
+    json_path = folder / "results.json"
+    json_path.write_text(json.dumps(_clean(results), indent=1, allow_nan=False))
+    md = ["# Evaluation results (SPEC §7)", "",
+          "Success rate with collision tolerance N (an episode fails once its collision *events* exceed N; "
+          "it succeeds at its first step within the goal threshold), mean ± std over runs, next to the paper's "
+          "numbers (true-motion predictor in the paper). All methods on the same "
+          f"{results['meta'].get('clock_s', 2.4)} s clock: HGG at 25 Hz, MPC and MPC-HGG at 100 Hz.", "",
+          markdown_table(results), ""]
+    if results.get("meta"):
+        md += ["```json", json.dumps(_clean(results["meta"]), indent=1), "```", ""]
+    md += [f"![{p.stem}]({p.name})" for p in figures]
+    md_path = folder / "results.md"
+    md_path.write_text("\n".join(md) + "\n")
+    return {"json": json_path, "markdown": md_path, "figures": figures}
