@@ -122,16 +122,10 @@ def same_side(p_a: np.ndarray, p_b: np.ndarray, centers: np.ndarray, config: MPC
     return True
 
 
-def compare(scenarios, solutions, config: MPCConfig, *, cost_floor: float = 1e-2) -> dict:
-    """Solve each scenario with IPOPT from the same (zero) initial guess and compare with ``solutions``.
+def reference_solutions(scenarios, config: MPCConfig) -> dict:
+    """IPOPT on each scenario from the zero initial guess, scored by the JAX cost/violation code.
 
-    Args:
-      scenarios: a batched :class:`~mpchgg_jax.mpc.scenarios.Scenario` (numpy or jax arrays).
-      solutions: the batched :class:`~mpchgg_jax.mpc.solver.Solution` of the JAX solver.
-
-    Returns a dict of per-scenario numpy arrays: ``gap`` (relative cost gap, floor ``cost_floor``),
-    ``ipopt_feasible``, ``jax_feasible``, ``same_side``, ``ipopt_seconds``, ``jax_violation``,
-    ``jax_max_abs_input``, ``ipopt_cost``, ``jax_cost``.
+    Returns per-scenario numpy arrays: ``cost``, ``feasible``, ``seconds``, ``positions`` (n, H, 3).
     """
     import jax
     import jax.numpy as jnp
@@ -139,13 +133,11 @@ def compare(scenarios, solutions, config: MPCConfig, *, cost_floor: float = 1e-2
     from mpchgg_jax.mpc import model, problem
 
     sc = jax.tree.map(np.asarray, scenarios)
-    sol = jax.tree.map(np.asarray, solutions)
     ref = IpoptReference(config)
     mask = problem.axis_mask(config)
 
     @jax.jit
     def evaluate(x0, goal, centers, half, a):
-        # IPOPT's inputs scored by the same cost/violation code as the JAX plan (slack = required).
         p, v = model.rollout(x0[:3], x0[3:] * mask, a, config.dt)
         xi = problem.required_slack(p, centers, half, config)
         g = jnp.where(mask > 0, goal, x0[:3])
@@ -153,23 +145,42 @@ def compare(scenarios, solutions, config: MPCConfig, *, cost_floor: float = 1e-2
                 problem.exact_violation(p, v, a, centers, half, config), jnp.max(xi), p)
 
     n = sc.x0.shape[0]
-    out = {k: np.zeros(n) for k in ("gap", "ipopt_cost", "ipopt_seconds")}
-    out.update({k: np.zeros(n, bool) for k in ("ipopt_feasible", "same_side")})
+    out = {"cost": np.zeros(n), "seconds": np.zeros(n), "feasible": np.zeros(n, bool),
+           "positions": np.zeros((n, config.horizon, 3))}
     for k in range(n):
         r = ref.solve(sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k])
         c, viol, xi, p = evaluate(*(jnp.asarray(x, jnp.float32) for x in
                                     (sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k], r.inputs)))
-        c = float(c)
-        out["ipopt_cost"][k] = c
-        out["ipopt_seconds"][k] = r.seconds
-        out["ipopt_feasible"][k] = r.success and float(xi) <= config.slack_tol and float(viol) <= config.violation_tol
-        out["gap"][k] = (float(sol.cost[k]) - c) / max(abs(c), cost_floor)
-        out["same_side"][k] = same_side(sol.positions[k], np.asarray(p), sc.centers[k], config)
-    out["jax_cost"] = sol.cost
-    out["jax_feasible"] = sol.feasible
-    out["jax_violation"] = sol.max_violation
-    out["jax_max_abs_input"] = np.abs(sol.inputs).max(axis=(1, 2))
+        out["cost"][k] = float(c)
+        out["seconds"][k] = r.seconds
+        out["feasible"][k] = r.success and float(xi) <= config.slack_tol and float(viol) <= config.violation_tol
+        out["positions"][k] = np.asarray(p)
     return out
+
+
+def compare(scenarios, solutions, config: MPCConfig, *, reference: dict | None = None,
+            cost_floor: float = 1e-2) -> dict:
+    """Compare JAX ``solutions`` with IPOPT (:func:`reference_solutions`, computed unless given).
+
+    Returns a dict of per-scenario numpy arrays: ``gap`` (relative cost gap, floor ``cost_floor``),
+    ``ipopt_feasible``, ``jax_feasible``, ``same_side``, ``ipopt_seconds``, ``jax_violation``,
+    ``jax_max_abs_input``, ``ipopt_cost``, ``jax_cost``.
+    """
+    import jax
+
+    ref = reference_solutions(scenarios, config) if reference is None else reference
+    sc = jax.tree.map(np.asarray, scenarios)
+    sol = jax.tree.map(np.asarray, solutions)
+    n = sc.x0.shape[0]
+    c = ref["cost"]
+    return {
+        "gap": (sol.cost - c) / np.maximum(np.abs(c), cost_floor),
+        "ipopt_cost": c, "ipopt_seconds": ref["seconds"], "ipopt_feasible": ref["feasible"],
+        "same_side": np.array([same_side(sol.positions[k], ref["positions"][k], sc.centers[k], config)
+                               for k in range(n)]),
+        "jax_cost": sol.cost, "jax_feasible": sol.feasible, "jax_violation": sol.max_violation,
+        "jax_max_abs_input": np.abs(sol.inputs).max(axis=(1, 2)),
+    }
 
 
 def summarise(stats: dict) -> dict:
