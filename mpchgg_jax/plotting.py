@@ -125,6 +125,8 @@ def plot_mpc_episode(spec: T.TaskSpec, grip, goal, obstacle_pos, subgoal, plan, 
             ax.add_patch(Rectangle((p[0] - h[0], p[1] - h[1]), 2 * h[0], 2 * h[1], fc="#e74c3c", ec="#922b21",
                                    alpha=0.85))
         ax.plot(grip[: t + 1, 0], grip[: t + 1, 1], "-", color="#2c3e50", lw=1.2, label="path")
+        h = T.OBJECT_HALF
+        ax.add_patch(Rectangle((grip[t, 0] - h, grip[t, 1] - h), 2 * h, 2 * h, fc="#f5b041", ec="#7e5109", lw=0.8))
         ax.plot(subgoal[: t + 1, 0], subgoal[: t + 1, 1], "x", color="#8e44ad", ms=4, mew=0.8, alpha=0.6,
                 label="sub-goals")
         ax.plot(subgoal[t, 0], subgoal[t, 1], "x", color="#8e44ad", ms=8, mew=2)

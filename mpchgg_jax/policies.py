@@ -199,7 +199,8 @@ class EpisodeRecord:
     collision: jax.Array  # (E, T) bool
     success: jax.Array  # (E, T) bool: goal reached after step t
     nonfinite: jax.Array  # (E, T) bool: the action had NaN/inf
-    action: jax.Array  # (E, T, 4) f32
+    action: jax.Array  # (E, T, 4) f32: the env action played
+    rl_action: jax.Array  # (E, T, 4) f32: the planner's action (zeros for mpc)
     feasible: jax.Array  # (E, T) bool
     fallback: jax.Array  # (E, T) bool
     decelerate: jax.Array  # (E, T) bool
@@ -252,7 +253,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
         o0 = states.obs.observation
         return EpisodeRecord(
             collision=tb(coll), success=tb(succ), nonfinite=tb(nonfin), action=tb(action),
-            feasible=tb(info.feasible), fallback=tb(info.fallback), decelerate=tb(info.decelerate),
+            rl_action=tb(info.rl_action), feasible=tb(info.feasible), fallback=tb(info.fallback), decelerate=tb(info.decelerate),
             since_feasible=tb(info.since_feasible), max_slack=tb(info.max_slack), subgoal=tb(info.subgoal),
             plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, 0:3], grip),
             achieved=cat(states.obs.achieved_goal, ach),

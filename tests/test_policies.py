@@ -1,0 +1,158 @@
+"""HGG / MPC / MPC-HGG policies (paper Algorithm 2, SPEC §7) on the point env with a tiny trained planner."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpchgg_jax import checkpoint as ckpt
+from mpchgg_jax import policies as P
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.envs.point import make_point_env
+from mpchgg_jax.training import make_train, train
+
+TASK = "Point:DynamicSquareObstacles"
+E, T = 4, 60  # episodes, 100 Hz steps (0.6 s) of the shared MPC-HGG run
+
+
+@pytest.fixture(scope="module")
+def planner_dir(tmp_path_factory):
+    """A planner trained for a few cycles on the point env at 25 Hz, exported policy-only."""
+    env = make_point_env("DynamicSquareObstacles")
+    cfg = TrainConfig(ddpg=DDPGConfig(hidden=(32, 32)), replay=ReplayConfig(size=2000, min_cycles=2),
+                      num_envs=4, batch_size=64, utd=1.0, num_cycles=3, warmup_steps=200, eval_every=3,
+                      eval_episodes=4, checkpoint_every=0)
+    trainer = make_train(env, cfg)
+    state, _ = train(trainer, jax.random.PRNGKey(0), progress=False)
+    out = tmp_path_factory.mktemp("planner") / "best_policy"
+    ckpt.export_policy(out, state.agent.policy, trainer, {"task": TASK, "env": env.spec.name})
+    return out
+
+
+@pytest.fixture(scope="module")
+def planner(planner_dir):
+    env = P.make_eval_env(TASK, "mpc_hgg")
+    return P.load_planner(planner_dir, TASK, env.observation_size)[0]
+
+
+@pytest.fixture(scope="module")
+def mpc_hgg_run(planner):
+    env = P.make_eval_env(TASK, "mpc_hgg")
+    policy = P.make_policy("mpc_hgg", env.spec, planner=planner, predictor="true")
+    rec = P.make_episode_runner(env, policy, E, T)(jax.random.key(3))
+    return env, policy, jax.device_get(rec)
+
+
+def test_same_clock_envs():
+    for method, steps, dt, mode in (("hgg", 60, 0.04, "delta"), ("mpc", 240, 0.01, "position"),
+                                    ("mpc_hgg", 240, 0.01, "position")):
+        env = P.make_eval_env(TASK, method)
+        assert env.spec.episode_steps == steps and env.spec.control_dt == pytest.approx(dt)
+        assert env.action_mode == mode
+    assert P.method_env_overrides("mpc", make_point_env("DynamicSquareObstacles").spec, clock_s=1.2)["episode_steps"] == 120
+
+
+def test_mpc_hgg_finite_and_fallback_rules(mpc_hgg_run):
+    env, policy, r = mpc_hgg_run
+    H = policy.horizon
+    assert np.all(np.isfinite(r.action)) and not r.nonfinite.any()
+    assert np.all(np.isfinite(r.plan)) and np.all(np.isfinite(r.subgoal))
+    # Exactly one rule per step: a fresh plan, a step of the last feasible plan, or decelerate.
+    np.testing.assert_array_equal(r.feasible.astype(int) + r.fallback + r.decelerate, 1)
+    # The fallback counter resets on every feasible solve and counts up otherwise (capped at H).
+    prev = np.concatenate([np.full((E, 1), H), r.since_feasible[:, :-1]], axis=1)
+    np.testing.assert_array_equal(r.since_feasible, np.where(r.feasible, 0, np.minimum(prev + 1, H)))
+    has_plan = np.maximum.accumulate(r.feasible, axis=1)
+    np.testing.assert_array_equal(r.fallback, ~r.feasible & has_plan & (r.since_feasible < H))
+    # Decelerate commands the current grip position.
+    grip = r.grip[:, :-1]
+    np.testing.assert_allclose(r.action[..., :3][r.decelerate], grip[r.decelerate], atol=1e-5)
+    assert r.feasible.any() and r.fallback.any()
+
+
+def test_mpc_hgg_subgoal_rule(mpc_hgg_run, planner):
+    env, policy, r = mpc_hgg_run
+    cfg = policy.actor_config
+    grip, goal = r.grip[:, :-1], r.goal[:, None]
+    far = np.linalg.norm(goal - grip, axis=-1) > cfg.mpc.reach
+    expect = grip + cfg.subgoal_scale * np.clip(r.rl_action[..., :3], -1, 1)
+    np.testing.assert_allclose(r.subgoal[far], expect[far], atol=1e-5)
+    # The planner is queried at every 100 Hz step on the current observation.
+    assert np.abs(np.diff(r.rl_action, axis=1)).max() > 0
+    assert np.all(np.abs(r.rl_action) <= 1.0)
+
+
+def test_true_motion_prediction_matches_env(mpc_hgg_run):
+    _, _, r = mpc_hgg_run
+    # The k = 1 prediction at step t is where the obstacles are after that step.
+    np.testing.assert_allclose(r.predicted[:, :-1, 0], r.obstacle_pos[:, 1:-1], atol=1e-5)
+
+
+def test_no_feasible_plan_decelerates():
+    """MPC-only with the constant-velocity predictor and a keep-out radius of 1 m (covers the table)."""
+    env = P.make_eval_env(TASK, "mpc")
+    spec = env.spec
+    cfg = P.default_actor_config(spec, 0.01, cube_radius=1.0)
+    policy = P.make_policy("mpc", spec, predictor="constant_velocity", actor_config=cfg)
+    r = jax.device_get(P.make_episode_runner(env, policy, 2, 10)(jax.random.key(0)))
+    assert not r.feasible.any() and r.decelerate.all()
+    np.testing.assert_allclose(r.action[..., :3], r.grip[:, :-1], atol=1e-5)
+    assert np.all(np.isfinite(r.action))
+    # MPC-only tracks the final goal; the prediction extrapolates the observed velocity.
+    np.testing.assert_allclose(r.subgoal, np.broadcast_to(r.goal[:, None], r.subgoal.shape))
+    assert r.predicted.shape == (2, 10, policy.horizon, spec.num_obstacles, 3)
+    np.testing.assert_array_equal(r.rl_action, 0)
+
+
+def test_hgg_policy_is_the_planner(planner):
+    env = P.make_eval_env(TASK, "hgg")
+    hgg = P.make_policy("hgg", env.spec, planner=planner)
+    s = env.reset(jax.random.key(1))
+    a, _, info = jax.jit(hgg.step)(hgg.init(), s)
+    np.testing.assert_allclose(a, jnp.clip(planner(s.obs.observation, s.obs.desired_goal), -1, 1), atol=1e-6)
+    assert hgg.action_mode == "delta" and bool(info.feasible)
+
+
+def test_bad_arguments():
+    spec = make_point_env("DynamicSquareObstacles").spec
+    with pytest.raises(ValueError, match="needs a planner"):
+        P.make_policy("mpc_hgg", spec)
+    with pytest.raises(ValueError, match="method"):
+        P.make_policy("ppo", spec)
+    with pytest.raises(ValueError, match="predictor"):
+        P.make_policy("mpc", spec, predictor="oracle")
+    env = P.make_eval_env(TASK, "hgg")
+    with pytest.raises(ValueError, match="position"):
+        P.make_episode_runner(env, P.make_policy("mpc", spec), 2)
+
+
+def test_checkpoint_errors(planner_dir, tmp_path):
+    with pytest.raises(FileNotFoundError, match="experiments/train.py"):
+        P.load_planner(tmp_path / "nothing", TASK, 43)
+    with pytest.raises(ValueError, match=r"Point:DynamicSquareObstacles.*Point:DynamicMixedObstacles"):
+        P.load_planner(planner_dir, "Point:DynamicMixedObstacles", 43)
+    # A run folder with best_policy/ resolves to it.
+    run = tmp_path / "run"
+    shutil.copytree(planner_dir, run / "best_policy")
+    assert P.resolve_policy_dir(run, TASK) == run / "best_policy"
+    # Same task name but another observation size: both sizes named.
+    info = json.loads((run / "best_policy" / "policy.json").read_text())
+    info["meta"]["task"] = "Point:DynamicLiftedObstacles"
+    (run / "best_policy" / "policy.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match=r"size 43.*size 52"):
+        P.load_planner(run, "Point:DynamicLiftedObstacles", 52)
+
+
+@pytest.mark.slow
+def test_mpc_hgg_on_the_native_env():
+    """The real task (native C MuJoCo), a random planner: finite actions and one rule per step."""
+    task = "DynamicSquareObstacles"
+    env = P.make_eval_env(task, "mpc_hgg", physics="native")
+    planner = P.random_planner(jax.random.key(0), env.observation_size)
+    policy = P.make_policy("mpc_hgg", env.spec, planner=planner)
+    r = jax.device_get(P.make_episode_runner(env, policy, 2, 40)(jax.random.key(0)))
+    assert np.all(np.isfinite(r.action)) and not r.nonfinite.any()
+    np.testing.assert_array_equal(r.feasible.astype(int) + r.fallback + r.decelerate, 1)
