@@ -1,0 +1,89 @@
+"""Report writer: table next to the paper, strict JSON, figures, and the evaluate CLI on a tiny run."""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+from mpchgg_jax import evaluation as E
+from mpchgg_jax import report as R
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import evaluate  # noqa: E402
+
+TASK = "Point:DynamicSquareObstacles"
+
+
+def _summary(s0, ttg=1.0, infeasible=0.1):
+    return {"success@0": s0, "success@1": min(1.0, s0 + 0.1), "success@2": min(1.0, s0 + 0.2),
+            "collision_events": 0.5, "collision_steps": 3.0, "collision_free": s0, "time_to_goal": ttg,
+            "mpc_infeasible": infeasible, "mpc_fallback": 0.05, "mpc_decelerate": 0.0, "nonfinite_actions": 0.0,
+            "episodes": 10.0, "steps": 240.0}
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    """evaluate.py on the point env: MPC-only, 2 episodes × 2 runs, a 0.3 s clock (30 steps at 100 Hz)."""
+    out = tmp_path_factory.mktemp("eval")
+    results = evaluate.main(["--methods", "mpc", "--tasks", TASK, "--episodes", "2", "--runs", "2",
+                             "--predictor", "true", "--clock-s", "0.3", "--tolerances", "0", "2", "4",
+                             "--out", str(out)])
+    return out, results
+
+
+def test_cli_writes_table_json_and_figures(cli_run):
+    out, results = cli_run
+    names = {p.name for p in out.iterdir()}
+    assert {"results.json", "results.md", "success_Point-DynamicSquareObstacles.png",
+            "episode_Point-DynamicSquareObstacles.png"} <= names
+    data = json.loads((out / "results.json").read_text(), parse_constant=lambda c: pytest.fail(f"non-strict {c}"))
+    assert data["tolerances"] == [0, 2, 4]
+    (entry,) = data["entries"]
+    assert entry["method"] == "mpc" and entry["predictor"] == "true" and len(entry["runs"]) == 2
+    assert entry["steps"] == 30 and entry["runs"][0]["steps"] == 30
+    assert 0.0 <= entry["mean"]["mpc_infeasible"] <= 1.0
+    md = (out / "results.md").read_text()
+    assert "success N=4" in md and "2 × 2" in md and "MPC infeasible" in md
+    assert data["meta"]["device"] and data["meta"]["jax"]
+    assert R.load_results(out / "results.json")["entries"][0]["task"] == TASK
+    assert results["entries"][0]["mean"]["success@0"] == pytest.approx(entry["mean"]["success@0"])
+
+
+def test_table_next_to_the_paper_and_mean_std(tmp_path):
+    runs = [_summary(0.9), _summary(1.0, ttg=float("nan"))]
+    e = R.make_entry("DynamicSquareObstacles", "mpc_hgg", "true", runs, variant="eta=-4")
+    assert e["mean"]["success@0"] == pytest.approx(0.95) and e["std"]["success@0"] == pytest.approx(0.05)
+    assert e["mean"]["time_to_goal"] == pytest.approx(1.0)  # NaN runs left out
+    hgg = R.make_entry("DynamicSquareObstacles", "hgg", "true", [_summary(0.5, infeasible=float("nan"))])
+    assert hgg["predictor"] is None and math.isnan(hgg["mean"]["mpc_infeasible"])
+    results = R.make_results([hgg, e], (0, 1, 2), {"clock_s": 2.4})
+    table = R.markdown_table(results)
+    row = next(line for line in table.splitlines() if "MPC-HGG" in line)
+    assert "0.95 ± 0.05" in row and "1.00 / 1.00 / 1.00" in row and "-0.05" in row and "eta=-4" in row
+    hrow = next(line for line in table.splitlines() if "| HGG |" in line)
+    assert "0.75 / 0.82 / 0.85" in hrow and "-0.25" in hrow
+    paths = R.write_report(tmp_path, results)
+    assert (tmp_path / "success_DynamicSquareObstacles_eta-4.png").exists()
+    assert json.loads(paths["json"].read_text())["entries"][0]["mean"]["mpc_infeasible"] is None
+    merged = R.merge_results([results, R.make_results([R.make_entry("DynamicSquareObstacles", "mpc", "true",
+                                                                    [_summary(0.7)])])])
+    assert len(merged["entries"]) == 3
+
+
+def test_aggregate_and_record_summary():
+    agg = E.aggregate_runs([{"a": 1.0, "b": float("nan")}, {"a": 3.0, "b": float("nan")}])
+    assert agg["mean"]["a"] == 2.0 and agg["std"]["a"] == 1.0 and math.isnan(agg["mean"]["b"])
+    with pytest.raises(ValueError):
+        E.aggregate_runs([])
+
+
+def test_cli_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit, match="experiments/train.py"):
+        evaluate.main(["--methods", "mpc_hgg", "--tasks", TASK, "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="experiments/train.py"):
+        evaluate.main(["--methods", "hgg", "--tasks", TASK, "--checkpoint", str(tmp_path / "none"),
+                       "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown task"):
+        evaluate.main(["--methods", "mpc", "--tasks", "NoSuchTask", "--out", str(tmp_path)])
