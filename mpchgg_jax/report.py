@@ -137,7 +137,8 @@ def success_figures(results: dict, predictor: str = "true", variant: str | None 
     for e in results["entries"]:
         if e["predictor"] not in (None, predictor):
             continue
-        if variant is not None and e.get("variant", "") != variant:
+        # MPC alone has no planner: its bars belong on every planner variant's chart.
+        if variant is not None and e.get("variant", "") != variant and e["method"] != "mpc":
             continue
         by_task.setdefault(e["task"], {})[e["method"]] = e
     figs = {}
@@ -168,6 +169,22 @@ def episode_figure(spec, record, episode: int = 0, steps=None, title=None):
                             r(record.plan), r(record.predicted), steps, collision=r(record.collision), title=title)
 
 
+def paper_differences(results: dict, threshold: float = 0.1) -> list[str]:
+    """Lines naming every success rate that differs from the paper's by more than ``threshold``."""
+    out = []
+    for e in sorted(results["entries"], key=_sort_key):
+        paper = e.get("paper")
+        if not paper or e["predictor"] not in (None, "true"):
+            continue
+        for n in results["tolerances"]:
+            v = e["mean"].get(f"success@{n}", float("nan"))
+            if int(n) < len(paper) and math.isfinite(v) and abs(v - paper[int(n)]) > threshold:
+                out.append(f"{e['task']} {METHOD_NAMES.get(e['method'], e['method'])}"
+                           f"{' (' + e['variant'] + ')' if e.get('variant') else ''} N={n}: "
+                           f"{v:.2f} vs paper {paper[int(n)]:.2f} ({v - paper[int(n)]:+.2f})")
+    return out
+
+
 def pick_episode(record) -> int:
     """An instructive episode: a success that came close to an obstacle (most fallback steps), else 0."""
     succ = np.asarray(record.success).any(axis=1)
@@ -179,12 +196,15 @@ def pick_episode(record) -> int:
     return 0
 
 
-def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120) -> dict:
+def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120,
+                 extra_figures=(), notes: str = "") -> dict:
     """Write results.json, results.md, success_<task>[_cv].png and episode_<task>.png into ``folder``.
 
     ``episodes``: task -> (spec, EpisodeRecord, title) of an MPC(-HGG) run to draw like Fig. 7.
+    ``extra_figures``: image files copied into ``folder`` and linked; ``notes``: markdown appended.
     Returns {"json", "markdown", "figures": [...]} paths.
     """
+    import shutil  # noqa: PLC0415
     import matplotlib.pyplot as plt  # noqa: PLC0415
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -206,6 +226,11 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
         fig.savefig(path, dpi=dpi, bbox_inches="tight")
         plt.close(fig)
         figures.append(path)
+    for src in extra_figures:
+        dst = folder / Path(src).name
+        if Path(src).resolve() != dst.resolve():
+            shutil.copyfile(src, dst)
+        figures.append(dst)
     json_path = folder / "results.json"
     json_path.write_text(json.dumps(_clean(results), indent=1, allow_nan=False))
     md = ["# Evaluation results (SPEC §7)", "",
@@ -216,6 +241,8 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
           markdown_table(results), ""]
     if results.get("meta"):
         md += ["```json", json.dumps(_clean(results["meta"]), indent=1), "```", ""]
+    if notes:
+        md += [notes, ""]
     md += [f"![{p.stem}]({p.name})" for p in figures]
     md_path = folder / "results.md"
     md_path.write_text("\n".join(md) + "\n")

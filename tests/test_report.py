@@ -87,3 +87,21 @@ def test_cli_errors(tmp_path, capsys):
                        "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="unknown task"):
         evaluate.main(["--methods", "mpc", "--tasks", "NoSuchTask", "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_reproduce_smoke(tmp_path):
+    """reproduce.py on the point env: train two tiny planners, evaluate, report, archive; a rerun skips all."""
+    import reproduce  # noqa: PLC0415
+    argv = ["--tasks", TASK, "--preset", "cpu", "--episodes", "2", "--runs", "1", "--clock-s", "0.3",
+            "--predictor", "true", "--out", str(tmp_path),
+            "--train-args=--num-cycles 2 --eval-every 2 --warmup-steps 100 --num-envs 2 --ddpg.hidden 16 16"]
+    report = reproduce.main(argv)
+    data = json.loads((report / "results.json").read_text())
+    assert {(e["method"], e["variant"]) for e in data["entries"]} == {
+        ("hgg", "eta=-4"), ("mpc", "eta=-4"), ("mpc_hgg", "eta=-4"), ("hgg", "eta=-1"), ("mpc_hgg", "eta=-1")}
+    assert (tmp_path / "reproduce.tar.gz").is_file()
+    before = (report / "results.json").stat().st_mtime_ns
+    reproduce.main(argv)
+    assert json.loads((report / "results.json").read_text())["entries"] == data["entries"]
+    assert (report / "results.json").stat().st_mtime_ns >= before

@@ -1,0 +1,177 @@
+"""The whole study (issue 7): train the planners, evaluate HGG / MPC / MPC-HGG, write one report folder.
+
+    python experiments/reproduce.py --tasks all --out runs/reproduce             # the paper study (GPU)
+    python experiments/reproduce.py --tasks DynamicSquareObstacles               # one task (≤ 10 min GPU job)
+    python experiments/reproduce.py --tasks Point:DynamicSquareObstacles --preset cpu \\
+        --train-args="--num-cycles 3 --eval-every 3" --episodes 4 --runs 1      # a CPU smoke run
+
+A thin orchestrator over experiments/train.py and experiments/evaluate.py. Per task and collision
+reward η (default −4 and −1) it trains a planner with the ``--preset`` schedule into
+``out/train/<task>-eta<η>`` (its policy-only export ``best_policy/`` is what is evaluated: the best
+checkpoint by test success, SPEC §7), then evaluates into ``out/eval/<task>/eta<η>``: all methods
+for the first η, the planner methods (hgg, mpc_hgg) for the others (MPC alone has no planner).
+Everything is resumable per task: a finished training (``final_policy/``) or evaluation
+(``results.json``) is skipped, an interrupted training is resumed from its checkpoint. At the end
+the results of every task are merged into ``out/report`` (table next to the paper, bar charts,
+Fig.-7-like pictures, wall-clock per task) and packed into ``out/reproduce.tar.gz``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shlex
+import sys
+import tarfile
+import time
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import evaluate as evaluate_cli  # noqa: E402
+import train as train_cli  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Args:
+    """The study's settings; the training schedule comes from train.py's --preset."""
+
+    tasks: tuple[str, ...] = ("all",)
+    """Tasks ('all' = the four paper tasks; 'Point:<task>' for CPU smoke runs)."""
+    etas: tuple[float, ...] = (-4.0, -1.0)
+    """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
+    preset: Literal["paper", "cpu", "gpu"] = "paper"
+    """train.py preset (the paper's schedule by default)."""
+    train_args: str = ""
+    """Extra train.py arguments in one string, e.g. --train-args="--num-cycles 100 --num-envs 512"."""
+    seed: int = 0
+    """Training seed; evaluation seed of run 0."""
+    methods: tuple[Literal["hgg", "mpc", "mpc_hgg"], ...] = ("hgg", "mpc", "mpc_hgg")
+    """Methods evaluated."""
+    episodes: int = 200
+    """Evaluation episodes per run."""
+    runs: int = 3
+    """Evaluation runs per method."""
+    tolerances: tuple[int, ...] = (0, 1, 2)
+    """Collision-event tolerances N."""
+    predictor: tuple[Literal["true", "constant_velocity"], ...] = ("true", "constant_velocity")
+    """MPC obstacle predictors."""
+    clock_s: float = 2.4
+    """Evaluation episode length, s."""
+    physics: Literal["auto", "mjx", "native"] = "auto"
+    """Env physics for training and evaluation."""
+    out: Path = Path("runs/reproduce")
+    """Study folder (train/, eval/, report/, reproduce.tar.gz)."""
+    archive: bool = True
+    """Pack report/, eval/ and the planners' policy exports into one archive."""
+
+
+def _eta_tag(eta: float) -> str:
+    return f"eta{eta:g}"
+
+
+def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
+    """Train (or resume, or skip) one planner; returns its run folder and the wall-clock spent now."""
+    name = f"{task.replace(':', '-')}-{_eta_tag(eta)}"
+    run_dir = args.out / "train" / name
+    if (run_dir / "final_policy" / "policy.json").is_file():
+        print(f"[reproduce] {name}: trained already, skipping", flush=True)
+        return run_dir, 0.0
+    resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+    argv = [args.preset, "--task", task, f"--ddpg.eta={eta}", "--seed", str(args.seed), "--out",
+            str(args.out / "train"), "--run-name", name, "--physics", args.physics, "--no-progress",
+            *shlex.split(args.train_args)] + (["--resume"] if resume else [])
+    print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
+    t0 = time.perf_counter()
+    train_cli.main(argv)
+    wall = time.perf_counter() - t0
+    (run_dir / "wall.json").write_text(json.dumps({"train_s": wall, "resumed": resume}))
+    return run_dir, wall
+
+
+def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> tuple[Path, float]:
+    eval_dir = args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
+    if (eval_dir / "results.json").is_file():
+        print(f"[reproduce] {eval_dir}: evaluated already, skipping", flush=True)
+        return eval_dir, 0.0
+    methods = list(args.methods) if first else [m for m in args.methods if m != "mpc"]
+    if not methods:
+        return eval_dir, 0.0
+    argv = ["--tasks", task, "--methods", *methods, "--predictor", *args.predictor, "--tolerances",
+            *map(str, args.tolerances), "--episodes", str(args.episodes), "--runs", str(args.runs),
+            "--seed", str(args.seed), "--checkpoint", str(run_dir), "--variant", f"eta={eta:g}",
+            "--clock-s", str(args.clock_s), "--physics", args.physics, "--out", str(eval_dir)]
+    print(f"[reproduce] evaluate: {' '.join(argv)}", flush=True)
+    t0 = time.perf_counter()
+    evaluate_cli.main(argv)
+    return eval_dir, time.perf_counter() - t0
+
+
+def _wall(path: Path, key: str) -> float | None:
+    try:
+        return float(json.loads(path.read_text())[key])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    from mpchgg_jax import report as R  # noqa: PLC0415
+
+    tasks = evaluate_cli.expand_tasks(args.tasks)
+    args.out.mkdir(parents=True, exist_ok=True)
+    walls = {}
+    for task in tasks:
+        for i, eta in enumerate(args.etas):
+            run_dir, t_train = train_task(args, task, eta)
+            eval_dir, t_eval = evaluate_task(args, task, eta, run_dir, first=i == 0)
+            if t_eval:
+                (eval_dir / "wall.json").write_text(json.dumps({"eval_s": t_eval}))
+            walls[f"{task} η={eta:g}"] = {"train_s": _wall(run_dir / "wall.json", "train_s"),
+                                          "eval_s": _wall(eval_dir / "wall.json", "eval_s")}
+    results, figures = [], []
+    for task in tasks:
+        for eta in args.etas:
+            d = args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
+            if (d / "results.json").is_file():
+                results.append(R.load_results(d / "results.json"))
+                figures += [p for p in sorted(d.glob("episode_*.png"))
+                            if eta == args.etas[0]]
+    merged = R.merge_results(results)
+    merged["meta"].update({"study": dataclasses.asdict(args) | {"out": str(args.out)}, "wall_clock": walls})
+    diffs = R.paper_differences(merged)
+    rows = ["| task / planner | train (s) | evaluate (s) |", "|---|---|---|"]
+    rows += [f"| {k} | {v['train_s'] if v['train_s'] is None else round(v['train_s'], 1)} | "
+             f"{v['eval_s'] if v['eval_s'] is None else round(v['eval_s'], 1)} |" for k, v in walls.items()]
+    notes = "\n".join(["## Wall-clock per task", "", *rows, "",
+                       "## Success rates differing from the paper's by more than 0.1 (true-motion predictor)", "",
+                       *([f"- {d}" for d in diffs] or ["- none"])])
+    report_dir = args.out / "report"
+    # Episode pictures come from the per-task evaluation folders (records are not kept in JSON).
+    named = []
+    for f in figures:
+        dst = report_dir / f.name
+        report_dir.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(f.read_bytes())
+        named.append(dst)
+    paths = R.write_report(report_dir, merged, None, extra_figures=named, notes=notes)
+    print(R.markdown_table(merged))
+    print(notes)
+    if args.archive:
+        archive = args.out / "reproduce.tar.gz"
+        with tarfile.open(archive, "w:gz") as tar:
+            tar.add(report_dir, arcname="report")
+            tar.add(args.out / "eval", arcname="eval")
+            for p in sorted((args.out / "train").glob("*/best_policy")):
+                tar.add(p, arcname=f"planners/{p.parent.name}/best_policy")
+            for p in sorted((args.out / "train").glob("*/metrics.csv")):
+                tar.add(p, arcname=f"planners/{p.parent.name}/metrics.csv")
+        print(f"archive: {archive}")
+    print(f"report: {paths['markdown']}")
+    return report_dir
+
+
+if __name__ == "__main__":
+    main()
