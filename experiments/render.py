@@ -27,8 +27,11 @@ from mpchgg_jax.rollout import episode_stats, rollout
 class Args:
     task: str = "DynamicSquareObstacles"
     """Task name (see mpchgg_jax.TASKS)."""
-    policy: Literal["scripted", "random"] = "scripted"
-    """Which policy acts: the scripted controller or uniform random actions."""
+    policy: Literal["scripted", "random", "hgg", "mpc", "mpc_hgg"] = "scripted"
+    """Which policy acts: the scripted controller, uniform random actions, or an evaluated method
+    (mpchgg_jax.policies on the evaluation clock; hgg and mpc_hgg need --checkpoint)."""
+    checkpoint: str | None = None
+    """Planner for hgg / mpc_hgg: a policy export or a run folder with best_policy/."""
     seed: int = 0
     """Seed of the episode."""
     out: pathlib.Path = pathlib.Path("runs/render")
@@ -78,15 +81,40 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
         imageio.mimsave(path, frames, fps=fps)
 
 
+def method_episode(args: Args):
+    """One episode of an evaluated method (SPEC §7 clock): env, trajectory-like record, picture."""
+    import types  # noqa: PLC0415
+
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax.report import episode_figure  # noqa: PLC0415
+    env = P.make_eval_env(args.task, args.policy, physics=args.physics)
+    planner = None if args.policy == "mpc" else P.load_planner(args.checkpoint or "", args.task, env.observation_size)[0]
+    rec = P.make_episode_runner(env, P.make_policy(args.policy, env.spec, planner=planner), 1)(jax.random.key(args.seed))
+    traj = types.SimpleNamespace(qpos=rec.qpos, desired_goal=rec.goal, obstacle_pos=rec.obstacle_pos, grip=rec.grip,
+                                 achieved_goal=rec.achieved, collision=rec.collision, is_success=rec.success)
+    title = f"{args.task} ({args.policy}, seed {args.seed})"
+    fig = (plot_episode(env.spec, rec.grip[0], rec.achieved[0], rec.goal[0], rec.obstacle_pos[0], rec.collision[0],
+                        title=title) if args.policy == "hgg" else episode_figure(env.spec, rec, 0, title=title))
+    return env, traj, fig
+
+
 def main(args: Args) -> None:
+    if args.policy in ("hgg", "mpc", "mpc_hgg"):
+        env, traj, fig = method_episode(args)
+        stats = {"success": bool(traj.is_success[0].any()), "collision_steps": int(traj.collision[0].sum())}
+        return _write(args, env, traj, fig, stats)
     env = M.make_env(args.task, physics=args.physics)
     key = jax.random.key(args.seed)
     policy = make_policy(env, args.policy, key)
     _, traj = jax.jit(lambda k: rollout(env, policy, k, 1))(key)
     stats = episode_stats(traj)
-    args.out.mkdir(parents=True, exist_ok=True)
     fig = plot_episode(env.spec, traj.grip[0], traj.achieved_goal[0], traj.desired_goal[0], traj.obstacle_pos[0],
                        traj.collision[0], title=f"{args.task} ({args.policy}, seed {args.seed})")
+    _write(args, env, traj, fig, stats)
+
+
+def _write(args: Args, env, traj, fig, stats) -> None:
+    args.out.mkdir(parents=True, exist_ok=True)
     pic = args.out / f"{args.task}_{args.policy}_{args.seed}.png"
     fig.savefig(pic, dpi=130, bbox_inches="tight")
     print(f"{args.task}: {stats}\npicture: {pic}")

@@ -213,6 +213,7 @@ class EpisodeRecord:
     achieved: jax.Array  # (E, T+1, 3) f32, m
     obstacle_pos: jax.Array  # (E, T+1, O, 3) f32, m
     goal: jax.Array  # (E, 3) f32, m
+    qpos: Any = None  # (E, T+1, nq) physics positions (for rendering), None for an env without physics
 
 
 def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
@@ -233,6 +234,9 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     steps = env.spec.episode_steps if num_steps is None else int(num_steps)
     E, O = int(num_episodes), env.spec.num_obstacles
 
+    physics = getattr(env, "physics", None)
+    qpos = (lambda s: None) if physics is None else jax.vmap(lambda s: physics.qpos(s.data))
+
     def run(key: jax.Array) -> EpisodeRecord:
         states = jax.vmap(env.reset)(jax.random.split(key, E))
         carry = jax.vmap(lambda _: policy.init())(jnp.arange(E))
@@ -243,10 +247,10 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             s = jax.vmap(env.step)(s, action)
             rec = (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
                    s.obs.observation[:, 0:3], s.obs.achieved_goal,
-                   jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation))
+                   jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation), qpos(s))
             return (s, pc), rec
 
-        _, (coll, succ, nonfin, action, info, grip, ach, opos) = jax.lax.scan(body, (states, carry), None,
+        _, (coll, succ, nonfin, action, info, grip, ach, opos, qp) = jax.lax.scan(body, (states, carry), None,
                                                                               length=steps)
         tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, E, ...) -> (E, T, ...)
         cat = lambda first, rest: jnp.concatenate([first[:, None], tb(rest)], axis=1)  # noqa: E731
@@ -257,7 +261,8 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             since_feasible=tb(info.since_feasible), max_slack=tb(info.max_slack), subgoal=tb(info.subgoal),
             plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, 0:3], grip),
             achieved=cat(states.obs.achieved_goal, ach),
-            obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal)
+            obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
+            qpos=None if qp is None else cat(qpos(states), qp))
 
     return jax.jit(run)
 
