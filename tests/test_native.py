@@ -8,7 +8,8 @@ Tolerances found (DynamicSquareObstacles, 25 Hz, MJX float32 vs C float64, batch
   5e-3 m/s (measured ≤ 1e-4 m and ≤ 2e-3 m/s);
 - a 50-step episode of moderate random actions without collisions: positions within 2e-3 m,
   velocities within 3e-2 m/s (measured ≤ 8e-4 m and ≤ 1e-2 m/s);
-- obstacle observations, goals, rewards and step counters identical.
+- obstacle observations, goals, rewards and step counters identical;
+- collisions: the first colliding step of each env identical when driven into the rows.
 """
 
 from __future__ import annotations
@@ -86,6 +87,8 @@ def test_reset_observation_identical(episodes):
 def test_one_control_step_agrees_with_mjx(episodes):
     om, on = episodes["mjx"][1][0], episodes["native"][1][0]
     assert on.shape == om.shape
+    print(f"one control step: |Δpos| ≤ {np.abs(on[:, POS] - om[:, POS]).max():.2e} m, "
+          f"|Δvel| ≤ {np.abs(on[:, VEL] - om[:, VEL]).max():.2e} m/s")
     np.testing.assert_allclose(on[:, POS], om[:, POS], atol=5e-4)
     np.testing.assert_allclose(on[:, VEL], om[:, VEL], atol=1e-2)
 
@@ -95,6 +98,8 @@ def test_episode_stays_close_to_mjx_obstacles_and_reward_identical(episodes, nat
     sm, om, cm, rm = episodes["mjx"]
     sn, on, cn, rn = episodes["native"]
     assert not cm.any() and not cn.any(), "the probe episode must stay clear of the obstacles"
+    print(f"episode: |Δpos| ≤ {np.abs(on[..., POS] - om[..., POS]).max():.2e} m, "
+          f"|Δvel| ≤ {np.abs(on[..., VEL] - om[..., VEL]).max():.2e} m/s")
     np.testing.assert_allclose(on[..., POS], om[..., POS], atol=2e-3)
     np.testing.assert_allclose(on[..., VEL], om[..., VEL], atol=3e-2)
     np.testing.assert_array_equal(on[..., 25:], om[..., 25:])  # obstacle centre, half-size, velocity
@@ -260,3 +265,26 @@ def test_push_native_step_and_mjcf_argument():
     assert not bool(s.info.collision) and np.all(np.isfinite(np.asarray(s.obs.observation)))
     ph = NativePhysics(env.mj_model, [], num_threads=1, mjcf=scene.build_mjcf(env.spec))
     assert ph.model.nsensordata == env.physics.model.nsensordata
+
+
+@pytest.mark.slow
+def test_scripted_controller_success_rate_matches_mjx(square_env, nat):
+    """The scripted carry controller succeeds as often on both backends (within sampling error)."""
+    from mpchgg_jax.envs.scripted import scripted_policy  # noqa: PLC0415
+
+    pol = jax.jit(jax.vmap(scripted_policy(square_env.env.spec)))
+    rates = []
+    for reset, step in ((square_env.reset, square_env.step), (nat.reset, nat.step)):
+        succ = []
+        for seed in range(8):  # 64 episodes
+            s = reset(square_env.keys(100 + seed))
+            done = np.zeros(BATCH, bool)
+            for _ in range(square_env.env.spec.episode_steps):
+                s = step(s, pol(s.obs.observation, s.obs.desired_goal))
+                done |= np.asarray(s.info.is_success)
+            succ.append(done)
+        rates.append(np.concatenate(succ).mean())
+    print(f"scripted success rate over 64 episodes: mjx {rates[0]:.3f}, native {rates[1]:.3f}")
+    p = (rates[0] + rates[1]) / 2
+    sigma = np.sqrt(max(p * (1 - p), 0.05) * 2 / 64)
+    assert abs(rates[0] - rates[1]) < 3 * sigma, rates
