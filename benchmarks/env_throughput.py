@@ -12,7 +12,7 @@ Per task (training control rate: ``--substeps`` physics steps a control step) an
   control per control step, no obstacles moved: the physics limit. ``ovh`` = env time / raw − 1
   (target ≤ 15 %);
 - ``C 1thr``: C MuJoCo stepping the same MJCF on one CPU thread (``mujoco.rollout`` on the
-  calling thread, no Python per step), control steps/s — measured once per task;
+  calling thread, no Python per step), control steps/s — measured in every row;
 - with ``--physics native``: ``env nat``, the same jitted env rollout with the native backend
   (batched C MuJoCo, ``--threads`` rollout threads), ``raw nat`` its host rollouts alone (no JAX),
   ``nat/mjx`` = env nat / env mjx (target ≥ 10× on a CPU) and ``nat/ideal`` = env nat / (threads ×
@@ -202,8 +202,9 @@ def main(argv=None):
         env_m = M.make_env(task, physics="mjx", substeps=args.substeps)
         env_n = (M.make_env(task, physics="native", substeps=args.substeps, num_threads=threads)
                  if args.physics == "native" else None)
-        c1 = _c_one_thread(env_m, args.steps, args.substeps)
         for b in batches:
+            # Measured per row, next to the native timings: on a shared host the load drifts.
+            c1 = _c_one_thread(env_m, args.steps, args.substeps)
             row = {"task": task, "batch": b, "substeps": args.substeps, "steps": args.steps,
                    "c_one_thread_steps_per_s": c1["steps_per_s"], "c_one_thread": c1,
                    "load_avg_1min_start": os.getloadavg()[0], **info}
