@@ -351,3 +351,32 @@ def test_scripted_controller_solves_push_sometimes(push_env):
         s = ce.step(s, pol(s.obs.observation, s.obs.desired_goal))
         success |= np.asarray(s.info.is_success)
     assert success.any(), "the scripted push controller never reached the goal"
+
+
+@pytest.mark.parametrize("name", ["Push", "DynamicSquareObstacles-pushed"])
+def test_pushed_cube_stays_on_the_table_under_random_actions(name):
+    """Regression: stiff pad contacts once launched a pushed cube out of the scene (C MuJoCo)."""
+    spec = get_task(name)
+    m = scene.build_model(spec)
+    jo = m.joint("object").qposadr[0]
+    g0 = np.asarray(spec.gripper_start)
+    worst = 0.0
+    for seed in range(24):
+        d = mujoco.MjData(m)
+        d.qpos[3:5] = scene.FINGER_CLOSED
+        d.qpos[jo:jo + 3] = spec.object_start_position
+        d.qpos[jo + 3] = 1.0
+        mujoco.mj_forward(m, d)
+        rng = np.random.default_rng(seed)
+        target = g0.copy()
+        for _ in range(spec.episode_steps):
+            grip = d.site("grip").xpos.copy()
+            target = np.clip(np.clip(target + spec.action_scale * rng.uniform(-1, 1, 3), spec.workspace_low,
+                                     spec.workspace_high), grip - spec.max_lead, grip + spec.max_lead)
+            target[2] = g0[2]
+            d.ctrl[:3] = target - g0
+            d.ctrl[3:] = scene.FINGER_CLOSED
+            mujoco.mj_step(m, d, spec.substeps)
+            worst = max(worst, float(d.qpos[jo + 2]) - spec.object_start_position[2])
+            assert d.qpos[jo + 2] > -0.01  # pushed off the table, it lands on the floor
+    assert worst < 0.03, f"{name}: the cube was thrown {worst:.3f} m up"

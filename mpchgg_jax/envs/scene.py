@@ -14,7 +14,7 @@ Physics choices (why):
 - Obstacles are mocap bodies, their poses written every substep. Contacts see them as moving
   walls without a velocity, which is what a kinematic obstacle is to the cube.
 - Only the contact pairs that matter are generated (explicit ``<pair>``; every geom has
-  contype = conaffinity = 0): object–table, object–pads, object–palm and every obstacle against
+  contype = conaffinity = 0): object–table, object–floor, object–pads, object–palm and every obstacle against
   object, pads and palm. MJX's contact arrays then have a small fixed size.
 - Boxes only: MJX has no cylinder–box collision.
 """
@@ -43,8 +43,13 @@ HAND_KP = 6000.0  # N/m
 HAND_KV = 280.0  # N·s/m (about critical for hand + cube)
 HAND_FORCE = 100.0  # N per axis: about 30 m/s² with the cube, the MPC model's a_max
 PAD_FRICTION = 2.0
-SOLREF = "0.004 1"  # stiff contacts: a short time constant limits creep of the friction grasp
-SOLIMP = "0.95 0.99 0.001"
+# Contact softness. The pad–cube pairs of a held cube are stiff (a short time constant limits the
+# creep of the friction grasp); everything else keeps MuJoCo's default time constant, since stiff
+# pad contacts launched a pushed cube out of the scene in about 1 in 5 random-action episodes.
+SOLREF_GRIP = "0.004 1"
+SOLIMP_GRIP = "0.95 0.99 0.001"
+SOLREF = "0.02 1"
+SOLIMP = "0.9 0.95 0.001"
 TABLE_FRICTION = 0.5
 OBJECT_FRICTION = 1.0
 
@@ -66,9 +71,11 @@ def build_mjcf(spec: T.TaskSpec) -> str:
     pad_pairs = []
     for other in ("object",):
         for pad in ("pad_l", "pad_r"):
-            pad_pairs.append(f'    <pair geom1="{pad}" geom2="{other}" condim="4" '
+            stiff = f' solref="{SOLREF_GRIP}" solimp="{SOLIMP_GRIP}"' if spec.held else ""
+            pad_pairs.append(f'    <pair geom1="{pad}" geom2="{other}" condim="4"{stiff} '
                              f'friction="{PAD_FRICTION} {PAD_FRICTION} 0.01 0.0001 0.0001"/>')
     pairs = [f'    <pair geom1="object" geom2="table" condim="3" friction="{TABLE_FRICTION} {TABLE_FRICTION} 0.005 0.0001 0.0001"/>',
+             '    <pair geom1="object" geom2="floor" condim="3"/>',  # a cube pushed off the table lands
              '    <pair geom1="object" geom2="palm" condim="3"/>', *pad_pairs]
     for ob in spec.obstacles:
         for other in ("object", "pad_l", "pad_r", "palm"):
