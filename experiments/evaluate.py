@@ -15,7 +15,6 @@ replaced by the task name (':' → '-').
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import sys
 import time
@@ -158,12 +157,9 @@ def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv, description=__doc__)
     from mpchgg_jax import report as R  # noqa: PLC0415
     results, episodes = evaluate(args)
-    paths = R.write_report(args.out, results, episodes if args.figures else None) if args.figures else None
-    if paths is None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps(R._clean(results), indent=1, allow_nan=False))
+    paths = R.write_report(args.out, results, episodes, figures=args.figures)
     print(R.markdown_table(results))
-    print(f"wrote {args.out}/results.json, results.md" + (f" and {len(paths['figures'])} figures" if paths else ""))
+    print(f"wrote {paths['json']}, {paths['markdown'].name} and {len(paths['figures'])} figures")
     return results
 
 

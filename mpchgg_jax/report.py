@@ -197,21 +197,22 @@ def pick_episode(record) -> int:
 
 
 def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120,
-                 extra_figures=(), notes: str = "") -> dict:
+                 extra_figures=(), notes: str = "", figures: bool = True) -> dict:
     """Write results.json, results.md, success_<task>[_cv].png and episode_<task>.png into ``folder``.
 
     ``episodes``: task -> (spec, EpisodeRecord, title) of an MPC(-HGG) run to draw like Fig. 7.
-    ``extra_figures``: image files copied into ``folder`` and linked; ``notes``: markdown appended.
+    ``extra_figures``: image files copied into ``folder`` and linked; ``notes``: markdown appended;
+    ``figures=False``: the JSON and the table only.
     Returns {"json", "markdown", "figures": [...]} paths.
     """
     import shutil  # noqa: PLC0415
     import matplotlib.pyplot as plt  # noqa: PLC0415
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    figures = []
+    draw, figures = figures, []
     predictors = sorted({e["predictor"] for e in results["entries"] if e["predictor"]})
     variants = sorted({e.get("variant", "") for e in results["entries"]})
-    for pred in predictors or ["true"]:
+    for pred in (predictors or ["true"]) if draw else []:
         for var in variants:
             for task, fig in success_figures(results, pred, var).items():
                 suffix = ("" if pred == "true" else "_cv") + (f"_{var}" if var else "")
@@ -219,7 +220,7 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
                 fig.savefig(path, dpi=dpi, bbox_inches="tight")
                 plt.close(fig)
                 figures.append(path)
-    for task, (spec, record, title) in (episodes or {}).items():
+    for task, (spec, record, title) in (episodes or {} if draw else {}).items():
         ep = pick_episode(record)
         fig = episode_figure(spec, record, ep, title=f"{title} (episode {ep})")
         path = folder / f"episode_{task}.png".replace(":", "-")
