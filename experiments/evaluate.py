@@ -7,7 +7,8 @@
 All methods run on the same physical clock (2.4 s): HGG at 25 Hz (60 steps, delta actions), MPC and
 MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes from the same keys for
 every method (paired comparison) and runs them as one vmapped batch. Every tolerance N is scored
-from the same rollouts. The MPC methods run with each ``--predictor``; HGG has no predictor.
+from the same rollouts. MPC and MPC-HGG with both predictors share one compiled rollout (the choice
+is data), so a task compiles twice: HGG and the MPC family. The MPC methods run with each ``--predictor``; HGG has no predictor.
 ``--checkpoint`` is a policy export or a run folder holding best_policy/; ``{task}`` in it is
 replaced by the task name (':' → '-').
 """
@@ -112,35 +113,48 @@ def evaluate(args: Args) -> tuple[dict, dict]:
     for task in tasks:
         t_task = time.perf_counter()
         figure_rec = None
-        for method in args.methods:
-            env = P.make_eval_env(task, method, clock_s=args.clock_s, physics=args.physics)
-            for pred in (["true"] if method == "hgg" else list(args.predictor)):
-                policy = P.make_policy(method, env.spec, planner=planners.get(task), predictor=pred,
-                                       control_dt=env.spec.control_dt)
+        # HGG runs alone at 25 Hz; the MPC methods share one compiled runner at 100 Hz (MPCMode as data).
+        jobs = [("hgg", "true")] if "hgg" in args.methods else []
+        jobs += [(m, p) for m in ("mpc", "mpc_hgg") if m in args.methods for p in args.predictor]
+        runners = {}
+        for method, pred in jobs:
+            group = "hgg" if method == "hgg" else "mpc"
+            if group not in runners:
+                env = P.make_eval_env(task, method, clock_s=args.clock_s, physics=args.physics)
+                if group == "hgg":
+                    policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
+                else:
+                    policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt)
                 run = P.make_episode_runner(env, policy, args.episodes)
-                summaries, t0 = [], time.perf_counter()
-                compiled = run.lower(jax.random.key(0)).compile()
-                t_compile = time.perf_counter() - t0
+                options = None if group == "hgg" else P.mpc_mode(method, pred)
                 t0 = time.perf_counter()
-                for r in range(args.runs):
-                    rec = jax.block_until_ready(compiled(jax.random.fold_in(jax.random.key(args.seed), r)))
-                    summaries.append(E.summarise_record(rec, args.tolerances, env.spec.control_dt,
-                                                        uses_mpc=method != "hgg"))
-                    if r == 0 and pred == "true" and method in ("mpc", "mpc_hgg") and \
-                            (figure_rec is None or method == "mpc_hgg"):
-                        # Keep only a few episodes for the picture.
-                        figure_rec = (env.spec, jax.tree.map(lambda x: x[: min(16, args.episodes)], rec),
-                                      f"{R.METHOD_NAMES[method]} on {task}")
-                t_run = time.perf_counter() - t0
-                extra = {"compile_s": t_compile, "run_s": t_run, "steps": env.spec.episode_steps,
-                         "control_dt": env.spec.control_dt}
-                entries.append(R.make_entry(task, method, pred, summaries, variant=args.variant, extra=extra))
-                m = entries[-1]["mean"]
-                print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
-                      + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
-                      + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
-                      + f"  ttg {m['time_to_goal']:.2f}s  [compile {t_compile:.1f}s, {args.runs}×{args.episodes} eps "
-                      f"{t_run:.1f}s]", flush=True)
+                compiled = run.lower(jax.random.key(0), options).compile()
+                runners[group] = (env, compiled, time.perf_counter() - t0)
+                t_compile = runners[group][2]
+            else:
+                t_compile = 0.0
+            env, compiled, _ = runners[group]
+            options = None if group == "hgg" else P.mpc_mode(method, pred)
+            summaries, t0 = [], time.perf_counter()
+            for r in range(args.runs):
+                rec = jax.block_until_ready(compiled(jax.random.fold_in(jax.random.key(args.seed), r), options))
+                summaries.append(E.summarise_record(rec, args.tolerances, env.spec.control_dt,
+                                                    uses_mpc=method != "hgg"))
+                if r == 0 and pred == "true" and method in ("mpc", "mpc_hgg") and \
+                        (figure_rec is None or method == "mpc_hgg"):
+                    # Keep only a few episodes for the picture.
+                    figure_rec = (env.spec, jax.tree.map(lambda x: x[: min(16, args.episodes)], rec),
+                                  f"{R.METHOD_NAMES[method]} on {task}")
+            t_run = time.perf_counter() - t0
+            extra = {"compile_s": t_compile, "run_s": t_run, "steps": env.spec.episode_steps,
+                     "control_dt": env.spec.control_dt}
+            entries.append(R.make_entry(task, method, pred, summaries, variant=args.variant, extra=extra))
+            m = entries[-1]["mean"]
+            print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
+                  + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
+                  + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
+                  + f"  ttg {m['time_to_goal']:.2f}s  [compile {t_compile:.1f}s, {args.runs}×{args.episodes} eps "
+                  f"{t_run:.1f}s]", flush=True)
         if figure_rec is not None:
             episodes[task] = figure_rec
         timing[task] = time.perf_counter() - t_task

@@ -36,6 +36,7 @@ from mpchgg_jax import mpc
 from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec
 from mpchgg_jax.evaluation import PAPER_CLOCK_S, steps_for_clock
 from mpchgg_jax.mpc import prediction
+from mpchgg_jax.mpc.actor import subgoal_from_action
 
 METHODS = ("hgg", "mpc", "mpc_hgg")
 """The evaluated methods (SPEC §7)."""
@@ -74,7 +75,7 @@ class Policy(NamedTuple):
     control_dt: float  # s per control step it is meant to run at
     horizon: int  # H of the MPC (for the record shapes)
     actor_config: mpc.ActorConfig | None
-    init: Callable[[], Any]
+    init: Callable[..., Any]  # init(options=None) -> carry of one env
     step: Callable[[Any, Any], tuple[jax.Array, Any, PolicyInfo]]
 
 
@@ -120,7 +121,7 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} has {O}")
 
     if method == "hgg":
-        def init():
+        def init(options=None):
             return jnp.zeros((), jnp.int32)
 
         def step(carry, env_state):
@@ -136,7 +137,7 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         return Policy(method=method, predictor=predictor, action_mode="delta", control_dt=float(control_dt),
                       horizon=H, actor_config=None, init=init, step=step)
 
-    def init():
+    def init(options=None):
         return mpc.init_state(actor_config)
 
     def step(carry: mpc.ActorState, env_state):
@@ -154,6 +155,71 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         return action, carry, info
 
     return Policy(method=method, predictor=predictor, action_mode="position", control_dt=float(control_dt),
+                  horizon=H, actor_config=actor_config, init=init, step=step)
+
+
+@struct.dataclass
+class MPCMode:
+    """Which MPC method a :func:`make_mpc_family` policy runs (data, so one compile serves all four)."""
+
+    use_planner: jax.Array  # () bool: MPC-HGG (sub-goals from the planner) or MPC toward the final goal
+    constant_velocity: jax.Array  # () bool: constant-velocity predictor or the true obstacle motion
+
+
+def mpc_mode(method: str, predictor: str) -> MPCMode:
+    """The :class:`MPCMode` of ('mpc' | 'mpc_hgg', 'true' | 'constant_velocity')."""
+    if method not in ("mpc", "mpc_hgg") or predictor not in PREDICTORS:
+        raise ValueError(f"mpc_mode needs method 'mpc'/'mpc_hgg' and predictor in {PREDICTORS}, got "
+                         f"{method!r}, {predictor!r}")
+    return MPCMode(use_planner=jnp.asarray(method == "mpc_hgg"),
+                   constant_velocity=jnp.asarray(predictor == "constant_velocity"))
+
+
+@struct.dataclass
+class FamilyCarry:
+    actor: mpc.ActorState
+    mode: MPCMode
+
+
+def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_dt: float = 1.0 / MPC_RATE_HZ,
+                    actor_config: mpc.ActorConfig | None = None) -> Policy:
+    """MPC and MPC-HGG with either predictor as **one** policy, the choice an :class:`MPCMode` given to
+    ``init(mode)``: the same computation as :func:`make_policy` ('mpc' / 'mpc_hgg'), compiled once.
+
+    Both predictions are computed and one is selected; without a planner ``use_planner`` must be False.
+    """
+    if actor_config is None:
+        actor_config = default_actor_config(spec, control_dt)
+    H, O = actor_config.mpc.horizon, spec.num_obstacles
+    if actor_config.mpc.num_obstacles != O:
+        raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} has {O}")
+
+    def init(mode: MPCMode | None = None):
+        mode = mpc_mode("mpc_hgg" if planner is not None else "mpc", "true") if mode is None else mode
+        return FamilyCarry(actor=mpc.init_state(actor_config), mode=mode)
+
+    def step(carry: FamilyCarry, env_state):
+        obs, goal = env_state.obs.observation, env_state.obs.desired_goal
+        mode = carry.mode
+        c_true, h_true = predict_obstacles(env_state, actor_config.mpc, "true")
+        c_cv, h_cv = predict_obstacles(env_state, actor_config.mpc, "constant_velocity")
+        centers = jnp.where(mode.constant_velocity, c_cv, c_true)
+        half = jnp.where(mode.constant_velocity, h_cv, h_true)
+        if planner is None:
+            rl = jnp.zeros((4,), jnp.float32)
+            use = jnp.zeros((), bool)
+        else:
+            rl = jnp.where(mode.use_planner, jnp.clip(planner(obs, goal), -1.0, 1.0), 0.0).astype(jnp.float32)
+            use = mode.use_planner
+        sub = jnp.where(use, subgoal_from_action(obs[0:3], goal, rl, actor_config), goal)
+        finger = jnp.where(use, rl[3], 0.0).astype(jnp.float32)
+        action, actor, ai = mpc.step_to_subgoal(carry.actor, obs, sub, finger, centers, half, actor_config)
+        info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
+                          decelerate=ai.decelerate, since_feasible=actor.since_feasible,
+                          plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
+        return action, FamilyCarry(actor=actor, mode=mode), info
+
+    return Policy(method="mpc_family", predictor="mode", action_mode="position", control_dt=float(control_dt),
                   horizon=H, actor_config=actor_config, init=init, step=step)
 
 
@@ -221,8 +287,9 @@ def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
 
 
 def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int | None = None):
-    """``run(key) -> EpisodeRecord``: E episodes reset from ``key``, one jitted vmapped scan.
+    """``run(key, options=None) -> EpisodeRecord``: E episodes reset from ``key``, one jitted vmapped scan.
 
+    ``options`` goes to ``policy.init`` (the :class:`MPCMode` of a :func:`make_mpc_family` policy).
     The env must be on the policy's control rate and action mode (see :func:`make_eval_env`).
     """
     if getattr(env, "action_mode", policy.action_mode) != policy.action_mode:
@@ -237,9 +304,9 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     physics = getattr(env, "physics", None)
     qpos = (lambda s: None) if physics is None else jax.vmap(lambda s: physics.qpos(s.data))
 
-    def run(key: jax.Array) -> EpisodeRecord:
+    def run(key: jax.Array, options=None) -> EpisodeRecord:
         states = jax.vmap(env.reset)(jax.random.split(key, E))
-        carry = jax.vmap(lambda _: policy.init())(jnp.arange(E))
+        carry = jax.vmap(lambda _: policy.init(options))(jnp.arange(E))
 
         def body(c, _):
             s, pc = c
@@ -322,6 +389,7 @@ def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...
     return functools.partial(ddpg.policy_action, ddpg.init(key).policy)
 
 
-__all__ = ["METHODS", "PREDICTORS", "Policy", "PolicyInfo", "EpisodeRecord", "make_policy", "make_eval_env",
+__all__ = ["METHODS", "PREDICTORS", "Policy", "PolicyInfo", "EpisodeRecord", "MPCMode", "make_policy",
+           "make_mpc_family", "mpc_mode", "make_eval_env",
            "make_episode_runner", "method_env_overrides", "load_planner", "random_planner", "default_actor_config",
            "predict_obstacles", "resolve_policy_dir", "checkpoint_task"]

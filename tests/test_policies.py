@@ -39,11 +39,30 @@ def planner(planner_dir):
 
 
 @pytest.fixture(scope="module")
-def mpc_hgg_run(planner):
+def family(planner):
+    """MPC and MPC-HGG with both predictors: one compiled runner, the method chosen by MPCMode."""
     env = P.make_eval_env(TASK, "mpc_hgg")
-    policy = P.make_policy("mpc_hgg", env.spec, planner=planner, predictor="true")
-    rec = P.make_episode_runner(env, policy, E, T)(jax.random.key(3))
-    return env, policy, jax.device_get(rec)
+    policy = P.make_mpc_family(env.spec, planner=planner)
+    return env, policy, P.make_episode_runner(env, policy, E, T)
+
+
+@pytest.fixture(scope="module")
+def mpc_hgg_run(family):
+    env, policy, run = family
+    return env, policy, jax.device_get(run(jax.random.key(3), P.mpc_mode("mpc_hgg", "true")))
+
+
+def test_family_equals_the_single_method_policy(family, planner):
+    env, _, run = family
+    key = jax.random.key(5)
+    mixed = jax.device_get(run(key, P.mpc_mode("mpc", "constant_velocity")))
+    single = P.make_policy("mpc", env.spec, predictor="constant_velocity")
+    alone = jax.device_get(P.make_episode_runner(env, single, E, T)(key))
+    np.testing.assert_allclose(mixed.action, alone.action, atol=1e-5)
+    np.testing.assert_array_equal(mixed.feasible, alone.feasible)
+    np.testing.assert_allclose(mixed.predicted, alone.predicted, atol=1e-6)
+    np.testing.assert_array_equal(mixed.rl_action, 0)
+    np.testing.assert_allclose(mixed.subgoal, np.broadcast_to(mixed.goal[:, None], mixed.subgoal.shape))
 
 
 def test_same_clock_envs():
