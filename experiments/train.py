@@ -59,10 +59,11 @@ PRESETS = {
                    train=TrainConfig(num_envs=50, batch_size=256, utd=102.4, num_cycles=400,
                                      warmup_steps=10_000, eval_every=20, eval_episodes=100,
                                      checkpoint_every=20, replay=ReplayConfig(size=500_000)))),
-    "gpu": ("Many envs, large batches, low UTD (one GPU): 2048 envs, batch 4096, UTD 4.",
+    "gpu": ("Many envs, large batches (one GPU): 1024 envs, batch 4096, UTD 32, 20 cycles (1M steps). "
+            "Push on an H100: test success 0.94 at 717k steps (131 s), 0.99 at 1M (183 s with compile).",
             Args(task="Push", physics="mjx",
-                 train=TrainConfig(num_envs=2048, batch_size=4096, utd=4.0, num_cycles=10,
-                                   warmup_steps=10_000, eval_every=1, eval_episodes=100, checkpoint_every=5,
+                 train=TrainConfig(num_envs=1024, batch_size=4096, utd=32.0, num_cycles=20,
+                                   warmup_steps=10_000, eval_every=2, eval_episodes=100, checkpoint_every=5,
                                    replay=ReplayConfig(size=1_000_000, min_cycles=5),
                                    ddpg=DDPGConfig()))),
 }
