@@ -3,13 +3,17 @@
 MJX is compiled once, through the session fixture ``square_env`` of conftest.py (shared with the
 env tests); everything native compiles in about a second.
 
-Tolerances found (DynamicSquareObstacles, 25 Hz, MJX float32 vs C float64, batch 8):
-- one control step (20 substeps) from the same state: positions within 2e-4 m, velocities within
-  5e-3 m/s (measured ≤ 1e-4 m and ≤ 2e-3 m/s);
-- a 50-step episode of moderate random actions without collisions: positions within 2e-3 m,
-  velocities within 3e-2 m/s (measured ≤ 8e-4 m and ≤ 1e-2 m/s);
-- obstacle observations, goals, rewards and step counters identical;
-- collisions: the first colliding step of each env identical when driven into the rows.
+Tolerances found (DynamicSquareObstacles, 25 Hz, MJX float32 vs C float64, batch 8, random
+actions of half scale; `pytest -s` prints the measured values):
+- one control step (20 substeps) from the same state: positions within 5e-4 m, velocities within
+  1e-2 m/s (measured 3.1e-4 m, 5.3e-3 m/s). The gap is MJX against C MuJoCo, not the bridge: the
+  native step equals a plain ``mj_step`` loop to float32 rounding (7e-8 m); MJX differs most when
+  a hand servo saturates its force limit (up to 1.1e-3 m in one step at a = −0.8);
+- a 50-step episode clear of the obstacles: positions within 2e-3 m, velocities within 3e-2 m/s
+  (measured 8.3e-4 m, 1.1e-2 m/s);
+- obstacle observations, goals, rewards, step counters and times identical;
+- collisions: the first colliding step of each env identical when driven into the rows;
+- scripted carry controller (slow test): success 0.969 on both over 64 episodes.
 """
 
 from __future__ import annotations
