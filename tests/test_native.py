@@ -7,8 +7,8 @@ Tolerances found (DynamicSquareObstacles, 25 Hz, MJX float32 vs C float64, batch
 actions of half scale; `pytest -s` prints the measured values):
 - one control step (20 substeps) from the same state: positions within 5e-4 m, velocities within
   1e-2 m/s (measured 3.1e-4 m, 5.3e-3 m/s). The gap is MJX against C MuJoCo, not the bridge: the
-  native step equals a plain ``mj_step`` loop to float32 rounding (7e-8 m); MJX differs most when
-  a hand servo saturates its force limit (up to 1.1e-3 m in one step at a = −0.8);
+  native rollout equals a plain ``mj_step`` loop bit for bit (tested); the largest MJX gap seen
+  was 1.1e-3 m in one step at a = −0.8, where the hand servo saturates its force limit;
 - a 50-step episode clear of the obstacles: positions within 2e-3 m, velocities within 3e-2 m/s
   (measured 8.3e-4 m, 1.1e-2 m/s);
 - obstacle observations, goals, rewards, step counters and times identical;
@@ -158,8 +158,9 @@ def test_collision_sensor_agrees_with_contacts():
     np.testing.assert_array_equal(flags, np.asarray(ref))
 
 
-def test_rebuilt_warm_start_matches_c_mujoco(nat, episodes):
-    """The carried warm start equals qacc_warmstart of a plain C loop after the same substeps."""
+def test_rebuilt_warm_start_matches_c_mujoco(nat):
+    """The rollout equals a plain C loop bit for bit; the rebuilt warm start equals its
+    qacc_warmstart to round-off."""
     ph = nat.env.physics
     m, d = ph.model, mujoco.MjData(ph.model)
     rng = np.random.default_rng(0)
@@ -168,10 +169,13 @@ def test_rebuilt_warm_start_matches_c_mujoco(nat, episodes):
     mocap = np.tile(d.mocap_pos, (20, 1, 1))
     ctrl = np.r_[rng.uniform(-0.05, 0.05, 3), 0.019, 0.019]
     control = np.concatenate([np.tile(ctrl, (20, 1)), mocap.reshape(20, -1)], 1)[None]
-    _, sens = ph.rollout(state[None], np.zeros((1, m.nv)), control)
+    states, sens = ph.rollout(state[None], np.zeros((1, m.nv)), control)
     for t in range(20):
         d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
+    loop = np.empty(ph.layout.nstate)
+    mujoco.mj_getState(m, d, loop, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    np.testing.assert_array_equal(states[0, -1], loop)
     rebuilt = ph._warmstart(sens[:, -1])[0]
     np.testing.assert_allclose(rebuilt, d.qacc_warmstart, rtol=1e-9, atol=1e-9)
 
