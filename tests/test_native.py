@@ -178,6 +178,13 @@ def test_rebuilt_warm_start_matches_c_mujoco(nat):
     np.testing.assert_array_equal(states[0, -1], loop)
     rebuilt = ph._warmstart(sens[:, -1])[0]
     np.testing.assert_allclose(rebuilt, d.qacc_warmstart, rtol=1e-9, atol=1e-9)
+    # A tumbling, rotated cube: the body-frame angular part of the free joint.
+    adr = m.joint("object").qposadr[0]
+    q = rng.normal(size=4)
+    d.qpos[adr + 3:adr + 7] = q / np.linalg.norm(q)
+    d.qvel[:] = rng.normal(0, 1.0, m.nv)
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(ph._warmstart(d.sensordata[None])[0], d.qacc, rtol=1e-9, atol=1e-9)
 
 
 def test_one_host_call_per_batched_step_and_thread_count_invariance(nat):

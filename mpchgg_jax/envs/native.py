@@ -224,14 +224,11 @@ def build_native_model(mjcf: str, obstacle_geoms) -> tuple[mujoco.MjModel, _Layo
     return model, _Layout(model, obstacle_sensors, lin, ang, quat), plan
 
 
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """(B, 4) unit quaternions (w, x, y, z) → (B, 3, 3) rotation matrices."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rᵀ v for (B, 4) unit quaternions q (w, x, y, z) and (B, 3) vectors v (world → body)."""
+    w, u = q[:, :1], -q[:, 1:]  # the conjugate rotates by Rᵀ
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
 
 
 class _WarmStart:
@@ -260,10 +257,9 @@ class _WarmStart:
         qacc = np.zeros((sens.shape[0], self.nv))
         for kind, b, parent, dofs, pinv in self.terms:
             if kind == "free":
-                rot = _quat_to_mat(sens[:, L.quat[b]:L.quat[b] + 4])
-                ang_world = sens[:, L.ang[b]:L.ang[b] + 3]
+                # Free joint: world linear acceleration, body-frame angular acceleration.
                 qacc[:, dofs[:3]] = lin(b) - self.g_offset
-                qacc[:, dofs[3:]] = np.einsum("bji,bj->bi", rot, ang_world)
+                qacc[:, dofs[3:]] = _rotate_inverse(sens[:, L.quat[b]:L.quat[b] + 4], sens[:, L.ang[b]:L.ang[b] + 3])
             else:
                 rel = lin(b) - (lin(parent) if parent > 0 else self.g_offset)
                 qacc[:, dofs] = rel @ pinv.T
@@ -317,9 +313,14 @@ class NativePhysics:
             pool.close()
 
     def _check_warmstart(self) -> bool:
+        """Does the rebuilt warm start equal qacc on a state with rotation and velocity?"""
         m, d = self.model, mujoco.MjData(self.model)
         rng = np.random.default_rng(0)
         mujoco.mj_resetData(m, d)
+        for j in range(m.njnt):  # rotated free bodies exercise the body-frame conversion
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                q = rng.normal(size=4)
+                d.qpos[m.jnt_qposadr[j] + 3:m.jnt_qposadr[j] + 7] = q / np.linalg.norm(q)
         d.qvel[:] = rng.normal(0, 0.3, m.nv)
         d.ctrl[:] = rng.uniform(m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]) \
             if np.all(m.actuator_ctrllimited) else rng.normal(0, 0.05, m.nu)
