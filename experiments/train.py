@@ -50,10 +50,11 @@ class Args:
 
 
 PRESETS = {
-    "cpu": ("Small CPU default (the README's main job): 8 envs, UTD 8, 200 cycles.",
-            Args(task="Push", train=TrainConfig(num_envs=8, batch_size=256, utd=8.0, num_cycles=200,
-                                                 warmup_steps=4000, eval_every=10, eval_episodes=50,
-                                                 checkpoint_every=20, replay=ReplayConfig(size=200_000)))),
+    "cpu": ("Small CPU default (the README's main job): Push, 32 envs, batch 1024, UTD 32, 150 cycles (240k "
+            "steps). On the 2-core CPU (native physics): test success 0.78 at 160k steps (4 min), 0.98 at 192k.",
+            Args(task="Push", train=TrainConfig(num_envs=32, batch_size=1024, utd=32.0, num_cycles=150,
+                                                 warmup_steps=5000, eval_every=10, eval_episodes=50,
+                                                 checkpoint_every=10, replay=ReplayConfig(size=200_000)))),
     "paper": ("The original's schedule: 50 episodes per cycle, 400 cycles (1M steps), UTD ≈ 102, batch 256.",
               Args(task="DynamicSquareObstacles",
                    train=TrainConfig(num_envs=50, batch_size=256, utd=102.4, num_cycles=400,
