@@ -1,9 +1,10 @@
-"""Train the MPC-HGG planner's learner (DDPG + HER) on a task.
+"""Train the MPC-HGG planner's learner (DDPG + HER, with HGG goal selection by --algo hgg) on a task.
 
     python experiments/train.py                          # the small CPU default (Push)
     python experiments/train.py paper --task DynamicSquareObstacles --seed 1
     python experiments/train.py cpu --task Point --num-envs 16 --num-cycles 30 --out runs
     python experiments/train.py cpu --resume --out runs  # continue the run folder out/<task>-s<seed>
+    python experiments/train.py gpu --task DynamicSquareObstacles --algo hgg --hgg.c 3 --hgg.lipschitz 5
 
 The run folder holds config.json, metrics.jsonl/.csv, tb/ (TensorBoard), checkpoints/ (full state,
 for --resume), best_policy/ (best test success) and final_policy/.
@@ -21,6 +22,7 @@ from typing import Annotated, Literal
 import tyro
 
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.goals import HGGConfig
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -45,6 +47,11 @@ class Args:
     """Override the task's episode length T, control steps."""
     progress: bool = True
     """Show a progress bar."""
+    algo: Literal["her", "hgg"] = "her"
+    """'her': episodes use the task's goals; 'hgg': HGG picks intermediate goals and initial states
+    each cycle by bipartite matching against the achieved-trajectory pool (paper Algorithm 1)."""
+    hgg: HGGConfig = HGGConfig()
+    """HGG settings (used with --algo hgg); max_dist defaults to the task's."""
     train: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()
     """Learner and schedule."""
 
@@ -92,16 +99,20 @@ def main(argv: list[str] | None = None) -> Path:
     from mpchgg_jax.training import make_train, summarise, train
 
     env = make_task_env(args)
-    trainer = make_train(env, args.train)
+    hook = None
+    if args.algo == "hgg":
+        from mpchgg_jax.goals.hook import hgg_goal_hook
+        hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
+    trainer = make_train(env, args.train, goal_hook=hook)
     run_dir = args.out / (args.run_name or f"{args.task.replace(':', '-')}-s{args.seed}")
     print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
           f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
-          f"buffer {trainer.capacity_episodes} episodes; device {jax.devices()[0].device_kind}; run {run_dir}")
+          f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
     t0 = time.perf_counter()
     _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
-                    progress=args.progress, meta={"task": args.task, "seed": args.seed})
+                    progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo})
     print(summarise(rows))
     print(f"done in {time.perf_counter() - t0:.1f}s: {run_dir}")
     return run_dir

@@ -298,3 +298,21 @@ def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(tmp_path):
     for name in ("final_policy/policy.msgpack", "best_policy/policy.msgpack"):
         assert (tmp_path / "clean" / name).read_bytes() == (tmp_path / "killed" / name).read_bytes(), name
     assert _rows(tmp_path / "clean") == _rows(tmp_path / "killed")
+
+
+def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
+    """experiments/train.py --algo hgg: the HGG hook runs in the cycle and its metrics are logged."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import train as train_cli
+
+    run = train_cli.main(["cpu", "--task", "Point", "--algo", "hgg", "--episode-steps", "10", "--num-envs", "8",
+                          "--batch-size", "64", "--utd", "2", "--num-cycles", "3", "--eval-every", "3",
+                          "--eval-episodes", "8", "--warmup-steps", "0", "--ddpg.hidden", "32", "32",
+                          "--hgg.pool-size", "16", "--hgg.num-targets", "4", "--no-progress", "--out", str(tmp_path)])
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 and all("goal_distance" in r and "goal_pool_count" in r for r in rows)
+    assert rows[0].get("goal_num_fallback", 4) == 4  # the empty pool falls back for every target

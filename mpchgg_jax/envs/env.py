@@ -19,6 +19,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from flax import struct
 
@@ -86,14 +87,15 @@ class Env:
         self.spec = spec
         self.action_mode = action_mode
         self.eta = float(eta)
-        self.mj_model = scene.build_model(spec)
+        self.mjcf = scene.build_mjcf(spec)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         names = [o.name for o in spec.obstacles]
         if physics == "auto":
             physics = "native" if jax.default_backend() == "cpu" and _native_available() else "mjx"
         self.physics_name = physics
         if physics == "native":
             from mpchgg_jax.envs.native import NativePhysics  # noqa: PLC0415
-            self.physics = NativePhysics(self.mj_model, names, num_threads=num_threads)
+            self.physics = NativePhysics(self.mj_model, names, num_threads=num_threads, mjcf=self.mjcf)
         else:
             self.physics = MjxPhysics(self.mj_model, names)
         m = self.mj_model
