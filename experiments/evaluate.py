@@ -47,6 +47,9 @@ class Args:
     """Planner: a policy export folder, or a run folder with best_policy/; '{task}' is filled in."""
     variant: str = ""
     """Label of the planner in the table (e.g. 'eta=-4')."""
+    no_plan: Literal["decelerate", "soft"] = "decelerate"
+    """Infeasible solve and no feasible plan step left: 'decelerate' (Algorithm 2) or 'soft' (an
+    option beyond the paper: play the slack-minimising plan's first step)."""
     clock_s: float = 2.4
     """Episode length in seconds for every method."""
     physics: Literal["auto", "mjx", "native"] = "auto"
@@ -124,7 +127,8 @@ def evaluate(args: Args) -> tuple[dict, dict]:
                 if group == "hgg":
                     policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
                 else:
-                    policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt)
+                    policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
+                                               no_plan=args.no_plan)
                 run = P.make_episode_runner(env, policy, args.episodes)
                 options = None if group == "hgg" else P.mpc_mode(method, pred)
                 t0 = time.perf_counter()
@@ -160,7 +164,7 @@ def evaluate(args: Args) -> tuple[dict, dict]:
         timing[task] = time.perf_counter() - t_task
     meta = {"clock_s": args.clock_s, "episodes": args.episodes, "runs": args.runs, "seed": args.seed,
             "checkpoint": args.checkpoint, "variant": args.variant, "methods": list(args.methods),
-            "predictors": list(args.predictor), "physics": args.physics, "task_wall_s": timing,
+            "predictors": list(args.predictor), "no_plan": args.no_plan, "physics": args.physics, "task_wall_s": timing,
             "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
             "jax": jax.__version__, "mujoco": mujoco.__version__, "python": platform.python_version(),
             "argv": sys.argv[1:]}

@@ -94,7 +94,8 @@ def predict_obstacles(env_state, config: mpc.MPCConfig, predictor: str) -> tuple
 
 
 def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, predictor: str = "true",
-                control_dt: float | None = None, actor_config: mpc.ActorConfig | None = None) -> Policy:
+                control_dt: float | None = None, actor_config: mpc.ActorConfig | None = None,
+                no_plan: str = "decelerate") -> Policy:
     """One of :data:`METHODS` as a :class:`Policy` on one env.
 
     Args:
@@ -104,7 +105,10 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
       predictor: 'true' or 'constant_velocity' (MPC methods).
       control_dt: s per control step; default 1/25 for hgg, 1/100 for the MPC methods.
       actor_config: the MPC actor; default :func:`default_actor_config` at ``control_dt``.
+      no_plan: :data:`NO_PLAN_RULES` ('decelerate' is Algorithm 2).
     """
+    if no_plan not in NO_PLAN_RULES:
+        raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {no_plan!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if predictor not in PREDICTORS:
@@ -149,6 +153,7 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         else:
             rl = jnp.clip(planner(obs, goal), -1.0, 1.0).astype(jnp.float32)
             action, carry, ai = mpc.step(carry, obs, goal, rl, centers, half, actor_config)
+        action = _no_plan_action(action, ai, actor_config, no_plan)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=carry.since_feasible,
                           plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
@@ -156,6 +161,25 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
 
     return Policy(method=method, predictor=predictor, action_mode="position", control_dt=float(control_dt),
                   horizon=H, actor_config=actor_config, init=init, step=step)
+
+
+NO_PLAN_RULES = ("decelerate", "soft")
+"""What the actor plays when the solve is infeasible and no step of a feasible plan is left:
+'decelerate' (Algorithm 2: command the current position) or 'soft' (an option, not the paper's rule:
+the first step of this step's slack-minimising plan, so that a gripper caught inside a keep-out
+region moves out instead of standing in the way of the obstacle)."""
+
+
+def _no_plan_action(action: jax.Array, ai, config: mpc.ActorConfig, rule: str) -> jax.Array:
+    if rule == "decelerate":
+        return action
+    if rule != "soft":
+        raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {rule!r}")
+    sol = ai.solution
+    soft = jnp.clip(sol.positions[0] + config.lead * sol.velocities[0], jnp.asarray(config.mpc.workspace_low),
+                    jnp.asarray(config.mpc.workspace_high))
+    use = ai.decelerate & jnp.all(jnp.isfinite(soft))
+    return jnp.where(use, jnp.concatenate([soft.astype(action.dtype), action[3:]]), action)
 
 
 @struct.dataclass
@@ -182,12 +206,14 @@ class FamilyCarry:
 
 
 def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_dt: float = 1.0 / MPC_RATE_HZ,
-                    actor_config: mpc.ActorConfig | None = None) -> Policy:
+                    actor_config: mpc.ActorConfig | None = None, no_plan: str = "decelerate") -> Policy:
     """MPC and MPC-HGG with either predictor as **one** policy, the choice an :class:`MPCMode` given to
     ``init(mode)``: the same computation as :func:`make_policy` ('mpc' / 'mpc_hgg'), compiled once.
 
     Both predictions are computed and one is selected; without a planner ``use_planner`` must be False.
     """
+    if no_plan not in NO_PLAN_RULES:
+        raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {no_plan!r}")
     if actor_config is None:
         actor_config = default_actor_config(spec, control_dt)
     H, O = actor_config.mpc.horizon, spec.num_obstacles
@@ -214,6 +240,7 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
         sub = jnp.where(use, subgoal_from_action(obs[0:3], goal, rl, actor_config), goal)
         finger = jnp.where(use, rl[3], 0.0).astype(jnp.float32)
         action, actor, ai = mpc.step_to_subgoal(carry.actor, obs, sub, finger, centers, half, actor_config)
+        action = _no_plan_action(action, ai, actor_config, no_plan)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=actor.since_feasible,
                           plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
@@ -390,6 +417,6 @@ def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...
 
 
 __all__ = ["METHODS", "PREDICTORS", "Policy", "PolicyInfo", "EpisodeRecord", "MPCMode", "make_policy",
-           "make_mpc_family", "mpc_mode", "make_eval_env",
+           "make_mpc_family", "mpc_mode", "NO_PLAN_RULES", "make_eval_env",
            "make_episode_runner", "method_env_overrides", "load_planner", "random_planner", "default_actor_config",
            "predict_obstacles", "resolve_policy_dir", "checkpoint_task"]

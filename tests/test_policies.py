@@ -126,6 +126,20 @@ def test_no_feasible_plan_decelerates():
     np.testing.assert_array_equal(r.rl_action, 0)
 
 
+def test_soft_no_plan_rule_moves_out():
+    """The 'soft' option plays the slack-minimising plan where Algorithm 2 would stand still."""
+    env = P.make_eval_env(TASK, "mpc")
+    cfg = P.default_actor_config(env.spec, 0.01, cube_radius=1.0)
+    policy = P.make_policy("mpc", env.spec, actor_config=cfg, no_plan="soft")
+    r = jax.device_get(P.make_episode_runner(env, policy, 2, 10)(jax.random.key(0)))
+    assert r.decelerate.all() and np.all(np.isfinite(r.action))
+    lo, hi = np.asarray(cfg.mpc.workspace_low), np.asarray(cfg.mpc.workspace_high)
+    assert np.all(r.action[..., :3] >= lo - 1e-6) and np.all(r.action[..., :3] <= hi + 1e-6)
+    assert np.abs(r.action[..., :2] - r.grip[:, :-1, :2]).max() > 1e-3
+    with pytest.raises(ValueError, match="no_plan"):
+        P.make_policy("mpc", env.spec, no_plan="stop")
+
+
 def test_hgg_policy_is_the_planner(planner):
     env = P.make_eval_env(TASK, "hgg")
     hgg = P.make_policy("hgg", env.spec, planner=planner)
