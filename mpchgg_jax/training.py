@@ -115,7 +115,7 @@ class Trainer(NamedTuple):
     episode_steps: int  # T
     updates_per_cycle: int
     capacity_episodes: int
-    init: Callable[[jax.Array], TrainState]
+    init: Callable[..., TrainState]
     default_starts: Callable[[TrainState], EpisodeStarts]
     cycle: Callable[[TrainState, EpisodeStarts], tuple[TrainState, CycleMetrics, Episodes]]
     evaluate: Callable[[TrainState], EvalMetrics]
@@ -165,10 +165,13 @@ def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
     return jax.lax.scan(body, env_states, jax.random.split(key, steps))
 
 
-def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trainer:
+def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh=None) -> Trainer:
     """Build the jitted pure functions of a run of ``cfg`` on ``env`` (see the module docstring).
 
     ``goal_hook``: optional in-jit goal selection (HGG), applied to the ``starts`` of every cycle.
+    ``mesh``: a 1-D device mesh (:func:`mpchgg_jax.sharding.data_mesh`): the envs, the buffer's
+    episodes and every learner batch are split across its devices, the agent replicated
+    (data-parallel gradients); num_envs, batch_size and eval_episodes must divide by its size.
     """
     spec = env.spec
     steps = int(spec.episode_steps)
@@ -187,14 +190,22 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trai
         raise ValueError(f"the env's collision reward eta={env_eta!r} differs from the learner's {eta!r}; "
                          "build the env with the same eta")
     reset = jax.vmap(env.reset)
+    if mesh is not None:
+        from mpchgg_jax import sharding as shd
+        shd.check_divisible(mesh, num_envs=b, batch_size=cfg.batch_size, eval_episodes=cfg.eval_episodes)
+        along = functools.partial(shd.constrain_leading, mesh=mesh)
+        pin = functools.partial(shd.constrain_state, mesh=mesh)
+    else:
+        along = pin = lambda tree: tree  # noqa: E731
 
-    def init(key: jax.Array) -> TrainState:
+    def init(key: jax.Array, hyper=None) -> TrainState:
+        """A fresh run; ``hyper`` (a DDPGHyper, default the config's) may be traced (sweeps vmap it)."""
         key_agent, key_train, key_eval = jax.random.split(key, 3)
-        return TrainState(agent=ddpg.init(key_agent),
+        return pin(TrainState(agent=ddpg.init(key_agent, hyper),
                           buffer=init_buffer(capacity, steps, obs_size, goal_size, action_size),
                           key=key_train, eval_key=key_eval, cycle=jnp.zeros((), jnp.int32),
                           env_steps=jnp.zeros((), jnp.int32), best_success=jnp.full((), -1.0, jnp.float32),
-                          goals=None if goal_hook is None else goal_hook.init(jax.random.fold_in(key, 0x60A1)))
+                          goals=None if goal_hook is None else goal_hook.init(jax.random.fold_in(key, 0x60A1))))
 
     def default_starts(state: TrainState) -> EpisodeStarts:
         # A stream apart from the cycle's own splits of state.key.
@@ -205,16 +216,17 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trai
 
     def collect(state: TrainState, starts: EpisodeStarts, key: jax.Array):
         key_act, key_noise = jax.random.split(key)
-        states0 = initial_states(starts.keys, starts.goals)
+        states0 = along(initial_states(along(starts.keys), starts.goals))
         warm = state.env_steps < cfg.warmup_steps
-        random_eps = jnp.where(warm, 1.0, cfg.ddpg.random_eps)
+        hp = state.agent.hyper
+        random_eps = jnp.where(warm, 1.0, hp.random_eps)
         policy = state.agent.policy
 
         def action_fn(k, obs):
             k_noise, k_act = jax.random.split(k)
             seen = _noisy_observation(k_noise, obs.observation, cfg.obs_noise_std)
             keys = jax.random.split(k_act, seen.shape[0])
-            act = jax.vmap(lambda o, g, kk: ddpg.act(policy, o, g, kk, True, random_eps))
+            act = jax.vmap(lambda o, g, kk: ddpg.act(policy, o, g, kk, True, random_eps, hp.noise_std))
             return act(seen, obs.desired_goal, keys), seen
 
         final, (seen, achieved, actions, collision, reward, success) = rollout(env, states0, action_fn, key_act, steps)
@@ -245,11 +257,12 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trai
         fresh = EpisodeBuffer(obs=episodes.obs, achieved=episodes.achieved, goal=episodes.goal,
                               action=episodes.action, collision=episodes.collision, energy=episodes.energy,
                               ptr=jnp.zeros((), jnp.int32), size=jnp.asarray(b, jnp.int32))
-        norm_batch = her.sample(key_norm, fresh, b * steps, cfg.replay.her_ratio, eta, threshold)
+        eta_run = state.agent.hyper.eta  # the run's η (a sweep's may differ from the env's)
+        norm_batch = her.sample(key_norm, fresh, b * steps, cfg.replay.her_ratio, eta_run, threshold)
         agent = ddpg.update_normaliser(state.agent, norm_batch.obs, norm_batch.goal)
 
         def update(agent, k):
-            batch = her.sample(k, buffer, cfg.batch_size, cfg.replay.her_ratio, eta, threshold, prioritise)
+            batch = along(her.sample(k, buffer, cfg.batch_size, cfg.replay.her_ratio, eta_run, threshold, prioritise))
             return ddpg.update(agent, batch)
 
         agent, um = jax.lax.scan(update, agent, jax.random.split(key_updates, n_updates),
@@ -260,12 +273,12 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None) -> Trai
                                finite=finite, goal_info=dict(goal_info), **stats)
         new = state.replace(agent=agent, buffer=buffer, key=key, cycle=state.cycle + 1,
                             env_steps=state.env_steps + b * steps, goals=goals)
-        return new, metrics, episodes
+        return pin(new), metrics, episodes
 
     def evaluate(state: TrainState) -> EvalMetrics:
         n = cfg.eval_episodes
         key_reset, key_run = jax.random.split(jax.random.fold_in(state.eval_key, state.cycle))
-        states0 = reset(jax.random.split(key_reset, n))
+        states0 = along(reset(along(jax.random.split(key_reset, n))))
         policy = state.agent.policy
 
         def action_fn(k, obs):

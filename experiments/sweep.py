@@ -1,0 +1,189 @@
+"""Hyperparameter sweeps: every setting × seed of a shape group trained as one jit(vmap(run)).
+
+    python experiments/sweep.py --grid ddpg.gamma=0.95,0.98 ddpg.eta=-1,-4 --seeds 3
+    python experiments/sweep.py --random ddpg.actor_lr=log:1e-4:1e-2 ddpg.gamma=uniform:0.9:0.99 \\
+        --num-samples 8 --seeds 2 --out sweeps/lr
+    python experiments/sweep.py --grid ddpg.hidden=32x32,64x64 ddpg.critic_lr=1e-3,3e-4   # 2 groups
+
+Keys are dotted TrainConfig fields (``ddpg.gamma``, ``replay.her_ratio``, ``num_envs``) or
+``env.<TaskSpec field>`` (e.g. ``env.episode_steps``). The vmapped ones (mpchgg_jax.sweep.VMAPPED)
+share a compile; every other combination is its own compiled group. Unknown keys and values of
+the wrong type stop the sweep before anything compiles.
+
+The output folder holds groups/<id>.json (written as each group finishes: a restarted sweep skips
+them), results.json (every trial and the per-setting summary), table.md and the plots
+final_success.png (mean ± std per setting) and curves.png (test success per setting over cycles).
+A group that raises is recorded as failed and the sweep goes on; a diverged run is marked as such.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import tyro
+
+from mpchgg_jax import sweep as sw
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Args:
+    """A grid or random sweep over learner settings × seeds."""
+
+    grid: tuple[str, ...] = ()
+    """Grid entries KEY=V1,V2,... (tuples as 64x64); the Cartesian product is swept."""
+    random: tuple[str, ...] = ()
+    """Random-search entries KEY=log:LO:HI | uniform:LO:HI | int:LO:HI | choice:A,B (with --num-samples)."""
+    num_samples: int = 8
+    """Random search: number of settings drawn."""
+    search_seed: int = 0
+    """Random search: seed of the draw of settings."""
+    seeds: int = 2
+    """Runs per setting (seeds 0..seeds-1; every setting uses the same seeds)."""
+    task: str = "Point"
+    """'Point' (pure JAX, seconds on a CPU), 'Point:<task>' (point env with a task's obstacles) or an MJX task."""
+    physics: str = "mjx"
+    """MJX tasks: physics backend ('mjx'; the native C backend does not vmap)."""
+    out: Path = Path("sweeps/sweep")
+    """Output folder (reused by a restart: finished groups are skipped)."""
+    plots: bool = True
+    """Write final_success.png and curves.png."""
+    train: TrainConfig = TrainConfig(num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800,
+                                     eval_every=5, eval_episodes=32, replay=ReplayConfig(size=20_000),
+                                     ddpg=DDPGConfig(hidden=(64, 64)))
+    """The base config every setting overrides."""
+
+
+def make_env(args: Args, env_overrides: dict, cfg: TrainConfig):
+    eta = cfg.ddpg.eta
+    if args.task == "Point" or args.task.startswith("Point:"):
+        from mpchgg_jax.envs.point import make_point_env
+        name = "Point" if args.task == "Point" else args.task.split(":", 1)[1]
+        return make_point_env(name, eta=eta, **env_overrides)
+    import mpchgg_jax
+    return mpchgg_jax.make_env(args.task, eta=eta, **env_overrides)
+
+
+def settings_of(args: Args) -> list[dict]:
+    if bool(args.grid) == bool(args.random):
+        raise sw.SweepSpecError("give exactly one of --grid or --random")
+    if args.grid:
+        return sw.grid_settings(sw.parse_grid(list(args.grid)))
+    import jax
+    space = sw.parse_random(list(args.random))
+    return sw.random_settings(jax.random.PRNGKey(args.search_seed), space, args.num_samples)
+
+
+def _plots(out: Path, summary: list[dict], trials: list[dict], cfg: TrainConfig) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    labels = [", ".join(f"{k.split('.')[-1]}={v}" for k, v in r["overrides"].items()) for r in summary]
+    fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(summary) + 2), 3.5))
+    means = [r["mean"] if r["mean"] is not None else 0.0 for r in summary]
+    stds = [r["std"] if r["std"] is not None else 0.0 for r in summary]
+    ax.bar(range(len(summary)), means, yerr=stds, capsize=3,
+           color=["C0" if r["mean"] is not None else "C3" for r in summary])
+    ax.set_xticks(range(len(summary)), labels, rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("final test success")
+    ax.set_ylim(0, 1.05)
+    fig.tight_layout()
+    fig.savefig(out / "final_success.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for r, label in zip(summary, labels):
+        curves = [t["eval_success"] for t in trials if t["setting"] == r["setting"] and t["status"] == "ok"]
+        if not curves:
+            continue
+        c = np.asarray(curves)
+        x = (np.arange(c.shape[1]) + 1) * cfg.eval_every
+        ax.plot(x, c.mean(0), label=label)
+        ax.fill_between(x, c.mean(0) - c.std(0), c.mean(0) + c.std(0), alpha=0.2)
+    ax.set_xlabel("cycle")
+    ax.set_ylabel("test success")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=120)
+    plt.close(fig)
+
+
+def run_sweep(args: Args, log=print) -> dict:
+    """The sweep of ``args``; returns the results.json content."""
+    settings = settings_of(args)
+    groups = sw.plan(args.train, settings)  # every setting validated here, before any compile
+    seeds = list(range(args.seeds))
+    if args.seeds < 1:
+        raise sw.SweepSpecError(f"--seeds must be >= 1, got {args.seeds}")
+    out = args.out
+    (out / "groups").mkdir(parents=True, exist_ok=True)
+    log(f"{len(settings)} settings × {len(seeds)} seeds in {len(groups)} compiled group(s)")
+    trials, timing = [], []
+    import jax
+
+    for gi, group in enumerate(groups):
+        gid = group.fingerprint(seeds, settings)
+        path = out / "groups" / f"{gid}.json"
+        if path.exists():
+            done = json.loads(path.read_text())
+            log(f"group {gi} ({gid}): finished earlier, skipped")
+        else:
+            t0 = time.perf_counter()
+            try:
+                env = make_env(args, group.env_overrides, group.cfg)
+                run = sw.make_group_run(env, group.cfg)
+                keys = sw.seed_keys(seeds, len(group.settings))
+                hyper = sw.stack_hyper(list(group.configs), len(seeds))
+                compiled = run.lower(keys, hyper).compile()
+                t1 = time.perf_counter()
+                result = jax.block_until_ready(compiled(keys, hyper))
+                t2 = time.perf_counter()
+                rows = sw.trial_records(result, group.settings, seeds)
+                done = {"group": gid, "static": group.static, "trials": rows,
+                        "compile_s": t1 - t0, "run_s": t2 - t1}
+            except Exception as e:  # a failing group is reported; the others go on
+                msg = f"{type(e).__name__}: {e}"
+                log(f"group {gi} ({gid}) FAILED: {msg}")
+                traceback.print_exc(file=sys.stderr)
+                rows = [{"setting": s, "seed": r, "status": "failed", "error": msg, "final_success": None,
+                         "eval_success": [], "eval_collision_rate": [], "train_success": []}
+                        for s in group.settings for r in seeds]
+                done = {"group": gid, "static": group.static, "trials": rows, "error": msg}
+                trials.extend(rows)
+                continue  # not written: a restart tries the failed group again
+            path.write_text(json.dumps(done, indent=1))
+            log(f"group {gi} ({gid}): {len(group.settings)}×{len(seeds)} runs, compile {done['compile_s']:.1f}s, "
+                f"run {done['run_s']:.1f}s")
+        trials.extend(done["trials"])
+        timing.append({"group": done["group"], "static": done["static"],
+                       "compile_s": done.get("compile_s"), "run_s": done.get("run_s")})
+
+    summary = sw.aggregate(settings, trials)
+    table = sw.format_table(summary)
+    results = {"settings": settings, "seeds": seeds, "base": dataclasses.asdict(args.train), "task": args.task,
+               "summary": summary, "trials": trials, "groups": timing}
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "table.md").write_text(table + "\n")
+    if args.plots:
+        _plots(out, summary, trials, args.train)
+    log(table)
+    return results
+
+
+def main(argv=None) -> dict:
+    args = tyro.cli(Args, args=argv)
+    try:
+        return run_sweep(args)
+    except sw.SweepSpecError as e:
+        raise SystemExit(f"sweep spec error: {e}") from None
+
+
+if __name__ == "__main__":
+    main()

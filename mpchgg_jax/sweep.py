@@ -1,0 +1,366 @@
+"""Training sweeps in one compile: settings × seeds as one ``jit(vmap(run))`` per shape group.
+
+A sweep is a list of *settings* (dicts ``{"ddpg.gamma": 0.95, ...}`` of dotted TrainConfig keys, or
+``env.<TaskSpec field>``) times seeds. Keys split in two kinds:
+
+* **vmapped** (:data:`VMAPPED`): values that never reach a shape or a Python branch: the learning
+  rates (``optax.inject_hyperparams`` optimiser states), γ, polyak and its span, η, the action
+  penalty, the exploration noise and ε. They travel as a :class:`~mpchgg_jax.agents.ddpg.DDPGHyper`
+  per run, so every setting of a group shares one compiled function;
+* **static**: everything else (hidden widths, num_envs, batch size, UTD, replay size, episode
+  length, ...). Each distinct combination is a *group*, compiled once.
+
+    settings = grid_settings(parse_grid(["ddpg.gamma=0.95,0.98", "ddpg.eta=-1,-4"], base))
+    for group in plan(base, settings):
+        run = make_group_run(make_env(group.env_overrides, group.cfg), group.cfg)
+        result = run(keys (S·R, 2), stack_hyper(group, seeds=R))   # one compile, S·R runs
+
+The library never reads argv or writes files; ``experiments/sweep.py`` is the CLI (resume, table,
+JSON, plots). A run's ``episode_return`` is in the env's η (the env is built once per group);
+HGG's c and L are not vmapped here (they are HGGConfig constants inside the goal hook).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import types
+import typing
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpchgg_jax.agents.ddpg import DDPGHyper, hyper_from_config
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.envs.tasks import TaskSpec
+from mpchgg_jax.training import CycleMetrics, EvalMetrics, make_train
+
+VMAPPED = frozenset({"ddpg.actor_lr", "ddpg.critic_lr", "ddpg.gamma", "ddpg.polyak", "ddpg.polyak_span",
+                     "ddpg.eta", "ddpg.action_l2", "ddpg.noise_std", "ddpg.random_eps"})
+"""Keys whose values are per-run data inside one compiled group."""
+
+_SECTIONS = {"ddpg": DDPGConfig, "replay": ReplayConfig, "env": TaskSpec}
+_SCHEDULE_ONLY = {"checkpoint_every"}  # host-loop settings that a sweep run does not use
+
+
+class SweepSpecError(ValueError):
+    """A bad sweep spec (unknown key, value of the wrong type, invalid setting): raised before compiling."""
+
+
+# Keys and values ------------------------------------------------------------------------------
+
+def _field_type(key: str):
+    """The annotated type of a dotted key, or SweepSpecError naming the key."""
+    parts = key.split(".")
+    if len(parts) == 1:
+        owner, name = TrainConfig, parts[0]
+        if name in _SECTIONS:
+            raise SweepSpecError(f"sweep key {key!r} names a section; give one of its fields, e.g. {key}.<field>")
+    elif len(parts) == 2 and parts[0] in _SECTIONS:
+        owner, name = _SECTIONS[parts[0]], parts[1]
+    else:
+        raise SweepSpecError(f"unknown sweep key {key!r}: use a TrainConfig field, or ddpg.<f>, replay.<f>, env.<f>")
+    hints = typing.get_type_hints(owner)
+    if name not in hints:
+        fields = sorted(f.name for f in dataclasses.fields(owner))
+        raise SweepSpecError(f"unknown sweep key {key!r}: {owner.__name__} has no field {name!r} (fields: {fields})")
+    return hints[name]
+
+
+def _convert(key: str, tp, value: Any):
+    """``value`` (a string from the CLI, or a Python value) as type ``tp``; SweepSpecError naming the key."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None or value == "none":
+            if type(None) in typing.get_args(tp):
+                return None
+        for option in options:
+            try:
+                return _convert(key, option, value)
+            except SweepSpecError:
+                pass
+        raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a {tp}")
+    if origin is tuple:
+        inner = typing.get_args(tp)[0]
+        if isinstance(value, str):
+            items = [v for v in value.replace("x", " ").split()]  # "64x64" -> (64, 64)
+        elif isinstance(value, (list, tuple)):
+            items = list(value)
+        else:
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a tuple (write it as 64x64)")
+        if not items:
+            raise SweepSpecError(f"sweep key {key!r}: empty tuple")
+        return tuple(_convert(key, inner, v) for v in items)
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not one of {typing.get_args(tp)}")
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if value in ("true", "True", "1"):
+            return True
+        if value in ("false", "False", "0"):
+            return False
+        raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a bool")
+    if tp is int:
+        if isinstance(value, bool) or isinstance(value, float) and not value.is_integer():
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not an int")
+        try:
+            return int(value) if not isinstance(value, str) else int(value, 10)
+        except ValueError:
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not an int") from None
+    if tp is float:
+        if isinstance(value, bool):
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a float")
+        try:
+            out = float(value)
+        except (TypeError, ValueError):
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a float") from None
+        if not math.isfinite(out):
+            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not finite")
+        return out
+    if tp is str:
+        return str(value)
+    raise SweepSpecError(f"sweep key {key!r}: its type {tp} cannot be swept")
+
+
+def parse_value(key: str, value: Any):
+    """One value of ``key`` with its config type (CLI strings are converted)."""
+    return _convert(key, _field_type(key), value)
+
+
+def parse_grid(specs: list[str]) -> dict[str, list]:
+    """``["ddpg.gamma=0.95,0.98", "ddpg.hidden=64x64,128x128"]`` -> ``{key: [values]}`` (typed)."""
+    grid: dict[str, list] = {}
+    for spec in specs:
+        if "=" not in spec:
+            raise SweepSpecError(f"grid entry {spec!r} is not KEY=V1,V2,...")
+        key, _, values = spec.partition("=")
+        key = key.strip()
+        if key in grid:
+            raise SweepSpecError(f"sweep key {key!r} given twice")
+        items = [v.strip() for v in values.split(",") if v.strip()]
+        if not items:
+            raise SweepSpecError(f"sweep key {key!r} has no values")
+        grid[key] = [parse_value(key, v) for v in items]
+    return grid
+
+
+def grid_settings(grid: dict[str, list]) -> list[dict]:
+    """The Cartesian product of a grid, in the order given (the last key varies fastest)."""
+    keys = list(grid)
+    return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
+
+
+def parse_random(specs: list[str]) -> dict[str, tuple]:
+    """``["ddpg.actor_lr=log:1e-4:1e-2", "ddpg.gamma=uniform:0.9:0.99", "num_envs=choice:16,32"]``."""
+    out: dict[str, tuple] = {}
+    for spec in specs:
+        key, _, dist = spec.partition("=")
+        key = key.strip()
+        kind, _, rest = dist.partition(":")
+        tp = _field_type(key)
+        if kind in ("log", "uniform", "int"):
+            lo, _, hi = rest.partition(":")
+            lo_v, hi_v = _convert(key, float, lo), _convert(key, float, hi)
+            if not lo_v <= hi_v or kind == "log" and lo_v <= 0:
+                raise SweepSpecError(f"sweep key {key!r}: bad range {rest!r} for {kind}")
+            if kind == "int" and tp is not int or kind != "int" and tp is not float:
+                raise SweepSpecError(f"sweep key {key!r}: a {kind} distribution does not fit its type {tp}")
+            out[key] = (kind, lo_v, hi_v)
+        elif kind == "choice":
+            out[key] = ("choice", tuple(parse_value(key, v) for v in rest.split(",") if v))
+            if not out[key][1]:
+                raise SweepSpecError(f"sweep key {key!r}: empty choice")
+        else:
+            raise SweepSpecError(f"sweep key {key!r}: unknown distribution {kind!r} (log, uniform, int, choice)")
+    return out
+
+
+def random_settings(key: jax.Array, space: dict[str, tuple], num: int) -> list[dict]:
+    """``num`` settings drawn from :func:`parse_random`'s space (host-side, from one key)."""
+    settings = [dict() for _ in range(num)]
+    for name, k in zip(space, jax.random.split(key, max(len(space), 1))):
+        dist = space[name]
+        u = np.asarray(jax.random.uniform(k, (num,), jnp.float64 if jax.config.x64_enabled else jnp.float32))
+        for s, ui in zip(settings, u.tolist()):
+            if dist[0] == "log":
+                s[name] = float(math.exp(math.log(dist[1]) + ui * (math.log(dist[2]) - math.log(dist[1]))))
+            elif dist[0] == "uniform":
+                s[name] = float(dist[1] + ui * (dist[2] - dist[1]))
+            elif dist[0] == "int":
+                s[name] = int(min(dist[2], math.floor(dist[1] + ui * (dist[2] - dist[1] + 1))))
+            else:
+                s[name] = dist[1][min(int(ui * len(dist[1])), len(dist[1]) - 1)]
+    return settings
+
+
+def apply_overrides(base: TrainConfig, overrides: dict) -> TrainConfig:
+    """``base`` with the TrainConfig keys of ``overrides`` (``env.*`` ignored), validated.
+
+    Raises SweepSpecError naming the setting when a value is invalid (e.g. gamma=1).
+    """
+    top, sections = {}, {"ddpg": {}, "replay": {}}
+    for k, v in overrides.items():
+        parse_value(k, v)  # unknown key / wrong type
+        head, _, tail = k.partition(".")
+        if head == "env":
+            continue
+        if tail:
+            sections[head][tail] = v
+        else:
+            top[k] = v
+    try:
+        return dataclasses.replace(base, ddpg=dataclasses.replace(base.ddpg, **sections["ddpg"]),
+                                   replay=dataclasses.replace(base.replay, **sections["replay"]), **top)
+    except ValueError as e:
+        raise SweepSpecError(f"setting {overrides}: {e}") from None
+
+
+# Groups -----------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """Settings that share shapes: one compiled function for all of them × seeds."""
+
+    static: dict  # the static overrides of the group (TrainConfig and env.* keys)
+    cfg: TrainConfig  # base + static overrides (vmapped fields at the base's values)
+    settings: tuple[int, ...]  # indices into the sweep's settings list
+    configs: tuple[TrainConfig, ...]  # each setting's full config (validated)
+
+    @property
+    def env_overrides(self) -> dict:
+        return {k.split(".", 1)[1]: v for k, v in self.static.items() if k.startswith("env.")}
+
+    def fingerprint(self, seeds: list[int], settings: list[dict]) -> str:
+        """A stable id of what the group computes (its resume key)."""
+        blob = json.dumps({"cfg": dataclasses.asdict(self.cfg), "static": self.static, "seeds": list(seeds),
+                           "settings": [settings[i] for i in self.settings]}, sort_keys=True, default=str)
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def plan(base: TrainConfig, settings: list[dict]) -> list[Group]:
+    """Validate every setting (before any compile) and group them by their static keys."""
+    if not settings:
+        raise SweepSpecError("the sweep has no settings")
+    groups: dict[str, list[int]] = {}
+    statics: dict[str, dict] = {}
+    configs = []
+    for i, s in enumerate(settings):
+        bad = sorted(set(s) & _SCHEDULE_ONLY)
+        if bad:
+            raise SweepSpecError(f"sweep keys {bad} have no effect on a sweep run")
+        configs.append(apply_overrides(base, s))
+        static = {k: v for k, v in s.items() if k not in VMAPPED}
+        tag = json.dumps(static, sort_keys=True, default=str)
+        groups.setdefault(tag, []).append(i)
+        statics[tag] = static
+    for c in configs:
+        if c.num_cycles % c.eval_every:
+            raise SweepSpecError(f"num_cycles {c.num_cycles} must be a multiple of eval_every {c.eval_every} "
+                                 "in a sweep (runs evaluate every eval_every cycles)")
+    return [Group(static=statics[t], cfg=apply_overrides(base, statics[t]), settings=tuple(idx),
+                  configs=tuple(configs[i] for i in idx)) for t, idx in groups.items()]
+
+
+def stack_hyper(configs: list[TrainConfig], repeats: int) -> DDPGHyper:
+    """Per-run hyperparameters (S·R,): each config's DDPGHyper repeated for R seeds (setting-major)."""
+    hypers = [hyper_from_config(c.ddpg) for c in configs for _ in range(repeats)]
+    return jax.tree.map(lambda *x: jnp.stack(x), *hypers)
+
+
+def seed_keys(seeds: list[int], num_settings: int) -> jax.Array:
+    """(S·R, 2) run keys, setting-major: run (s, r) uses PRNGKey(seeds[r]) for every setting s,
+    so settings are compared on the same seeds."""
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    return jnp.tile(keys, (num_settings, 1))
+
+
+class SweepResult(NamedTuple):
+    """Per run (leading axis S·R), the curves of a sweep group."""
+
+    train: CycleMetrics  # (S·R, C) per cycle
+    eval: EvalMetrics  # (S·R, E) per evaluation (every eval_every cycles)
+    finite: jax.Array  # (S·R,) bool: every loss of the run was finite
+
+
+def make_run(env, cfg: TrainConfig, goal_hook=None) -> Callable[[jax.Array, DDPGHyper], SweepResult]:
+    """One whole training run as a pure function ``run(key, hyper) -> SweepResult`` (unbatched).
+
+    ``cfg.num_cycles`` cycles as a ``lax.scan`` of blocks of ``eval_every`` cycles, each block ending
+    with an evaluation. vmap it over (key, hyper) for a sweep; ``vmap(run)`` of one setting × R
+    keys is the purejaxrl ``jit(vmap(train))`` over seeds.
+    """
+    trainer = make_train(env, cfg, goal_hook)
+    blocks = cfg.num_cycles // cfg.eval_every
+
+    def run(key: jax.Array, hyper: DDPGHyper) -> SweepResult:
+        state = trainer.init(key, hyper)
+
+        def one(state, _):
+            state, m, _ = trainer.cycle(state, trainer.default_starts(state))
+            return state, m
+
+        def block(state, _):
+            state, ms = jax.lax.scan(one, state, None, length=cfg.eval_every)
+            return state, (ms, trainer.evaluate(state))
+
+        _, (ms, es) = jax.lax.scan(block, state, None, length=blocks)
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), ms)
+        return SweepResult(train=flat, eval=es, finite=jnp.all(flat.finite))
+
+    run.trainer = trainer
+    return run
+
+
+def make_group_run(env, cfg: TrainConfig, goal_hook=None):
+    """``jit(vmap(run))``: keys (N, 2), hyper (N,) -> SweepResult with N leading: one compile per group."""
+    return jax.jit(jax.vmap(make_run(env, cfg, goal_hook)))
+
+
+# Summaries --------------------------------------------------------------------------------------
+
+def trial_records(result: SweepResult, settings_idx: tuple[int, ...], seeds: list[int]) -> list[dict]:
+    """JSON-ready rows, one per (setting, seed), of a group's result."""
+    res = jax.device_get(result)
+    rows = []
+    for n, (s, seed) in enumerate(itertools.product(settings_idx, seeds)):
+        finite = bool(res.finite[n])
+        curve = [float(x) for x in res.eval.success[n]]
+        rows.append({"setting": int(s), "seed": int(seed), "status": "ok" if finite else "diverged",
+                     "final_success": curve[-1] if finite else None, "eval_success": curve,
+                     "eval_collision_rate": [float(x) for x in res.eval.collision_rate[n]],
+                     "train_success": [float(x) for x in res.train.success[n]]})
+    return rows
+
+
+def aggregate(settings: list[dict], trials: list[dict]) -> list[dict]:
+    """Mean ± std over seeds of each setting's final test success (failed/diverged runs counted apart)."""
+    out = []
+    for i, s in enumerate(settings):
+        mine = [t for t in trials if t["setting"] == i]
+        ok = [t["final_success"] for t in mine if t["status"] == "ok"]
+        out.append({"setting": i, "overrides": s, "runs": len(mine), "ok": len(ok),
+                    "failed": [f"seed {t['seed']}: {t['status']}{': ' + t['error'] if t.get('error') else ''}"
+                               for t in mine if t["status"] != "ok"],
+                    "mean": float(np.mean(ok)) if ok else None, "std": float(np.std(ok)) if ok else None})
+    return out
+
+
+def format_table(rows: list[dict]) -> str:
+    """A markdown table: one line per setting, mean ± std of final test success over seeds."""
+    keys = sorted({k for r in rows for k in r["overrides"]})
+    head = "| # | " + " | ".join(keys) + " | success (mean ± std) | runs ok |"
+    lines = [head, "|" + "---|" * (len(keys) + 3)]
+    for r in rows:
+        vals = " | ".join(str(r["overrides"].get(k, "")) for k in keys)
+        score = f"{r['mean']:.3f} ± {r['std']:.3f}" if r["mean"] is not None else "failed"
+        lines.append(f"| {r['setting']} | {vals} | {score} | {r['ok']}/{r['runs']} |")
+    return "\n".join(lines)

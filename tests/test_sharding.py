@@ -1,0 +1,84 @@
+"""Data parallelism on a CPU split into 2 devices (in a subprocess: the XLA flag must precede jax)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent("""
+    import json
+    import jax, jax.numpy as jnp, numpy as np
+    from mpchgg_jax import sharding as shd
+    from mpchgg_jax.agents.ddpg import Transition, make_ddpg
+    from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+    from mpchgg_jax.envs.point import make_point_env
+    from mpchgg_jax.training import make_train
+
+    out = {"devices": jax.device_count()}
+    mesh = shd.data_mesh()
+    # One DDPG update on a global batch of 64: split over 2 devices vs one device.
+    ddpg = make_ddpg(DDPGConfig(hidden=(32, 32)), 31, 3, 4)
+    k_init, k_o, k_g, k_a, k_r, k_n = jax.random.split(jax.random.PRNGKey(0), 6)
+    state = ddpg.init(k_init)
+    state = ddpg.update_normaliser(state, jax.random.normal(k_o, (256, 31)), jax.random.normal(k_g, (256, 3)))
+    n = 64
+    batch = Transition(obs=jax.random.normal(k_o, (n, 31)), goal=jax.random.normal(k_g, (n, 3)),
+                       action=jax.random.uniform(k_a, (n, 4), minval=-1, maxval=1),
+                       reward=-(jax.random.uniform(k_r, (n,)) < 0.7).astype(jnp.float32),
+                       next_obs=jax.random.normal(k_n, (n, 31)))
+    dev0 = jax.devices()[0]
+    one, m1 = jax.jit(ddpg.update)(jax.device_put(state, dev0), jax.device_put(batch, dev0))
+    sharded_batch = shd.shard_batch(batch, mesh)
+    out["batch_devices"] = len(sharded_batch.obs.sharding.device_set)
+    two, m2 = shd.sharded_update(ddpg, mesh)(state, sharded_batch)
+    diffs = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), jax.device_get(one), jax.device_get(two))
+    out["update_max_diff"] = max(jax.tree.leaves(diffs))
+    out["loss_diff"] = abs(float(m1.critic_loss) - float(m2.critic_loss))
+    out["param_devices"] = min(len(x.sharding.device_set) for x in jax.tree.leaves(two.critic))
+
+    # A short sharded training run next to the unsharded one.
+    env = make_point_env("Point", episode_steps=10)
+    cfg = TrainConfig(num_envs=8, batch_size=64, utd=2.0, num_cycles=2, warmup_steps=0, eval_every=2,
+                      eval_episodes=8, replay=ReplayConfig(size=2000), ddpg=DDPGConfig(hidden=(16, 16)))
+    rows = {}
+    for name, m in (("single", None), ("sharded", mesh)):
+        tr = make_train(env, cfg, mesh=m)
+        st = tr.init(jax.random.PRNGKey(1))
+        for _ in range(2):
+            st, met, _ = tr.cycle(st, tr.default_starts(st))
+        ev = tr.evaluate(st)
+        rows[name] = {"critic_loss": float(met.critic_loss), "finite": bool(met.finite),
+                      "success": float(ev.success), "updates": int(st.agent.updates),
+                      "buffer_devices": len(st.buffer.obs.sharding.device_set),
+                      "compiles": tr.cycle._cache_size()}
+    out["train"] = rows
+    print("RESULT" + json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def two_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
+    return json.loads(line[len("RESULT"):])
+
+
+def test_one_update_on_two_devices_matches_one_device(two_devices):
+    r = two_devices
+    assert r["devices"] == 2 and r["batch_devices"] == 2 and r["param_devices"] == 2  # params replicated on both
+    # Same global batch: only the summation order of the mean-reduced gradient differs.
+    assert r["update_max_diff"] < 1e-5, r
+    assert r["loss_diff"] < 1e-5, r
+
+
+def test_short_sharded_training_run(two_devices):
+    single, sharded = two_devices["train"]["single"], two_devices["train"]["sharded"]
+    assert sharded["finite"] and sharded["buffer_devices"] == 2 and single["buffer_devices"] == 1
+    assert sharded["updates"] == single["updates"] and sharded["compiles"] == 1
+    # Two cycles of float reassociation apart: close, not bit-equal.
+    assert abs(sharded["critic_loss"] - single["critic_loss"]) < 1e-3 * max(1.0, abs(single["critic_loss"]))
