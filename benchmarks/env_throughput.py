@@ -8,8 +8,9 @@ Per task (training control rate: ``--substeps`` physics steps a control step) an
 
 - ``env mjx``: ``jit(lax.scan(vmap(env.step)))`` over ``--steps`` control steps of random delta
   actions, MJX backend (obstacle motion, observations, rewards, collision flags included);
-- ``raw mjx``: the same model and substeps through bare ``mjx.step`` (vmapped, scanned), constant
-  control per control step, no obstacles moved: the physics limit. ``ovh`` = env time / raw − 1
+- ``raw mjx``: the same model and substeps through bare ``mjx.step`` (vmapped, scanned), replaying
+  the env's own recorded controls and obstacle poses (so the contacts and solver iterations are the
+  same): the physics limit. ``ovh`` = env time / raw − 1
   (target ≤ 15 %);
 - ``C 1thr``: C MuJoCo stepping the same MJCF on one CPU thread (``mujoco.rollout`` on the
   calling thread, no Python per step), control steps/s — measured in every row;
@@ -96,31 +97,56 @@ def _env_rollout(env, batch: int, steps: int, seed: int = 0):
     return compiled, (state, actions), time.perf_counter() - t0
 
 
-def _raw_mjx(env, batch: int, steps: int, substeps: int):
-    """Bare mjx.step on the env's model: (compiled, args, compile s)."""
+def _recorded_controls(env, state, actions):
+    """The env's own controls and obstacle poses for ``actions``: ctrl (T, B, nu), mocap (T, S, B, nmocap, 3)."""
+    from mpchgg_jax.envs.obstacles import obstacle_state  # noqa: PLC0415
+
+    spec = env.spec
+
+    def body(s, a):
+        nxt = jax.vmap(env.step)(s, a)
+        times = s.time[:, None] + spec.timestep * jnp.arange(spec.substeps, dtype=jnp.float32)[None]
+        if spec.num_obstacles:
+            obst = jax.vmap(lambda p, ts: jax.vmap(lambda t: obstacle_state(p, t)[0])(ts))(s.obstacles, times)
+        else:
+            obst = jnp.zeros((times.shape[0], spec.substeps, 0, 3))
+        mocap = jax.vmap(lambda o, g: jax.vmap(lambda oo: env._mocap(oo, g))(o))(obst, s.obs.desired_goal)
+        ctrl = jnp.concatenate([nxt.target - env._grip0, jax.vmap(env._finger_ctrl)(a[:, 3])], axis=-1)
+        return nxt, (ctrl, jnp.swapaxes(mocap, 0, 1))
+
+    return jax.jit(lambda s, a: jax.lax.scan(body, s, a)[1])(state, actions)
+
+
+def _raw_mjx(env, batch: int, steps: int, substeps: int, actions=None):
+    """Bare mjx.step on the env's model, replaying the env's own controls and obstacle poses (the
+    same physics work: same contacts, same solver iterations), without anything else of the env:
+    (compiled, args, compile s)."""
     model = mjx.put_model(env.mj_model, impl="jax")
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
+    key_reset, key_act = jax.random.split(jax.random.key(0))
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(key_reset, batch))
+    if actions is None:
+        actions = jax.random.uniform(key_act, (steps, batch, env.action_size), minval=-1.0, maxval=1.0)
     data = state.data
     if not isinstance(data, mjx.Data):  # the env runs natively: build MJX data from its qpos
         qpos, qvel = env.physics.qpos(data), env.physics.qvel(data)
         data = jax.vmap(lambda q, v: mjx.make_data(model, impl="jax").replace(qpos=q, qvel=v))(qpos, qvel)
-    nu = env.mj_model.nu
-    # Hand targets within ±2 cm of the start, fingers closed (as the env's blocked gripper).
-    hand = 0.02 * jax.random.uniform(jax.random.key(1), (steps, batch, 3), minval=-1.0, maxval=1.0)
-    ctrls = jnp.concatenate([hand, jnp.full((steps, batch, nu - 3), scene.FINGER_CLOSED)], -1)
+    mjx_env = env if isinstance(state.data, mjx.Data) else M.make_env(env.spec.name, physics="mjx")
+    ctrls, mocaps = _recorded_controls(mjx_env, state if mjx_env is env else
+                                       jax.jit(jax.vmap(mjx_env.reset))(jax.random.split(key_reset, batch)), actions)
 
-    def run(d, ctrls):
-        def control_step(d, c):
+    def run(d, ctrls, mocaps):
+        def control_step(d, cm):
+            c, mocap = cm
             d = d.replace(ctrl=c)
 
-            def sub(d, _):
-                return jax.vmap(lambda x: mjx.step(model, x))(d), None
-            return jax.lax.scan(sub, d, None, length=substeps)[0], None
-        return jax.lax.scan(control_step, d, ctrls)[0]
+            def sub(d, mp):
+                return jax.vmap(lambda x, m: mjx.step(model, x.replace(mocap_pos=m)))(d, mp), None
+            return jax.lax.scan(sub, d, mocap)[0], None
+        return jax.lax.scan(control_step, d, (ctrls, mocaps))[0]
 
     t0 = time.perf_counter()
-    compiled = jax.jit(run).lower(data, ctrls).compile()
-    return compiled, (data, ctrls), time.perf_counter() - t0
+    compiled = jax.jit(run).lower(data, ctrls, mocaps).compile()
+    return compiled, (data, ctrls, mocaps), time.perf_counter() - t0
 
 
 def _c_one_thread(env, steps: int, substeps: int, batch: int = 16) -> dict:
