@@ -1,0 +1,124 @@
+"""Sweeps: spec errors before any compile, grouping by shape, the CLI (table, JSON, plots, a
+diverged trial, a failing group, restart skips finished groups), vmapped run = lone run."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from mpchgg_jax import sweep as sw
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.envs.point import make_point_env
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import sweep as sweep_cli  # noqa: E402
+
+BASE = TrainConfig(num_envs=8, batch_size=64, utd=1.0, num_cycles=2, warmup_steps=0, eval_every=2,
+                   eval_episodes=8, replay=ReplayConfig(size=2000), ddpg=DDPGConfig(hidden=(8, 8)))
+TINY = ["--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1", "--train.num-cycles", "2",
+        "--train.warmup-steps", "0", "--train.eval-every", "2", "--train.eval-episodes", "8",
+        "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8", "--seeds", "2"]
+
+
+@pytest.mark.parametrize("entry, words", [
+    ("ddpg.gama=0.9", ["ddpg.gama", "gama"]),
+    ("learning_rate=1e-3", ["learning_rate"]),
+    ("ddpg.gamma=abc", ["ddpg.gamma", "abc"]),
+    ("num_envs=3.5", ["num_envs", "3.5"]),
+    ("ddpg.hidden=64xq", ["ddpg.hidden"]),
+    ("replay.priority=best", ["replay.priority"]),
+    ("ddpg=1", ["ddpg"]),
+])
+def test_bad_keys_and_types_name_the_key(entry, words):
+    with pytest.raises(sw.SweepSpecError) as e:
+        sw.parse_grid([entry])
+    assert all(w in str(e.value) for w in words), str(e.value)
+
+
+def test_invalid_value_is_caught_by_the_config_before_compiling():
+    settings = sw.grid_settings(sw.parse_grid(["ddpg.gamma=0.9,1.0"]))
+    with pytest.raises(sw.SweepSpecError, match="gamma"):
+        sw.plan(BASE, settings)
+
+
+def test_values_group_together_and_shapes_apart():
+    grid = sw.parse_grid(["ddpg.hidden=8x8,16x16", "ddpg.gamma=0.9,0.98", "ddpg.actor_lr=1e-3,3e-4",
+                          "ddpg.eta=-1,-4", "env.episode_steps=10"])
+    assert grid["ddpg.hidden"] == [(8, 8), (16, 16)] and grid["ddpg.eta"] == [-1.0, -4.0]
+    groups = sw.plan(BASE, sw.grid_settings(grid))
+    assert len(groups) == 2 and [len(g.settings) for g in groups] == [8, 8]
+    assert {g.cfg.ddpg.hidden for g in groups} == {(8, 8), (16, 16)}
+    assert all(g.env_overrides == {"episode_steps": 10} for g in groups)
+    assert all(g.cfg.ddpg.gamma == BASE.ddpg.gamma for g in groups)  # vmapped keys stay per setting
+    hyper = sw.stack_hyper(list(groups[0].configs), repeats=3)
+    assert hyper.gamma.shape == (24,) and float(hyper.gamma[0]) == pytest.approx(0.9)
+    assert float(hyper.q_min[0]) == pytest.approx(-1.0 / 0.1)
+
+
+def test_random_search_draws_typed_values_in_range():
+    space = sw.parse_random(["ddpg.actor_lr=log:1e-4:1e-2", "num_envs=choice:8,16", "ddpg.polyak_span=int:5:10"])
+    settings = sw.random_settings(jax.random.PRNGKey(0), space, 20)
+    assert all(1e-4 <= s["ddpg.actor_lr"] <= 1e-2 and s["num_envs"] in (8, 16) and 5 <= s["ddpg.polyak_span"] <= 10
+               and isinstance(s["ddpg.polyak_span"], int) for s in settings)
+    assert settings == sw.random_settings(jax.random.PRNGKey(0), space, 20)
+    with pytest.raises(sw.SweepSpecError, match="num_envs"):
+        sw.parse_random(["num_envs=log:1:4"])
+
+
+def test_cli_spec_error_exits_before_compiling(tmp_path):
+    with pytest.raises(SystemExit, match="ddpg.gama"):
+        sweep_cli.main(["--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
+    assert not (tmp_path / "groups").exists()
+
+
+def test_cli_sweep_table_json_plots_failures_and_restart(tmp_path, monkeypatch):
+    real = sw.make_group_run
+    calls = []
+
+    def flaky(env, cfg, goal_hook=None):
+        calls.append(cfg.ddpg.hidden)
+        if cfg.ddpg.hidden == (4, 4):
+            raise RuntimeError("injected group failure")
+        return real(env, cfg, goal_hook)
+
+    monkeypatch.setattr(sw, "make_group_run", flaky)
+    argv = ["--grid", "ddpg.hidden=8x8,4x4", "ddpg.actor_lr=1e-3,1e30", "--out", str(tmp_path)] + TINY
+    res = sweep_cli.main(argv)
+    by = {(t["setting"], t["seed"]): t for t in res["trials"]}
+    # settings: 0 (8x8, 1e-3), 1 (8x8, 1e30), 2 (4x4, 1e-3), 3 (4x4, 1e30)
+    assert by[0, 0]["status"] == by[0, 1]["status"] == "ok"
+    assert by[1, 0]["status"] == "diverged"  # lr 1e30: non-finite losses, reported, others unaffected
+    assert by[2, 0]["status"] == "failed" and "injected" in by[2, 0]["error"]
+    summary = {r["setting"]: r for r in res["summary"]}
+    assert summary[0]["ok"] == 2 and summary[0]["mean"] is not None and summary[1]["mean"] is None
+    assert len(by[0, 0]["eval_success"]) == 1 and len(by[0, 0]["train_success"]) == 2
+    for name in ("results.json", "table.md", "final_success.png", "curves.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    json.loads((tmp_path / "results.json").read_text())
+    assert "± " in (tmp_path / "table.md").read_text()
+    assert len(list((tmp_path / "groups").glob("*.json"))) == 1  # the failed group is not recorded as done
+
+    calls.clear()
+    again = sweep_cli.main(argv)  # restart: the finished group is skipped, the failed one retried
+    assert calls == [(4, 4)]
+    assert again["trials"][:4] == res["trials"][:4]
+    np.testing.assert_equal(again["summary"][0]["mean"], res["summary"][0]["mean"])
+
+
+@pytest.mark.slow
+def test_vmapped_run_equals_the_lone_run():
+    env = make_point_env("Point", episode_steps=10)
+    settings = sw.grid_settings(sw.parse_grid(["ddpg.gamma=0.9,0.98", "ddpg.noise_std=0.1,0.3"]))
+    (group,) = sw.plan(BASE, settings)
+    keys, hyper = sw.seed_keys([0, 1], 4), sw.stack_hyper(list(group.configs), 2)
+    batched = sw.make_group_run(env, group.cfg)(keys, hyper)
+    lone = jax.jit(sw.make_run(env, group.cfg))
+    for n in (0, 5):
+        one = lone(keys[n], jax.tree.map(lambda x: x[n], hyper))
+        np.testing.assert_allclose(one.train.critic_loss, batched.train.critic_loss[n], rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(one.eval.final_distance, batched.eval.final_distance[n], rtol=1e-4, atol=1e-6)
+    # Different settings on the same seed differ.
+    assert float(batched.train.critic_loss[0, -1]) != float(batched.train.critic_loss[2, -1])
