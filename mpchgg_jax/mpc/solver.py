@@ -111,6 +111,30 @@ def _merit(u, lam, rho, data, config):
     return jnp.sum(r * r)
 
 
+def _pcg(a: jax.Array, b: jax.Array, iterations: int) -> jax.Array:
+    """Solve the SPD system a·x = b (n ≤ ~30) by Jacobi-preconditioned conjugate gradients.
+
+    Matmul-only on purpose: LAPACK custom calls (Cholesky) inside the vmapped iteration loop hung
+    the XLA CPU runtime at batch ≥ 256 (jax 0.10.2), and n iterations are exact in exact arithmetic.
+    """
+    inv_diag = 1.0 / jnp.diagonal(a)
+
+    def body(_, carry):
+        x, r, z, p, rz = carry
+        ap = a @ p
+        alpha = rz / jnp.maximum(p @ ap, 1e-30)
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = inv_diag * r
+        rz_new = r @ z
+        p = z + (rz_new / jnp.maximum(rz, 1e-30)) * p
+        return x, r, z, p, rz_new
+
+    z0 = inv_diag * b
+    init = (jnp.zeros_like(b), b, z0, z0, b @ z0)
+    return jax.lax.fori_loop(0, iterations, body, init)[0]
+
+
 def _newton_step(u, lam, rho, data: _Data, config: MPCConfig):
     """One projected Gauss–Newton step with a fixed-width backtracking.
 
@@ -139,9 +163,8 @@ def _newton_step(u, lam, rho, data: _Data, config: MPCConfig):
         free = (~held & free_axis).astype(x.dtype)
         reduced = hess * free[:, None] * free[None, :]
         reduced = reduced + jnp.diag((1.0 - free) + free * (config.damping * diag + 1e-9))
-        chol = jnp.linalg.cholesky(reduced)
         g = 2.0 * j.T @ r
-        d = -jax.scipy.linalg.cho_solve((chol, True), free * g)
+        d = -_pcg(reduced, free * g, 2 * x.shape[0])
         d = d - (held & free_axis).astype(x.dtype) * grad / (diag + 1e-12)
         return jnp.where(jnp.isfinite(d), d, -jnp.where(free_axis, grad, 0.0))  # a failed factorisation: gradient
 
