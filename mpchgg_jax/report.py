@@ -134,13 +134,20 @@ def success_figures(results: dict, predictor: str = "true", variant: str | None 
     from mpchgg_jax.plotting import plot_success_bars  # noqa: PLC0415
     tol = results["tolerances"]
     by_task: dict[str, dict] = {}
+    own: set[str] = set()  # tasks with an entry of this variant
     for e in results["entries"]:
         if e["predictor"] not in (None, predictor):
             continue
-        # MPC alone has no planner: its bars belong on every planner variant's chart.
-        if variant is not None and e.get("variant", "") != variant and e["method"] != "mpc":
+        same = variant is None or e.get("variant", "") == variant
+        # MPC alone has no planner: its bars belong on every planner variant's chart (its own first).
+        if not same and e["method"] != "mpc":
             continue
-        by_task.setdefault(e["task"], {})[e["method"]] = e
+        rows = by_task.setdefault(e["task"], {})
+        if same or e["method"] not in rows:
+            rows[e["method"]] = e
+        if same:
+            own.add(e["task"])
+    by_task = {t: rows for t, rows in by_task.items() if t in own}
     figs = {}
     for task, rows in by_task.items():
         ours = {m: ([e["mean"].get(f"success@{n}", float("nan")) for n in tol],
@@ -196,6 +203,14 @@ def pick_episode(record) -> int:
     return 0
 
 
+def _slug(name: str) -> str:
+    """A file name of letters, digits and ._- only."""
+    out = "".join(c if c.isalnum() or c in "._-" else "-" for c in name.replace("=", ""))
+    while "--" in out:
+        out = out.replace("--", "-")
+    return out
+
+
 def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120,
                  extra_figures=(), notes: str = "", figures: bool = True) -> dict:
     """Write results.json, results.md, success_<task>[_cv].png and episode_<task>.png into ``folder``.
@@ -215,15 +230,15 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
     for pred in (predictors or ["true"]) if draw else []:
         for var in variants:
             for task, fig in success_figures(results, pred, var).items():
-                suffix = ("" if pred == "true" else "_cv") + (f"_{var}" if var else "")
-                path = folder / f"success_{task}{suffix}.png".replace(":", "-").replace("=", "")
+                suffix = ("" if pred == "true" else "_cv") + (f"_{_slug(var)}" if var else "")
+                path = folder / _slug(f"success_{task}{suffix}.png")
                 fig.savefig(path, dpi=dpi, bbox_inches="tight")
                 plt.close(fig)
                 figures.append(path)
     for task, (spec, record, title) in (episodes or {} if draw else {}).items():
         ep = pick_episode(record)
         fig = episode_figure(spec, record, ep, title=f"{title} (episode {ep})")
-        path = folder / f"episode_{task}.png".replace(":", "-")
+        path = folder / _slug(f"episode_{task}.png")
         fig.savefig(path, dpi=dpi, bbox_inches="tight")
         plt.close(fig)
         figures.append(path)
