@@ -44,6 +44,8 @@ class Args:
     """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
     preset: Literal["paper", "cpu", "gpu"] = "paper"
     """train.py preset (the paper's schedule by default)."""
+    algo: Literal["her", "hgg"] = "hgg"
+    """Planner learner: 'hgg' (DDPG + HER + HGG goal selection, the paper's planner) or plain 'her'."""
     train_args: str = ""
     """Extra train.py arguments in one string, e.g. --train-args="--num-cycles 100 --num-envs 512"."""
     seed: int = 0
@@ -80,7 +82,7 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
         print(f"[reproduce] {name}: trained already, skipping", flush=True)
         return run_dir, 0.0
     resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
-    argv = [args.preset, "--task", task, f"--ddpg.eta={eta}", "--seed", str(args.seed), "--out",
+    argv = [args.preset, "--task", task, "--algo", args.algo, f"--ddpg.eta={eta}", "--seed", str(args.seed), "--out",
             str(args.out / "train"), "--run-name", name, "--physics", args.physics, "--no-progress",
             *shlex.split(args.train_args)] + (["--resume"] if resume else [])
     print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
