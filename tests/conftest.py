@@ -23,8 +23,8 @@ class CompiledEnv:
         return jax.random.split(jax.random.key(seed), self.batch)
 
 
-def _compiled(name: str, **kw) -> CompiledEnv:
-    env = M.make_env(name, physics="mjx", **kw)
+def _compiled(name: str, physics: str = "mjx", **kw) -> CompiledEnv:
+    env = M.make_env(name, physics=physics, **kw)
     return CompiledEnv(env=env, reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)))
 
 
@@ -36,5 +36,12 @@ def square_env() -> CompiledEnv:
 
 @pytest.fixture(scope="session")
 def push_env() -> CompiledEnv:
-    """Push (object on the table, no obstacles) at 25 Hz, delta mode, MJX."""
-    return _compiled("Push")
+    """Push (object on the table, no obstacles) at 25 Hz, delta mode, native C MuJoCo (compiles in
+    about a second; the MJX path is covered by ``square_env``)."""
+    return _compiled("Push", physics="native")
+
+
+@pytest.fixture(scope="session")
+def square_native() -> CompiledEnv:
+    """DynamicSquareObstacles on the native backend, for env logic that does not depend on the engine."""
+    return _compiled("DynamicSquareObstacles", physics="native")

@@ -194,7 +194,7 @@ def test_reset_step_shapes_no_nan_and_reward_definition(square_env):
     assert float(jnp.max(jnp.linalg.norm(last.obs.observation[:, 6:9], axis=1))) < 0.01
 
 
-def test_same_key_same_rollout_and_initial_state_independent_of_goal(square_env):
+def test_same_key_same_rollout(square_env):
     ce = square_env
     acts = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (5, ce.batch, 4)), jnp.float32)
     a = _run(ce, ce.reset(ce.keys(3)), lambda k, s: acts[k], 5)[-1]
@@ -202,7 +202,11 @@ def test_same_key_same_rollout_and_initial_state_independent_of_goal(square_env)
     np.testing.assert_array_equal(a.obs.observation, b.obs.observation)
     c = ce.reset(ce.keys(4))
     assert not np.allclose(c.obs.desired_goal, ce.reset(ce.keys(3)).obs.desired_goal)
-    # A target task's initial state with another goal: same state, new goal.
+
+
+def test_initial_state_independent_of_goal(square_native):
+    # A target task's initial state with another goal: same state, new goal (HGG starts episodes so).
+    ce = square_native
     goal = jnp.tile(jnp.array([1.2, 0.5, 0.425]), (ce.batch, 1))
     g = jax.jit(jax.vmap(ce.env.reset))(ce.keys(3), goal)
     np.testing.assert_array_equal(g.obs.observation, ce.reset(ce.keys(3)).obs.observation)
@@ -310,7 +314,8 @@ def test_obstacle_sweeping_through_the_cube_within_one_control_step_collides(squ
     assert bool(s2.info.collision[0])
 
 
-def test_autoreset_fresh_goal_and_terminal_observation_kept(square_env):
+def test_autoreset_fresh_goal_and_terminal_observation_kept(square_native):
+    square_env = square_native  # the wrapper's logic is engine-independent; native compiles in a second
     env = AutoReset(square_env.env)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
