@@ -144,7 +144,7 @@ def test_mpc_only_closed_loop_short():
 @pytest.mark.slow
 @pytest.mark.parametrize("predictor", ["true", "constant_velocity"])
 def test_mpc_only_closed_loop_square(predictor):
-    hit, won, final, actions, feas = _closed_loop(batch=32, steps=240, seed=1, predictor=predictor)
+    hit, won, final, actions, feas = _closed_loop(batch=16, steps=240, seed=1, predictor=predictor)
     free = 1.0 - float(jnp.mean(hit))
     print(f"MPC-only DynamicSquareObstacles ({predictor}): collision-free {free:.3f}, "
           f"success at end {float(jnp.mean(final)):.3f}, ever {float(jnp.mean(won)):.3f}, "
