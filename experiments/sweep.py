@@ -66,7 +66,7 @@ def make_env(args: Args, env_overrides: dict, cfg: TrainConfig):
         name = "Point" if args.task == "Point" else args.task.split(":", 1)[1]
         return make_point_env(name, eta=eta, **env_overrides)
     import mpchgg_jax
-    return mpchgg_jax.make_env(args.task, eta=eta, **env_overrides)
+    return mpchgg_jax.make_env(args.task, eta=eta, physics=args.physics, **env_overrides)
 
 
 def settings_of(args: Args) -> list[dict]:
