@@ -12,6 +12,25 @@ from matplotlib.patches import Circle, Rectangle  # noqa: E402
 from mpchgg_jax.envs import tasks as T  # noqa: E402
 
 
+
+def _draw_table(ax) -> None:
+    tx, ty = T.TABLE_CENTER
+    hx, hy = T.TABLE_HALF
+    ax.add_patch(Rectangle((tx - hx, ty - hy), 2 * hx, 2 * hy, fc="#f1e7d6", ec="#8a7a60"))
+
+
+def _draw_goal_and_frame(ax, spec: T.TaskSpec, goal) -> None:
+    """The goal (its success disc) and the table-sized, y-down top view with equal axes."""
+    tx, ty = T.TABLE_CENTER
+    hx, hy = T.TABLE_HALF
+    ax.add_patch(Circle(goal[:2], spec.distance_threshold, fc="#27ae6033", ec="#27ae60"))
+    ax.plot(*goal[:2], "*", color="#27ae60", ms=10, label="goal")
+    ax.set_xlim(tx - hx - 0.02, tx + hx + 0.02)
+    ax.set_ylim(ty - hy - 0.02, ty + hy + 0.02)
+    ax.set_aspect("equal")
+    ax.invert_yaxis()
+    ax.set_xlabel("x (m)")
+
 def plot_episode(spec: T.TaskSpec, grip, obj, goal, obstacle_pos, collision=None, ax=None, title=None):
     """Top-down view of one episode: table, obstacle sweeps and positions over time, paths, goal.
 
@@ -23,9 +42,7 @@ def plot_episode(spec: T.TaskSpec, grip, obj, goal, obstacle_pos, collision=None
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(4.2, 5.6))
-    tx, ty = T.TABLE_CENTER
-    hx, hy = T.TABLE_HALF
-    ax.add_patch(Rectangle((tx - hx, ty - hy), 2 * hx, 2 * hy, fc="#f1e7d6", ec="#8a7a60"))
+    _draw_table(ax)
     steps = obstacle_pos.shape[0]
     for i, o in enumerate(spec.obstacles):
         a = o.amplitude
@@ -40,13 +57,7 @@ def plot_episode(spec: T.TaskSpec, grip, obj, goal, obstacle_pos, collision=None
     if collision is not None and np.any(collision):
         c = np.asarray(collision)
         ax.plot(obj[1:][c, 0], obj[1:][c, 1], "x", color="#c0392b", label="collision")
-    ax.add_patch(Circle(goal[:2], spec.distance_threshold, fc="#27ae6033", ec="#27ae60"))
-    ax.plot(*goal[:2], "*", color="#27ae60", ms=10, label="goal")
-    ax.set_xlim(tx - hx - 0.02, tx + hx + 0.02)
-    ax.set_ylim(ty - hy - 0.02, ty + hy + 0.02)
-    ax.set_aspect("equal")
-    ax.invert_yaxis()
-    ax.set_xlabel("x (m)")
+    _draw_goal_and_frame(ax, spec, goal)
     ax.set_ylabel("y (m)")
     ax.set_title(title or spec.name, fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
@@ -110,11 +121,9 @@ def plot_mpc_episode(spec: T.TaskSpec, grip, goal, obstacle_pos, subgoal, plan, 
                                                                           plan, predicted))
     steps = [int(t) for t in steps]
     fig, axes = plt.subplots(1, len(steps), figsize=(3.0 * len(steps), 3.9), squeeze=False)
-    tx, ty = T.TABLE_CENTER
-    hx, hy = T.TABLE_HALF
     halves = [o.half_size for o in spec.obstacles]
     for ax, t in zip(axes[0], steps):
-        ax.add_patch(Rectangle((tx - hx, ty - hy), 2 * hx, 2 * hy, fc="#f1e7d6", ec="#8a7a60"))
+        _draw_table(ax)
         H = predicted.shape[1]
         for i, h in enumerate(halves):
             for k in range(H):
@@ -136,14 +145,8 @@ def plot_mpc_episode(spec: T.TaskSpec, grip, goal, obstacle_pos, subgoal, plan, 
             if np.any(c):
                 ax.plot(grip[1: t + 2][c, 0], grip[1: t + 2][c, 1], "o", mfc="none", color="#c0392b", ms=5,
                         label="collision")
-        ax.add_patch(Circle(goal[:2], spec.distance_threshold, fc="#27ae6033", ec="#27ae60"))
-        ax.plot(*goal[:2], "*", color="#27ae60", ms=10, label="goal")
-        ax.set_xlim(tx - hx - 0.02, tx + hx + 0.02)
-        ax.set_ylim(ty - hy - 0.02, ty + hy + 0.02)
-        ax.set_aspect("equal")
-        ax.invert_yaxis()
+        _draw_goal_and_frame(ax, spec, goal)
         ax.set_title(f"step {t + 1}", fontsize=9)
-        ax.set_xlabel("x (m)")
     axes[0][0].set_ylabel("y (m)")
     axes[0][0].legend(fontsize=6, loc="lower right")
     fig.suptitle(title or spec.name, fontsize=10)

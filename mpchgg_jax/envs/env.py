@@ -246,7 +246,7 @@ def _native_available() -> bool:
     return True
 
 
-_ENV_KWARGS = {f for f in ("action_mode", "eta", "physics", "num_threads")}
+_ENV_KWARGS = {"action_mode", "eta", "physics", "num_threads"}
 
 
 def make_env(name: str, **overrides) -> Env:
