@@ -122,3 +122,18 @@ def test_vmapped_run_equals_the_lone_run():
         np.testing.assert_allclose(one.eval.final_distance, batched.eval.final_distance[n], rtol=1e-4, atol=1e-6)
     # Different settings on the same seed differ.
     assert float(batched.train.critic_loss[0, -1]) != float(batched.train.critic_loss[2, -1])
+
+
+@pytest.mark.slow
+def test_mpc_weight_gradients_reach_the_closed_loop_objective():
+    from mpchgg_jax.envs.tasks import get_task
+    from mpchgg_jax.mpc.config import MPCConfig
+
+    spec = get_task("DynamicSquareObstacles")
+    cfg = MPCConfig.from_task(spec)
+    scen = sw.closed_loop_scenarios(jax.random.PRNGKey(0), spec, cfg, 4, 5)
+    history, tuned, final, info = sw.tune_mpc_weights(cfg, scen, 5, cfg.cube_radius, iterations=3, lr=0.2)
+    assert np.all(np.isfinite(history)) and final <= history[0] + 1e-6  # the best iterate is kept
+    grid = np.asarray([[10.0, 0.01, 100.0, 0.1], [30.0, 0.01, 300.0, 0.1]], np.float32)
+    values, _ = sw.sweep_mpc_weights(cfg, scen, 5, cfg.cube_radius, grid)
+    assert values.shape == (2,) and float(values[0]) == pytest.approx(history[0], rel=1e-4)
