@@ -49,7 +49,7 @@ def _finite(tree) -> list[str]:
 
 
 def env_name(env) -> str:
-    """The task name of an env with the TEAM_NOTES API."""
+    """The task name of an env with the env API of mpchgg_jax.envs.env."""
     spec = getattr(env, "spec", None)
     return getattr(spec, "name", None) or getattr(env, "name", type(env).__name__)
 

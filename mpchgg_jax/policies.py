@@ -13,7 +13,7 @@ A policy is a pair of pure functions on **one** env (vmap outside)::
     carry = policy.init()
     action, carry, info = policy.step(carry, env_state)     # info: PolicyInfo
 
-``env_state`` is any state of the TEAM_NOTES env API (the MJX/native env or the point env): the
+``env_state`` is any state of the env API of mpchgg_jax.envs.env (the MJX/native env or the point env): the
 policy reads ``obs.observation``, ``obs.desired_goal`` and, for the true-motion predictor,
 ``obstacles`` and ``time`` (the simulator's future obstacle motion, as the original did).
 

@@ -24,7 +24,7 @@ and goal, ``observe`` sees the finished episodes. Or from the host, through ``st
     state, m, episodes = trainer.cycle(state, starts)              # episodes feed pool.insert
 
 (``train(..., goal_fn=fn)`` calls ``fn(state, starts) -> starts`` before every cycle.)
-The env is any object with the TEAM_NOTES API (``reset(key, goal=None)``, ``step``,
+The env is any object with the env API of mpchgg_jax.envs.env (``reset(key, goal=None)``, ``step``,
 ``observation_size``, ``action_size``, ``goal_size``, ``spec.episode_steps``,
 ``spec.distance_threshold``): the MJX env and :mod:`mpchgg_jax.envs.point` both fit.
 """

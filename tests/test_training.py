@@ -186,7 +186,7 @@ def test_point_env_learns_within_a_minute():
     assert elapsed < 60
 
 
-# The point env: the TEAM_NOTES API, SPEC §3 reward, collisions ------------------------------------
+# The point env: the env API of mpchgg_jax.envs.env, SPEC §3 reward, collisions ------------------------------------
 
 POINT_OBSTACLES = make_point_env("DynamicSquareObstacles", episode_steps=10)
 

@@ -1,4 +1,4 @@
-"""A tiny pure-JAX goal-reaching env with exactly the env API of docs/TEAM_NOTES.md.
+"""A tiny pure-JAX goal-reaching env with exactly the env API of mpchgg_jax/envs/env.py.
 
 A held cube (the "point") follows a commanded target with a first-order lag; the target moves by
 ``action_scale · a[:3]`` per step (delta mode), stays within ``max_lead`` of the cube and inside the
