@@ -336,26 +336,17 @@ def test_autoreset_fresh_goal_and_terminal_observation_kept(square_native):
     assert not bool(jnp.any(s2.extras["episode_done"]))
 
 
-def test_scripted_controller_solves_square_sometimes(square_env):
-    ce = square_env
+@pytest.mark.parametrize("fixture, seed", [("square_env", 10), ("push_env", 11)])
+def test_scripted_controller_reaches_the_goal_sometimes(fixture, seed, request):
+    """The tasks are solvable: carry past the moving cubes (Square, MJX) and push (Push, native)."""
+    ce = request.getfixturevalue(fixture)
     pol = jax.jit(jax.vmap(scripted_policy(ce.env.spec)))
-    s = ce.reset(ce.keys(10))
+    s = ce.reset(ce.keys(seed))
     success = np.zeros(ce.batch, bool)
     for _ in range(ce.env.spec.episode_steps):
         s = ce.step(s, pol(s.obs.observation, s.obs.desired_goal))
         success |= np.asarray(s.info.is_success)
-    assert success.any(), "the scripted carry controller never reached the goal"
-
-
-def test_scripted_controller_solves_push_sometimes(push_env):
-    ce = push_env
-    pol = jax.jit(jax.vmap(scripted_policy(ce.env.spec)))
-    s = ce.reset(ce.keys(11))
-    success = np.zeros(ce.batch, bool)
-    for _ in range(ce.env.spec.episode_steps):
-        s = ce.step(s, pol(s.obs.observation, s.obs.desired_goal))
-        success |= np.asarray(s.info.is_success)
-    assert success.any(), "the scripted push controller never reached the goal"
+    assert success.any(), f"the scripted controller never reached the goal in {ce.env.spec.name}"
 
 
 @pytest.mark.parametrize("name", ["Push", "DynamicSquareObstacles-pushed"])
