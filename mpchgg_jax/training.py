@@ -106,6 +106,7 @@ class EvalMetrics:
     final_distance: jax.Array  # () f32, m
     collision_rate: jax.Array  # () f32: fraction of steps that collided
     episode_return: jax.Array  # () f32
+    collision_free_success: jax.Array  # () f32: successful at the last step and no collision in the episode
 
 
 class Trainer(NamedTuple):
@@ -286,9 +287,11 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
 
         final, (_, _, _, collision, reward, success) = rollout(env, states0, action_fn, key_run, steps)
         dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
+        clean = ~jnp.any(collision, axis=0)
         return EvalMetrics(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(dist),
                            collision_rate=jnp.mean(collision.astype(jnp.float32)),
-                           episode_return=jnp.mean(jnp.sum(reward, axis=0)))
+                           episode_return=jnp.mean(jnp.sum(reward, axis=0)),
+                           collision_free_success=jnp.mean(jnp.logical_and(success[-1] > 0, clean).astype(jnp.float32)))
 
     return Trainer(env=env, cfg=cfg, ddpg=ddpg, episode_steps=steps, updates_per_cycle=n_updates,
                    capacity_episodes=capacity, init=jax.jit(init), default_starts=jax.jit(default_starts),
@@ -305,7 +308,7 @@ class TrainingDiverged(FloatingPointError):
 _COLUMNS = ("cycle", "env_steps", "updates", "wall_s", "env_steps_per_s", "updates_per_s", "train_success",
             "train_final_distance", "train_collision_rate", "train_episode_return", "critic_loss", "actor_loss",
             "q_mean", "target_mean", "eval_success", "eval_final_distance", "eval_collision_rate",
-            "eval_episode_return")
+            "eval_episode_return", "eval_collision_free_success")
 
 
 class RunLog:

@@ -74,6 +74,12 @@ def test_cycle_compiles_once_and_counts():
     assert int(state.cycle) == 4 and int(state.env_steps) == 4 * B * T
     assert int(state.agent.updates) == 4 * TRAINER.updates_per_cycle and int(state.buffer.size) == 4 * B
     assert bool(metrics.finite)
+    e = TRAINER.evaluate(state)
+    # Collision-free success is success without any collided step: never above success, equal when
+    # no step collided.
+    assert 0.0 <= float(e.collision_free_success) <= float(e.success)
+    if float(e.collision_rate) == 0.0:
+        assert float(e.collision_free_success) == float(e.success)
 
 
 def test_same_seed_identical_different_seed_differs():
