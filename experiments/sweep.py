@@ -14,6 +14,16 @@ The output folder holds groups/<id>.json (written as each group finishes: a rest
 them), results.json (every trial and the per-setting summary), table.md and the plots
 final_success.png (mean ± std per setting) and curves.png (test success per setting over cycles).
 A group that raises is recorded as failed and the sweep goes on; a diverged run is marked as such.
+
+Backends: ``--backend local`` (default, needs nothing) runs the groups one after another in this
+process; ``--backend ray`` runs each group (or each chunk of ``--settings-per-trial`` settings) as
+a Ray Tune trial, spread over a local Ray instance or an existing cluster (``--ray-address``);
+install it with ``pip install -e ".[sweep]"``. Both keep the same groups/ files, so a sweep
+started on one backend can be finished on the other::
+
+    python experiments/sweep.py --backend ray --grid ddpg.hidden=32x32,64x64 ddpg.gamma=0.95,0.98
+    python experiments/sweep.py --backend ray --ray-address auto --ray-gpus-per-trial 1 \\
+        --task Push --grid ddpg.critic_lr=1e-3,3e-4 --seeds 4 --settings-per-trial 1
 """
 
 from __future__ import annotations
@@ -21,9 +31,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-import time
 import traceback
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -53,6 +63,18 @@ class Args:
     """Output folder (reused by a restart: finished groups are skipped)."""
     plots: bool = True
     """Write final_success.png and curves.png."""
+    backend: Literal["local", "ray"] = "local"
+    """'local': groups one after another in this process; 'ray': each group a Ray Tune trial (needs .[sweep])."""
+    settings_per_trial: int = 0
+    """Cut groups into trials of at most this many settings (× all seeds); 0: one trial per group."""
+    ray_address: str | None = None
+    """Ray backend: an existing cluster ('auto', 'ray://HOST:10001'); unset starts a local instance."""
+    ray_num_cpus: int | None = None
+    """Ray backend, local instance: CPUs it may use (default: all)."""
+    ray_cpus_per_trial: float = 1.0
+    """Ray backend: CPUs reserved per trial."""
+    ray_gpus_per_trial: float = 0.0
+    """Ray backend: GPUs per trial (fractions share a card)."""
     train: TrainConfig = TrainConfig(num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800,
                                      eval_every=5, eval_episodes=32, replay=ReplayConfig(size=20_000),
                                      ddpg=DDPGConfig(hidden=(64, 64)))
@@ -60,13 +82,7 @@ class Args:
 
 
 def make_env(args: Args, env_overrides: dict, cfg: TrainConfig):
-    eta = cfg.ddpg.eta
-    if args.task == "Point" or args.task.startswith("Point:"):
-        from mpchgg_jax.envs.point import make_point_env
-        name = "Point" if args.task == "Point" else args.task.split(":", 1)[1]
-        return make_point_env(name, eta=eta, **env_overrides)
-    import mpchgg_jax
-    return mpchgg_jax.make_env(args.task, eta=eta, physics=args.physics, **env_overrides)
+    return sw.EnvFactory(args.task, args.physics)(env_overrides, cfg)
 
 
 def settings_of(args: Args) -> list[dict]:
@@ -119,56 +135,73 @@ def run_sweep(args: Args, log=print) -> dict:
     """The sweep of ``args``; returns the results.json content."""
     settings = settings_of(args)
     groups = sw.plan(args.train, settings)  # every setting validated here, before any compile
+    groups = sw.split_groups(groups, args.settings_per_trial)
     seeds = list(range(args.seeds))
     if args.seeds < 1:
         raise sw.SweepSpecError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.backend == "ray":
+        from mpchgg_jax import tune_backend  # noqa: PLC0415
+        if not tune_backend.available():
+            raise SystemExit(f"error: {tune_backend._INSTALL_HINT}")
     out = args.out
     (out / "groups").mkdir(parents=True, exist_ok=True)
-    log(f"{len(settings)} settings × {len(seeds)} seeds in {len(groups)} compiled group(s)")
-    trials, timing = [], []
-    import jax
-
+    log(f"{len(settings)} settings × {len(seeds)} seeds in {len(groups)} compiled trial(s), backend {args.backend}")
+    done: dict[int, dict] = {}  # trial index -> its record (finished now or earlier)
+    failed: dict[int, dict] = {}
+    pending = []
     for gi, group in enumerate(groups):
         gid = group.fingerprint(seeds, settings)
         path = out / "groups" / f"{gid}.json"
         if path.exists():
-            done = json.loads(path.read_text())
+            done[gi] = json.loads(path.read_text())
             log(f"group {gi} ({gid}): finished earlier, skipped")
         else:
-            t0 = time.perf_counter()
+            pending.append(gi)
+
+    def finish(gi: int, result: dict | None, error: str | None) -> None:
+        group = groups[gi]
+        gid = group.fingerprint(seeds, settings)
+        if error is not None:  # a failing group is reported; the others go on
+            log(f"group {gi} ({gid}) FAILED: {error}")
+            failed[gi] = {"group": gid, "static": group.static, "error": error,
+                          "trials": sw.failed_records(group, seeds, error)}
+            return  # not written: a restart tries the failed group again
+        record = {"group": gid, "static": group.static, **result}
+        (out / "groups" / f"{gid}.json").write_text(json.dumps(record, indent=1))
+        done[gi] = record
+        log(f"group {gi} ({gid}): {len(group.settings)}×{len(seeds)} runs, compile {record['compile_s']:.1f}s, "
+            f"run {record['run_s']:.1f}s")
+
+    factory = sw.EnvFactory(args.task, args.physics)
+    if args.backend == "local":
+        for gi in pending:
             try:
-                env = make_env(args, group.env_overrides, group.cfg)
-                run = sw.make_group_run(env, group.cfg)
-                keys = sw.seed_keys(seeds, len(group.settings))
-                hyper = sw.stack_hyper(list(group.configs), len(seeds))
-                compiled = run.lower(keys, hyper).compile()
-                t1 = time.perf_counter()
-                result = jax.block_until_ready(compiled(keys, hyper))
-                t2 = time.perf_counter()
-                rows = sw.trial_records(result, group.settings, seeds)
-                done = {"group": gid, "static": group.static, "trials": rows,
-                        "compile_s": t1 - t0, "run_s": t2 - t1}
-            except Exception as e:  # a failing group is reported; the others go on
-                msg = f"{type(e).__name__}: {e}"
-                log(f"group {gi} ({gid}) FAILED: {msg}")
+                result = sw.run_group(groups[gi], seeds, factory)
+            except Exception as e:  # noqa: BLE001
                 traceback.print_exc(file=sys.stderr)
-                rows = [{"setting": s, "seed": r, "status": "failed", "error": msg, "final_success": None,
-                         "eval_success": [], "eval_collision_rate": [], "train_success": []}
-                        for s in group.settings for r in seeds]
-                done = {"group": gid, "static": group.static, "trials": rows, "error": msg}
-                trials.extend(rows)
-                continue  # not written: a restart tries the failed group again
-            path.write_text(json.dumps(done, indent=1))
-            log(f"group {gi} ({gid}): {len(group.settings)}×{len(seeds)} runs, compile {done['compile_s']:.1f}s, "
-                f"run {done['run_s']:.1f}s")
-        trials.extend(done["trials"])
-        timing.append({"group": done["group"], "static": done["static"],
-                       "compile_s": done.get("compile_s"), "run_s": done.get("run_s")})
+                finish(gi, None, f"{type(e).__name__}: {e}")
+            else:
+                finish(gi, result, None)
+    elif pending:
+        import functools  # noqa: PLC0415
+        tune_backend.run_trials(
+            [(groups[gi], seeds) for gi in pending], functools.partial(sw.execute_trial, make_env=factory),
+            on_done=lambda i, result, error: finish(pending[i], result, error),
+            address=args.ray_address, num_cpus=args.ray_num_cpus, cpus_per_trial=args.ray_cpus_per_trial,
+            gpus_per_trial=args.ray_gpus_per_trial, storage_path=out / "ray", log=log)
+
+    trials, timing = [], []
+    for gi in range(len(groups)):
+        record = done.get(gi) or failed.get(gi)
+        trials.extend(record["trials"])
+        if gi in done:
+            timing.append({"group": record["group"], "static": record["static"],
+                           "compile_s": record.get("compile_s"), "run_s": record.get("run_s")})
 
     summary = sw.aggregate(settings, trials)
     table = sw.format_table(summary)
     results = {"settings": settings, "seeds": seeds, "base": dataclasses.asdict(args.train), "task": args.task,
-               "summary": summary, "trials": trials, "groups": timing}
+               "backend": args.backend, "summary": summary, "trials": trials, "groups": timing}
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "table.md").write_text(table + "\n")
     if args.plots:

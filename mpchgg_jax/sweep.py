@@ -27,6 +27,7 @@ import hashlib
 import itertools
 import json
 import math
+import time
 import types
 import typing
 from typing import Any, Callable, NamedTuple
@@ -242,7 +243,8 @@ class Group:
     def fingerprint(self, seeds: list[int], settings: list[dict]) -> str:
         """A stable id of what the group computes (its resume key)."""
         blob = json.dumps({"cfg": dataclasses.asdict(self.cfg), "static": self.static, "seeds": list(seeds),
-                           "settings": [settings[i] for i in self.settings]}, sort_keys=True, default=str)
+                           "settings": [settings[i] for i in self.settings], "indices": list(self.settings)},
+                          sort_keys=True, default=str)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -323,6 +325,78 @@ def make_run(env, cfg: TrainConfig, goal_hook=None) -> Callable[[jax.Array, DDPG
 def make_group_run(env, cfg: TrainConfig, goal_hook=None):
     """``jit(vmap(run))``: keys (N, 2), hyper (N,) -> SweepResult with N leading: one compile per group."""
     return jax.jit(jax.vmap(make_run(env, cfg, goal_hook)))
+
+
+# Executing groups (both backends) ----------------------------------------------------------------
+
+def split_groups(groups: list[Group], max_settings: int) -> list[Group]:
+    """Each group cut into chunks of at most ``max_settings`` settings (0: groups as they are).
+
+    A chunk is a trial of its own (one compile, fewer runs in memory): the unit a distributed
+    backend spreads over workers. Chunks of a group share its static keys, so equal-sized chunks
+    compile the same program.
+    """
+    if max_settings < 0:
+        raise SweepSpecError(f"max settings per trial must be >= 0, got {max_settings}")
+    if max_settings == 0:
+        return list(groups)
+    out = []
+    for g in groups:
+        for i in range(0, len(g.settings), max_settings):
+            out.append(dataclasses.replace(g, settings=g.settings[i:i + max_settings],
+                                           configs=g.configs[i:i + max_settings]))
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvFactory:
+    """Builds a group's env from its task name (picklable, so a Ray worker can build it too).
+
+    ``task``: 'Point' (pure JAX), 'Point:<task>' (the point env with a task's obstacles) or a
+    registered MJX task; ``physics``: its backend ('mjx'; the native C backend does not vmap).
+    """
+
+    task: str = "Point"
+    physics: str = "mjx"
+
+    def __call__(self, env_overrides: dict, cfg: TrainConfig):
+        eta = cfg.ddpg.eta
+        if self.task == "Point" or self.task.startswith("Point:"):
+            from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
+            name = "Point" if self.task == "Point" else self.task.split(":", 1)[1]
+            return make_point_env(name, eta=eta, **env_overrides)
+        import mpchgg_jax  # noqa: PLC0415
+        return mpchgg_jax.make_env(self.task, eta=eta, physics=self.physics, **env_overrides)
+
+
+def run_group(group: Group, seeds: list[int], make_env: Callable[[dict, TrainConfig], Any]) -> dict:
+    """Compile and run one group (settings × seeds as one call): ``{"trials", "compile_s", "run_s"}``.
+
+    Raises whatever building, compiling or running raises; the caller records the group as failed.
+    """
+    t0 = time.perf_counter()
+    env = make_env(group.env_overrides, group.cfg)
+    run = make_group_run(env, group.cfg)
+    keys = seed_keys(seeds, len(group.settings))
+    hyper = stack_hyper(list(group.configs), len(seeds))
+    compiled = run.lower(keys, hyper).compile()
+    t1 = time.perf_counter()
+    result = jax.block_until_ready(compiled(keys, hyper))
+    t2 = time.perf_counter()
+    return {"trials": trial_records(result, group.settings, seeds), "compile_s": t1 - t0, "run_s": t2 - t1}
+
+
+def execute_trial(payload: tuple[Group, list[int]], make_env: Callable[[dict, TrainConfig], Any]) -> dict:
+    """:func:`run_group` of a ``(group, seeds)`` payload: the function a Ray Tune trial runs."""
+    group, seeds = payload
+    return run_group(group, list(seeds), make_env)
+
+
+def failed_records(group: Group, seeds: list[int], error: str) -> list[dict]:
+    """The rows of a group that raised: every (setting, seed) 'failed' with the error."""
+    return [{"setting": s, "seed": r, "status": "failed", "error": error, "final_success": None,
+             "eval_success": [], "eval_collision_rate": [], "train_success": []}
+            for s in group.settings for r in seeds]
 
 
 # Summaries --------------------------------------------------------------------------------------

@@ -58,6 +58,19 @@ def test_values_group_together_and_shapes_apart():
     assert float(hyper.q_min[0]) == pytest.approx(-1.0 / 0.1)
 
 
+def test_groups_split_into_trials_of_at_most_n_settings():
+    groups = sw.plan(BASE, sw.grid_settings(sw.parse_grid(["ddpg.hidden=8x8,16x16", "ddpg.gamma=0.9,0.95,0.98"])))
+    chunks = sw.split_groups(groups, 2)
+    assert [c.settings for c in chunks] == [(0, 1), (2,), (3, 4), (5,)]
+    assert all(c.static == g.static for c, g in zip(chunks, [groups[0]] * 2 + [groups[1]] * 2))
+    assert [c.configs[0].ddpg.gamma for c in chunks] == [0.9, 0.98, 0.9, 0.98]
+    settings = sw.grid_settings(sw.parse_grid(["ddpg.gamma=0.9,0.9"]))  # equal settings, distinct trials
+    assert len({c.fingerprint([0], settings) for c in sw.split_groups(sw.plan(BASE, settings), 1)}) == 2
+    assert sw.split_groups(groups, 0) == groups
+    with pytest.raises(sw.SweepSpecError):
+        sw.split_groups(groups, -1)
+
+
 def test_random_search_draws_typed_values_in_range():
     space = sw.parse_random(["ddpg.actor_lr=log:1e-4:1e-2", "num_envs=choice:8,16", "ddpg.polyak_span=int:5:10"])
     settings = sw.random_settings(jax.random.PRNGKey(0), space, 20)

@@ -1,0 +1,73 @@
+"""The Ray Tune sweep backend on a local two-worker Ray instance: results come back per trial, a
+failing trial is reported while the rest continue, a restarted sweep skips finished trials (on
+either backend), spec errors stop the sweep before Ray starts."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
+pytest.importorskip("ray.tune", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
+
+from mpchgg_jax import tune_backend  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import sweep as sweep_cli  # noqa: E402
+
+TINY = ["--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1", "--train.num-cycles", "2",
+        "--train.warmup-steps", "0", "--train.eval-every", "2", "--train.eval-episodes", "8",
+        "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8", "--seeds", "2", "--no-plots"]
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """Two CPUs: two trials at a time (one CPU each)."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # Test-module functions are not importable in the workers: ship them by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    yield
+    ray.shutdown()
+
+
+def _square_or_raise(x):
+    if x == "boom":
+        raise ValueError("injected trial failure")
+    return {"square": x * x}
+
+
+@pytest.mark.slow  # ~14 s of Tune start-up; the CLI test below covers the same path
+def test_trials_report_results_and_a_failure(local_ray, tmp_path):
+    seen = {}
+    tune_backend.run_trials([3, "boom", 5], _square_or_raise, on_done=lambda i, r, e: seen.__setitem__(i, (r, e)),
+                            storage_path=tmp_path, log=lambda s: None)
+    assert seen[0] == ({"square": 9}, None) and seen[2] == ({"square": 25}, None)
+    assert seen[1][0] is None and "ValueError" in seen[1][1] and "injected trial failure" in seen[1][1], seen[1]
+    assert ray.is_initialized()  # an instance it did not start is left running
+
+
+def test_cli_spec_error_before_ray(local_ray, tmp_path):
+    with pytest.raises(SystemExit, match="ddpg.gama"):
+        sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
+    assert not (tmp_path / "groups").exists()
+
+
+def test_cli_ray_sweep_failure_and_restart(local_ray, tmp_path):
+    # Two trials at once: episode_steps 10 (fine; actor lr 1e30 diverges) and 0 (its env raises in the worker).
+    argv = ["--backend", "ray", "--out", str(tmp_path),
+            "--grid", "env.episode_steps=10,0", "ddpg.actor_lr=1e-3,1e30"] + TINY
+    logs = []
+    res = sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=argv), log=logs.append)
+    by = {(t["setting"], t["seed"]): t for t in res["trials"]}
+    assert by[0, 0]["status"] == by[0, 1]["status"] == "ok" and by[0, 0]["final_success"] is not None
+    assert by[1, 0]["status"] == "diverged"
+    assert by[2, 0]["status"] == by[3, 1]["status"] == "failed" and "episode_steps" in by[2, 0]["error"]
+    assert len(list((tmp_path / "groups").glob("*.json"))) == 1  # failed trials are not recorded as done
+    assert (tmp_path / "results.json").stat().st_size > 0 and "± " in (tmp_path / "table.md").read_text()
+
+    # Restart on the local backend: the finished trial is skipped, the failed one retried.
+    logs.clear()
+    again = sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=argv[2:] + ["--backend", "local"]),
+                                log=logs.append)
+    assert sum("skipped" in m for m in logs) == 1 and sum("FAILED" in m for m in logs) == 1, logs
+    assert again["trials"][:4] == res["trials"][:4]
