@@ -1,0 +1,132 @@
+"""Evaluation sweeps over a fixed planner: spec errors before any compile, which keys are vmapped,
+a vmapped group equal to each setting compiled alone, the CLI (table, JSON, a failing group)."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from mpchgg_jax import eval_sweep as es
+from mpchgg_jax import policies as P
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import eval_sweep as eval_cli  # noqa: E402
+
+TASK = "Point:DynamicSquareObstacles"
+
+
+@pytest.fixture(scope="module")
+def env():
+    return P.make_eval_env(TASK, "mpc", clock_s=0.4)
+
+
+@pytest.fixture(scope="module")
+def base(env):
+    return P.default_actor_config(env.spec, env.spec.control_dt)
+
+
+@pytest.mark.parametrize("entry, words", [
+    ("mpc.w_slak=1", ["mpc.w_slak", "w_slak"]),
+    ("mpc.horizon=2.5", ["mpc.horizon", "2.5"]),
+    ("mpc.w_slack=abc", ["mpc.w_slack", "abc"]),
+    ("mpc.shapes=cube", ["mpc.shapes"]),
+    ("actor.control_dt=0.02", ["actor.control_dt"]),
+    ("method=hgg", ["method", "hgg"]),
+    ("weights=1", ["weights"]),
+])
+def test_bad_keys_and_types_name_the_key(entry, words):
+    with pytest.raises(es.SweepSpecError) as e:
+        es.parse_grid([entry])
+    assert all(w in str(e.value) for w in words), str(e.value)
+
+
+@pytest.mark.parametrize("grid, word", [(["mpc.w_slack=100,0"], "w_slack"), (["actor.plan_index=0,9"], "plan_index"),
+                                        (["mpc.margin_scale=-1"], "margin_scale")])
+def test_invalid_settings_are_caught_before_compiling(env, base, grid, word):
+    with pytest.raises(es.SweepSpecError, match=word):
+        es.plan(base, es.grid_settings(es.parse_grid(grid)), env)
+
+
+def test_array_keys_share_a_compile_and_shape_keys_do_not(env, base):
+    grid = es.parse_grid(["mpc.w_slack=100,1000", "mpc.cube_radius=0.09,0.11", "mpc.horizon=4,8",
+                          "mpc.inner_iterations=2", "actor.lead=0.02,0.035", "mpc.dt=0.01", "method=mpc",
+                          "predictor=true,constant_velocity"])
+    logs = []
+    groups = es.plan(base, es.grid_settings(grid), env, log=logs.append)
+    assert len(groups) == 2 and [len(g.settings) for g in groups] == [16, 16]
+    assert set(groups[0].vmapped) == {"mpc.w_slack", "mpc.cube_radius", "actor.lead", "method", "predictor"}
+    assert {g.actor.mpc.horizon for g in groups} == {4, 8} and groups[0].actor.mpc.inner_iterations == 2
+    assert any("mpc.dt" in m for m in logs)  # probed: the actor turns dt into a Python number
+    vals, mode = groups[0].arrays()
+    assert vals["mpc.w_slack"].shape == (16,) and mode.constant_velocity.shape == (16,)
+    assert all(len(g.settings) == 1 for g in es.plan(base, es.grid_settings(grid), env, vmap=False))
+
+
+def test_traced_settings_reach_the_actor_as_the_concrete_config_does(env, base):
+    """One MPC-family step from E reset states: vmapped over (radius, slack weight, lead) = each config built alone."""
+    values = {"mpc.cube_radius": np.asarray([0.05, 0.15], np.float32), "mpc.w_slack": np.asarray([300.0, 30.0], np.float32),
+              "actor.lead": np.asarray([0.035, 0.0], np.float32)}
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(1), 8))
+
+    def step(actor, vals=None):
+        actor = actor if vals is None else es.with_values(actor, vals)
+        policy = P.make_mpc_family(env.spec, control_dt=env.spec.control_dt, actor_config=actor)
+        mode = P.mpc_mode("mpc", "true")
+        action, _, info = jax.vmap(lambda s: policy.step(policy.init(mode), s))(states)
+        return action, info.feasible, info.plan, info.max_slack
+
+    batched = jax.jit(jax.vmap(lambda v: step(base, v)))(values)
+    for n in (1,):  # the non-default values (each reference is a compile of its own)
+        alone = es._configs(base, {k: float(v[n]) for k, v in values.items()})[0]
+        assert alone.mpc.cube_radius == pytest.approx(float(values["mpc.cube_radius"][n]))
+        ref = jax.jit(lambda: step(alone))()
+        np.testing.assert_array_equal(ref[1], batched[1][n])
+        for a, b in zip(ref[0:1] + ref[2:], batched[0:1] + batched[2:]):
+            np.testing.assert_allclose(a, b[n], rtol=1e-4, atol=1e-5)
+    assert not np.allclose(batched[3][0], batched[3][1])  # the settings do change the solves
+
+
+@pytest.mark.slow
+def test_vmapped_group_matches_the_settings_compiled_alone(env, base):
+    """Whole episodes. The closed loop is chaotic at float rounding (a feasibility test on max ξ ≤ 1e-3
+    flips, the runs part), so the per-setting summaries are compared, not the steps."""
+    settings = es.grid_settings(es.parse_grid(["method=mpc", "mpc.cube_radius=0.05,0.15", "mpc.w_slack=300"]))
+    key = jax.random.key(2)
+    (group,) = es.plan(base, settings, env)
+    batched = es.summarise_group(es.make_group_eval(env, None, group, 32)(key))
+    for n, lone_group in enumerate(es.plan(base, settings, env, vmap=False)):
+        (lone,) = es.summarise_group(es.make_group_eval(env, None, lone_group, 32)(key))
+        for k, tol in (("mpc_infeasible", 0.05), ("final_distance", 0.02), ("collision_events", 0.3)):
+            assert abs(lone[k] - batched[n][k]) <= tol, (n, k, lone[k], batched[n][k])
+    assert batched[0]["mpc_infeasible"] != batched[1]["mpc_infeasible"]
+
+
+def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
+    with pytest.raises(SystemExit, match="mpc.w_slak"):
+        eval_cli.main(["--grid", "mpc.w_slak=1", "--task", TASK, "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
+
+    real = es.make_group_eval
+
+    def flaky(env, planner, group, *a, **k):
+        if group.actor.mpc.horizon == 4:
+            raise RuntimeError("injected group failure")
+        return real(env, planner, group, *a, **k)
+
+    monkeypatch.setattr(es, "make_group_eval", flaky)
+    res = eval_cli.main(["--task", TASK, "--random-planner", "--grid", "mpc.w_slack=100,1000", "mpc.horizon=4,8",
+                         "--episodes", "4", "--clock-s", "0.3", "--latency-steps", "5", "--out", str(tmp_path)])
+    rows = res["rows"]
+    assert [r["overrides"]["mpc.horizon"] for r in rows] == [4, 8, 4, 8]
+    assert "injected" in rows[0]["error"] and "injected" in rows[2]["error"]
+    for r in (rows[1], rows[3]):
+        assert r["runs"] == 1 and 0.0 <= r["mean"]["success@0"] <= r["mean"]["success@2"] <= 1.0
+        assert np.isfinite(r["mean"]["mpc_infeasible"]) and r["latency"]["step_ms"] > 0
+    good = [g for g in res["groups"] if "error" not in g]
+    assert len(good) == 1 and set(good[0]["vmapped"]) >= {"mpc.w_slack", "method"}
+    json.loads((tmp_path / "results.json").read_text())
+    table = (tmp_path / "table.md").read_text()
+    assert "failed" in table and "success N=0" in table and "step ms" in table
