@@ -15,6 +15,13 @@ target: 16 vmapped runs in <= 3x the time of one).
     python benchmarks/sweep_scaling.py                              # point env, S = 1 4 16 64
     python benchmarks/sweep_scaling.py --sizes 1 4 --json bench.json
     python benchmarks/sweep_scaling.py --task Push --hidden 256 256 256 --json push.json   # MJX (GPU)
+
+The issue's GPU measurement (S = 1 4 16 64 vmapped runs of 128 Push envs each, MJX), sized to
+finish in about 5 minutes on one H100: the sequential reference only up to S = 4 (the lone run is
+measured anyway, and ``vs_one`` is the target's ratio), one cycle per run, two repeats::
+
+    python benchmarks/sweep_scaling.py --task Push --num-cycles 1 --repeats 2 --sequential-max 4 \\
+        --json benchmarks/results/sweep_scaling_gpu_push.json
 """
 
 from __future__ import annotations
@@ -153,9 +160,9 @@ def main(argv=None) -> list[dict]:
         ratio = f"{row['ratio']:9.2f}" if "ratio" in row else f"{'—':>9}"
         print(f"{s:4d} {compile_s:10.1f} {v_med:8.3f} [{v_lo:.2f}–{v_hi:.2f}] {seq} {ratio} {row['vs_one']:9.2f}",
               flush=True)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1))
+        if args.json is not None:  # after every S, so a run cut short by a time limit keeps its rows
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(rows, indent=1))
     return rows
 
 

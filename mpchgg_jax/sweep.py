@@ -16,7 +16,8 @@ A sweep is a list of *settings* (dicts ``{"ddpg.gamma": 0.95, ...}`` of dotted T
         result = run(keys (S·R, 2), stack_hyper(group, seeds=R))   # one compile, S·R runs
 
 The library never reads argv or writes files; ``experiments/sweep.py`` is the CLI (resume, table,
-JSON, plots). A run's ``episode_return`` is in the env's η (the env is built once per group);
+JSON, plots). :func:`run_group` runs one group (or a chunk of one, :func:`split_groups`) and is what
+both backends execute: in this process (local) or as a Ray Tune trial (mpchgg_jax.tune_backend). A run's ``episode_return`` is in the env's η (the env is built once per group);
 HGG's c and L are not vmapped here (they are HGGConfig constants inside the goal hook).
 """
 

@@ -150,3 +150,12 @@ def test_mpc_weight_gradients_reach_the_closed_loop_objective():
     grid = np.asarray([[10.0, 0.01, 100.0, 0.1], [30.0, 0.01, 300.0, 0.1]], np.float32)
     values, _ = sw.sweep_mpc_weights(cfg, scen, 5, cfg.cube_radius, grid)
     assert values.shape == (2,) and float(values[0]) == pytest.approx(history[0], rel=1e-4)
+
+
+def test_cli_ray_backend_without_ray_says_how_to_install(tmp_path, monkeypatch):
+    from mpchgg_jax import tune_backend
+    monkeypatch.setattr(tune_backend, "available", lambda: False)
+    with pytest.raises(SystemExit, match=r"\.\[sweep\]"):
+        sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gamma=0.9", "--out", str(tmp_path)] + TINY)
+    with pytest.raises(SystemExit, match="ddpg.gama"):  # spec errors still come first
+        sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
