@@ -20,8 +20,8 @@ The issue's GPU measurement (S = 1 4 16 64 vmapped runs of 128 Push envs each, M
 finish in about 5 minutes on one H100: the sequential reference only up to S = 4 (the lone run is
 measured anyway, and ``vs_one`` is the target's ratio), one cycle per run, two repeats::
 
-    python benchmarks/sweep_scaling.py --task Push --num-cycles 1 --repeats 2 --sequential-max 4 \\
-        --json benchmarks/results/sweep_scaling_gpu_push.json
+    python benchmarks/sweep_scaling.py --task Push --num-cycles 1 --episode-steps 25 --repeats 2 \\
+        --sequential-max 4 --parallel-compile --json benchmarks/results/sweep_scaling_gpu_push.json
 """
 
 from __future__ import annotations
@@ -71,7 +71,11 @@ class Args:
     sequential_max: int = 64
     """Time the sequential reference only up to this S (it costs S lone runs per repeat)."""
     json: Path | None = None
-    """Write the rows here."""
+    """Write the rows here (rewritten after every S)."""
+    parallel_compile: bool = False
+    """Compile the lone run and every S at once in threads before timing anything (XLA compiles
+    release the GIL): wall time of the compiles ~ the slowest one, not their sum. The compile_s
+    reported are then each compile's own wall time under that shared load."""
 
 
 def make_env(args: Args):
@@ -124,10 +128,28 @@ def main(argv=None) -> list[dict]:
         return keys, sw.stack_hyper(configs, 1)
 
     keys1, hyper1 = inputs(1)
-    one = lambda k=keys1[0], h=jax.tree.map(lambda x: x[0], hyper1): lone(k, h)  # noqa: E731
-    t0 = time.perf_counter()
-    jax.block_until_ready(one())
-    lone_compile = time.perf_counter() - t0
+    k1, h1 = keys1[0], jax.tree.map(lambda x: x[0], hyper1)
+
+    def compile_timed(fn, *xs):
+        t0 = time.perf_counter()
+        out = fn.lower(*xs).compile()
+        return out, time.perf_counter() - t0
+
+    jobs = {"lone": (lone, (k1, h1))} | {s: (sw.make_group_run(env, cfg), inputs(s)) for s in args.sizes}
+    compiled: dict = {}
+    t_all = time.perf_counter()
+    if args.parallel_compile:
+        from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+        with ThreadPoolExecutor(len(jobs)) as pool:
+            futures = {name: pool.submit(compile_timed, fn, *xs) for name, (fn, xs) in jobs.items()}
+            compiled = {name: f.result() for name, f in futures.items()}
+        print(f"compiled {len(jobs)} programs in parallel: {time.perf_counter() - t_all:.1f}s wall", flush=True)
+    else:
+        compiled["lone"] = compile_timed(lone, k1, h1)
+    lone_c, lone_compile = compiled["lone"]
+    info["parallel_compile"] = args.parallel_compile
+    one = lambda: lone_c(k1, h1)  # noqa: E731
+    jax.block_until_ready(one())  # first call apart (allocation)
     one_med, one_lo, one_hi = _timed(one, repeats=args.repeats)
 
     rows = []
@@ -136,13 +158,10 @@ def main(argv=None) -> list[dict]:
     print(f"one run: compile {lone_compile:.1f}s, run {one_med:.3f}s [{one_lo:.3f}–{one_hi:.3f}]")
     print(f"{'S':>4} {'compile_s':>10} {'vmapped_s':>18} {'sequential_s':>18} {'seq/vmap':>9} {'vmap/one':>9}")
     for s in args.sizes:
-        keys, hyper = inputs(s)
-        batched = sw.make_group_run(env, cfg)
-        t0 = time.perf_counter()
-        compiled = batched.lower(keys, hyper).compile()
-        compile_s = time.perf_counter() - t0
-        jax.block_until_ready(compiled(keys, hyper))  # first call apart (allocation)
-        v_med, v_lo, v_hi = _timed(compiled, keys, hyper, repeats=args.repeats)
+        batched, (keys, hyper) = jobs[s]
+        program, compile_s = compiled[s] if s in compiled else compile_timed(batched, keys, hyper)
+        jax.block_until_ready(program(keys, hyper))  # first call apart (allocation)
+        v_med, v_lo, v_hi = _timed(program, keys, hyper, repeats=args.repeats)
         row = {**info, "S": s, "compile_s": compile_s, "vmapped_s": v_med, "vmapped_min_s": v_lo,
                "vmapped_max_s": v_hi, "one_run_s": one_med, "one_run_compile_s": lone_compile,
                "vs_one": v_med / one_med}
@@ -150,7 +169,7 @@ def main(argv=None) -> list[dict]:
             per = [jax.tree.map(lambda x, i=i: x[i], hyper) for i in range(s)]
 
             def sequential():
-                return [lone(keys[i], per[i]) for i in range(s)]
+                return [lone_c(keys[i], per[i]) for i in range(s)]
 
             q_med, q_lo, q_hi = _timed(sequential, repeats=args.repeats)
             row.update(sequential_s=q_med, sequential_min_s=q_lo, sequential_max_s=q_hi, ratio=q_med / v_med)

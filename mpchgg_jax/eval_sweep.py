@@ -66,6 +66,10 @@ STATIC_KEYS = {"no_plan": P.NO_PLAN_RULES}
 """Keys that are Python choices of the policy (static)."""
 DERIVED = {"mpc.margin_scale": float}
 """Sweep-only knobs: ``mpc.margin_scale`` multiplies every obstacle's (mx, my, mz) margins."""
+_NO_PLAN_IN_ACTOR = "no_plan" in {f.name for f in dataclasses.fields(mpc.ActorConfig)}
+# Where the no-plan rule lives: an ActorConfig field (set on the static group config), or else a
+# make_mpc_family argument. Passing the argument when the config has the field would make the
+# family re-validate (replace) a config whose swept fields are tracers.
 _UNSWEPT = {"mpc": {"shapes", "planar", "workspace_low", "workspace_high", "margins"}, "actor": {"mpc", "control_dt"}}
 """Fields not swept: the task fixes them (shapes, planar, workspace, the clock), or a derived key stands in (margins)."""
 
@@ -198,9 +202,12 @@ def _configs(base: mpc.ActorConfig, setting: dict) -> tuple[mpc.ActorConfig, str
             mpc_kw[name] = v
         elif head == "actor":
             actor_kw[name] = v
+        elif k == "no_plan" and _NO_PLAN_IN_ACTOR:
+            actor_kw["no_plan"] = v
     try:
         m = base.mpc.replace(**mpc_kw)
-        return dataclasses.replace(base, mpc=m, **actor_kw), setting.get("no_plan", "decelerate")
+        actor = dataclasses.replace(base, mpc=m, **actor_kw)
+        return actor, setting.get("no_plan", getattr(actor, "no_plan", "decelerate"))
     except ValueError as e:
         raise SweepSpecError(f"setting {setting}: {e}") from None
 
@@ -241,6 +248,10 @@ def plan(base: mpc.ActorConfig, settings: list[dict], env, planner=None, *,
     return out
 
 
+def _no_plan_kw(group: EvalGroup) -> dict:
+    return {} if _NO_PLAN_IN_ACTOR else {"no_plan": group.no_plan}
+
+
 # Evaluation --------------------------------------------------------------------------------------
 
 class GroupArrays(NamedTuple):
@@ -269,7 +280,7 @@ def make_group_eval(env, planner, group: EvalGroup, num_episodes: int,
     def one(values, mode, key):
         actor = with_values(group.actor, values)
         policy = P.make_mpc_family(env.spec, planner=planner, control_dt=env.spec.control_dt,
-                                   actor_config=actor, no_plan=group.no_plan)
+                                   actor_config=actor, **_no_plan_kw(group))
         rec = P.make_episode_runner(env, policy, num_episodes, num_steps)(key, mode)
         return GroupArrays(collision=rec.collision, success=rec.success, feasible=rec.feasible,
                            fallback=rec.fallback, decelerate=rec.decelerate, nonfinite=rec.nonfinite,
@@ -305,7 +316,7 @@ def step_latency(env, planner, group: EvalGroup, *, steps: int = 100, seed: int 
     vals, mode = group.arrays()
     actor = with_values(group.actor, {k: v[0] for k, v in vals.items()})
     policy = P.make_mpc_family(env.spec, planner=planner, control_dt=env.spec.control_dt, actor_config=actor,
-                               no_plan=group.no_plan)
+                               **_no_plan_kw(group))
     mode0 = jax.tree.map(lambda x: x[0], mode)
     step, env_step, reset = jax.jit(policy.step), jax.jit(env.step), jax.jit(env.reset)
     key = jax.random.key(seed)

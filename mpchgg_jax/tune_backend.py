@@ -38,14 +38,19 @@ def available() -> bool:
 
 
 def _error_text(error: BaseException | None) -> str:
-    """One line 'Type: message' of a trial's error (Ray wraps the worker's exception)."""
+    """One line 'Type: message' of a trial's error.
+
+    Ray hands back a wrapper (RayTaskError / TuneError) whose text is the remote traceback; the
+    worker's own exception is its ``cause`` when Ray could rebuild it, else the traceback's last line.
+    """
     if error is None:
         return "trial failed (no error recorded)"
-    cause = getattr(error, "cause", None) or error
-    text = f"{type(cause).__name__}: {cause}"
-    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-    # A RayTaskError prints the remote traceback; its last line is the original exception.
-    return lines[-1].strip() if len(lines) > 1 and not isinstance(cause, type(error)) else lines[0].strip()
+    cause = getattr(error, "cause", None)
+    if isinstance(cause, BaseException):
+        first = (str(cause).strip().splitlines() or [""])[0]
+        return f"{type(cause).__name__}: {first}"
+    lines = [ln.strip() for ln in str(error).splitlines() if ln.strip()]
+    return lines[-1] if lines else type(error).__name__
 
 
 def _trainable(config: dict, *, payloads: Sequence[Any], fn: Callable[[Any], dict], gpu_share: bool) -> None:

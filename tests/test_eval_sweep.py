@@ -59,7 +59,8 @@ def test_array_keys_share_a_compile_and_shape_keys_do_not(env, base):
     assert len(groups) == 2 and [len(g.settings) for g in groups] == [16, 16]
     assert set(groups[0].vmapped) == {"mpc.w_slack", "mpc.cube_radius", "actor.lead", "method", "predictor"}
     assert {g.actor.mpc.horizon for g in groups} == {4, 8} and groups[0].actor.mpc.inner_iterations == 2
-    assert any("mpc.dt" in m for m in logs)  # probed: the actor turns dt into a Python number
+    # mpc.dt is probed: static (with its reason logged) where the actor turns it into a Python number.
+    assert "mpc.dt" in groups[0].vmapped or any("mpc.dt" in m and "static" in m for m in logs), logs
     vals, mode = groups[0].arrays()
     assert vals["mpc.w_slack"].shape == (16,) and mode.constant_velocity.shape == (16,)
     assert all(len(g.settings) == 1 for g in es.plan(base, es.grid_settings(grid), env, vmap=False))
