@@ -5,6 +5,7 @@ either backend), spec errors stop the sweep before Ray starts."""
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
@@ -71,3 +72,17 @@ def test_cli_ray_sweep_failure_and_restart(local_ray, tmp_path):
                                 log=logs.append)
     assert sum("skipped" in m for m in logs) == 1 and sum("FAILED" in m for m in logs) == 1, logs
     assert again["trials"][:4] == res["trials"][:4]
+
+
+@pytest.mark.slow
+def test_cli_ray_chunks_equal_the_local_group(local_ray, tmp_path):
+    """One setting per trial (two trials of one group, run at once) gives the rows of the local, unchunked group."""
+    grid = ["--grid", "ddpg.gamma=0.9,0.98", "env.episode_steps=10"] + TINY
+    ray_res = sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=[
+        "--backend", "ray", "--settings-per-trial", "1", "--out", str(tmp_path / "ray")] + grid), log=lambda s: None)
+    local = sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=["--out", str(tmp_path / "local")] + grid),
+                                log=lambda s: None)
+    assert len(list((tmp_path / "ray" / "groups").glob("*.json"))) == 2
+    for a, b in zip(ray_res["trials"], local["trials"]):
+        assert (a["setting"], a["seed"], a["status"]) == (b["setting"], b["seed"], b["status"])
+        np.testing.assert_allclose(a["train_success"], b["train_success"], atol=1e-6)
