@@ -221,7 +221,8 @@ def plan(base: mpc.ActorConfig, settings: list[dict], env, planner=None, *,
     """
     if not settings:
         raise SweepSpecError("the sweep has no settings")
-    validated = [_configs(base, s) for s in settings]
+    for s in settings:
+        _configs(base, s)  # unknown key, wrong type, invalid value: SweepSpecError naming it
     keys = sorted({k for s in settings for k in s})
     if any(set(s) != set(settings[0]) for s in settings):
         raise SweepSpecError(f"every setting must give the same keys, got {sorted(map(sorted, settings))}")
