@@ -58,6 +58,19 @@ def test_values_group_together_and_shapes_apart():
     assert float(hyper.q_min[0]) == pytest.approx(-1.0 / 0.1)
 
 
+def test_groups_split_into_trials_of_at_most_n_settings():
+    groups = sw.plan(BASE, sw.grid_settings(sw.parse_grid(["ddpg.hidden=8x8,16x16", "ddpg.gamma=0.9,0.95,0.98"])))
+    chunks = sw.split_groups(groups, 2)
+    assert [c.settings for c in chunks] == [(0, 1), (2,), (3, 4), (5,)]
+    assert all(c.static == g.static for c, g in zip(chunks, [groups[0]] * 2 + [groups[1]] * 2))
+    assert [c.configs[0].ddpg.gamma for c in chunks] == [0.9, 0.98, 0.9, 0.98]
+    settings = sw.grid_settings(sw.parse_grid(["ddpg.gamma=0.9,0.9"]))  # equal settings, distinct trials
+    assert len({c.fingerprint([0], settings) for c in sw.split_groups(sw.plan(BASE, settings), 1)}) == 2
+    assert sw.split_groups(groups, 0) == groups
+    with pytest.raises(sw.SweepSpecError):
+        sw.split_groups(groups, -1)
+
+
 def test_random_search_draws_typed_values_in_range():
     space = sw.parse_random(["ddpg.actor_lr=log:1e-4:1e-2", "num_envs=choice:8,16", "ddpg.polyak_span=int:5:10"])
     settings = sw.random_settings(jax.random.PRNGKey(0), space, 20)
@@ -137,3 +150,12 @@ def test_mpc_weight_gradients_reach_the_closed_loop_objective():
     grid = np.asarray([[10.0, 0.01, 100.0, 0.1], [30.0, 0.01, 300.0, 0.1]], np.float32)
     values, _ = sw.sweep_mpc_weights(cfg, scen, 5, cfg.cube_radius, grid)
     assert values.shape == (2,) and float(values[0]) == pytest.approx(history[0], rel=1e-4)
+
+
+def test_cli_ray_backend_without_ray_says_how_to_install(tmp_path, monkeypatch):
+    from mpchgg_jax import tune_backend
+    monkeypatch.setattr(tune_backend, "available", lambda: False)
+    with pytest.raises(SystemExit, match=r"\.\[sweep\]"):
+        sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gamma=0.9", "--out", str(tmp_path)] + TINY)
+    with pytest.raises(SystemExit, match="ddpg.gama"):  # spec errors still come first
+        sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
