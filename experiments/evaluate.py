@@ -47,9 +47,24 @@ class Args:
     """Planner: a policy export folder, or a run folder with best_policy/; '{task}' is filled in."""
     variant: str = ""
     """Label of the planner in the table (e.g. 'eta=-4')."""
-    no_plan: Literal["decelerate", "soft"] = "decelerate"
-    """Infeasible solve and no feasible plan step left: 'decelerate' (Algorithm 2) or 'soft' (an
-    option beyond the paper: play the slack-minimising plan's first step)."""
+    no_plan: Literal["decelerate", "soft"] | None = None
+    """Infeasible solve and no feasible plan step left: 'decelerate' (Algorithm 2) or 'soft' (play
+    this step's slack-minimising plan). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
+    command: Literal["paper", "servo"] | None = None
+    """Plan → position target: 'paper' (p_1 + 0.035·v_1, the original's mocap rule) or 'servo' (the
+    inverse of the gripper's position servo). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
+    lead: float | None = None
+    """'paper' command rule: target = p + lead·v, s (original 0.035)."""
+    reach: float | None = None
+    """Track the final goal itself within this distance, m (default N·Ts·v_max)."""
+    horizon: int | None = None
+    """MPC horizon N (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 8)."""
+    stage_dt: float | None = None
+    """MPC stage length Ts, s (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 0.01)."""
+    cube_radius: float | None = None
+    """Keep-out radius around cube obstacles, m (default: the task's, 0.10–0.11)."""
+    w_slack: float | None = None
+    """MPC slack weight (default: the task's, 100–1000)."""
     clock_s: float = 2.4
     """Episode length in seconds for every method."""
     physics: Literal["auto", "mjx", "native"] = "auto"
@@ -82,6 +97,14 @@ def expand_tasks(tasks) -> list[str]:
     return out
 
 
+def actor_overrides(args: Args) -> tuple[dict, dict]:
+    """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
+    actor = {k: getattr(args, k) for k in ("no_plan", "command", "lead", "reach") if getattr(args, k) is not None}
+    names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack"}
+    mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}
+    return actor, mpc
+
+
 def _planners(args: Args, tasks: list[str]) -> dict:
     """task -> planner; fails before any rollout when a checkpoint is missing or does not fit."""
     from mpchgg_jax import policies as P  # noqa: PLC0415
@@ -112,6 +135,8 @@ def evaluate(args: Args) -> tuple[dict, dict]:
 
     tasks = expand_tasks(args.tasks)
     planners = _planners(args, tasks)
+    actor_kw, mpc_kw = actor_overrides(args)
+    actor_settings = {}
     entries, episodes, timing = [], {}, {}
     for task in tasks:
         t_task = time.perf_counter()
@@ -127,8 +152,14 @@ def evaluate(args: Args) -> tuple[dict, dict]:
                 if group == "hgg":
                     policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
                 else:
+                    try:
+                        actor_config = P.default_actor_config(env.spec, env.spec.control_dt,
+                                                              actor_overrides=actor_kw, **mpc_kw)
+                    except ValueError as e:
+                        raise SystemExit(f"error: {e}") from e
+                    actor_settings[task] = P.actor_summary(actor_config)
                     policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
-                                               no_plan=args.no_plan)
+                                               actor_config=actor_config)
                 run = P.make_episode_runner(env, policy, args.episodes)
                 options = None if group == "hgg" else P.mpc_mode(method, pred)
                 t0 = time.perf_counter()
@@ -151,7 +182,7 @@ def evaluate(args: Args) -> tuple[dict, dict]:
                                   f"{R.METHOD_NAMES[method]} on {task}")
             t_run = time.perf_counter() - t0
             extra = {"compile_s": t_compile, "run_s": t_run, "steps": env.spec.episode_steps,
-                     "control_dt": env.spec.control_dt}
+                     "control_dt": env.spec.control_dt, "actor": actor_settings.get(task) if method != "hgg" else None}
             entries.append(R.make_entry(task, method, pred, summaries, variant=args.variant, extra=extra))
             m = entries[-1]["mean"]
             print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
@@ -164,7 +195,8 @@ def evaluate(args: Args) -> tuple[dict, dict]:
         timing[task] = time.perf_counter() - t_task
     meta = {"clock_s": args.clock_s, "episodes": args.episodes, "runs": args.runs, "seed": args.seed,
             "checkpoint": args.checkpoint, "variant": args.variant, "methods": list(args.methods),
-            "predictors": list(args.predictor), "no_plan": args.no_plan, "physics": args.physics, "task_wall_s": timing,
+            "predictors": list(args.predictor), "actor_overrides": actor_kw, "mpc_overrides": mpc_kw,
+            "actor": actor_settings, "physics": args.physics, "task_wall_s": timing,
             "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
             "jax": jax.__version__, "mujoco": mujoco.__version__, "python": platform.python_version(),
             "argv": sys.argv[1:]}

@@ -86,14 +86,24 @@ def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0, uses
     """:func:`summarise` of an episode record (``mpchgg_jax.policies.EpisodeRecord``), plus the MPC rates.
 
     Adds ``mpc_infeasible`` (fraction of steps whose solve was infeasible), ``mpc_fallback`` (played
-    an older plan), ``mpc_decelerate`` (no plan left), ``nonfinite_actions`` (steps), ``episodes`` and
-    ``steps``. The MPC rates are NaN for a method without MPC.
+    an older plan), ``mpc_decelerate`` (no plan left), ``events_feasible`` / ``events_fallback`` /
+    ``events_no_plan`` (collision events per episode by the branch of Algorithm 2 that played the
+    onset step), ``nonfinite_actions`` (steps), ``episodes`` and ``steps``. The MPC numbers are NaN
+    for a method without MPC.
     """
     out = summarise(score(record.collision, record.success, tolerances, control_dt), tolerances)
     nan = float("nan")
     out["mpc_infeasible"] = float(jnp.mean(~record.feasible)) if uses_mpc else nan
     out["mpc_fallback"] = float(jnp.mean(record.fallback)) if uses_mpc else nan
     out["mpc_decelerate"] = float(jnp.mean(record.decelerate)) if uses_mpc else nan
+    if uses_mpc:
+        # Which branch of Algorithm 2 played the step that started each collision event.
+        onset = collision_onsets(jnp.asarray(record.collision, bool))
+        for name, flag in (("feasible", record.feasible), ("fallback", record.fallback),
+                           ("no_plan", record.decelerate)):
+            out[f"events_{name}"] = float(jnp.sum(onset & jnp.asarray(flag, bool)) / onset.shape[0])
+    else:
+        out["events_feasible"] = out["events_fallback"] = out["events_no_plan"] = nan
     out["nonfinite_actions"] = float(jnp.sum(record.nonfinite))
     out["episodes"] = float(record.collision.shape[0])
     out["steps"] = float(record.collision.shape[1])
@@ -117,3 +127,42 @@ def aggregate_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
         else:
             mean[k] = std[k] = float("nan")
     return {"mean": mean, "std": std}
+
+
+def collision_report(record, control_dt: float, limit: int | None = None) -> list[dict]:
+    """One row per collision event of an episode record, for diagnosis (host-side numpy).
+
+    Each row: ``episode``, ``step`` (onset), ``branch`` at the onset ('feasible' | 'fallback' |
+    'no_plan'), ``infeasible_for`` (consecutive infeasible solves up to the onset), ``distance`` (m,
+    grip to the nearest obstacle centre in the plane), ``obstacle_speed`` (m/s, that obstacle's,
+    from its path), ``grip_speed`` (m/s), ``max_slack`` of the onset solve, ``steps`` (length of
+    the event) and ``success_before`` (the goal was reached before it).
+    """
+    import numpy as np  # noqa: PLC0415
+
+    col = np.asarray(record.collision, bool)
+    onset = np.asarray(collision_onsets(jnp.asarray(col)))
+    feas, fb = np.asarray(record.feasible, bool), np.asarray(record.fallback, bool)
+    grip, obst = np.asarray(record.grip), np.asarray(record.obstacle_pos)
+    slack, succ = np.asarray(record.max_slack), np.asarray(record.success, bool)
+    rows = []
+    for e, t in zip(*np.nonzero(onset)):
+        if limit is not None and len(rows) >= limit:
+            break
+        k = t
+        while k >= 0 and not feas[e, k]:
+            k -= 1
+        d = np.linalg.norm(obst[e, t, :, :2] - grip[e, t, None, :2], axis=-1) if obst.shape[2] else np.zeros(1)
+        i = int(np.argmin(d))
+        end = t
+        while end + 1 < col.shape[1] and col[e, end + 1]:
+            end += 1
+        ov = (obst[e, t + 1, i] - obst[e, t, i]) / control_dt if obst.shape[2] else np.zeros(3)
+        rows.append({"episode": int(e), "step": int(t),
+                     "branch": "feasible" if feas[e, t] else ("fallback" if fb[e, t] else "no_plan"),
+                     "infeasible_for": int(t - k), "distance": float(d[i]),
+                     "obstacle_speed": float(np.linalg.norm(ov)),
+                     "grip_speed": float(np.linalg.norm((grip[e, t + 1] - grip[e, t]) / control_dt)),
+                     "max_slack": float(slack[e, t]), "steps": int(end - t + 1),
+                     "success_before": bool(succ[e, :t].any())})
+    return rows

@@ -36,7 +36,7 @@ from mpchgg_jax import mpc
 from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec
 from mpchgg_jax.evaluation import PAPER_CLOCK_S, steps_for_clock
 from mpchgg_jax.mpc import prediction
-from mpchgg_jax.mpc.actor import subgoal_from_action
+from mpchgg_jax.mpc.actor import NO_PLAN_RULES, servo_inertia, subgoal_from_action
 
 METHODS = ("hgg", "mpc", "mpc_hgg")
 """The evaluated methods (SPEC §7)."""
@@ -46,6 +46,11 @@ HGG_RATE_HZ = 25.0
 """The planner's training (and HGG evaluation) control rate."""
 MPC_RATE_HZ = 100.0
 """The MPC and MPC-HGG evaluation control rate."""
+ACTOR_DEFAULTS: dict = {}
+"""Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
+(whose defaults are Algorithm 2 and the original code)."""
+MPC_DEFAULTS: dict = {}
+"""MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
 """π(observation (obs,), goal (3,)) -> action (4,) in [−1, 1]."""
@@ -59,7 +64,7 @@ class PolicyInfo:
     subgoal: jax.Array  # (3,) f32: the MPC's tracked sub-goal, m (the planner's target for hgg)
     feasible: jax.Array  # () bool: this step's MPC solve was feasible (True for hgg)
     fallback: jax.Array  # () bool: played a step of an older feasible plan
-    decelerate: jax.Array  # () bool: no plan left, commanded the current position
+    decelerate: jax.Array  # () bool: no feasible plan step left (the no_plan rule chose the action)
     since_feasible: jax.Array  # () i32: control steps since the last feasible plan, after this step
     plan: jax.Array  # (H, 3) f32: this step's solved plan positions p_1..p_N, m
     predicted: jax.Array  # (H, O, 3) f32: predicted obstacle centres at t + k·Ts, m
@@ -79,9 +84,24 @@ class Policy(NamedTuple):
     step: Callable[[Any, Any], tuple[jax.Array, Any, PolicyInfo]]
 
 
-def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, **mpc_overrides) -> mpc.ActorConfig:
-    """The SPEC §6 actor of a task at ``control_dt`` (MPC defaults from the task spec)."""
-    return mpc.ActorConfig(mpc=mpc.MPCConfig.from_task(spec, **mpc_overrides), control_dt=control_dt)
+def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, *,
+                         actor_overrides: dict | None = None, **mpc_overrides) -> mpc.ActorConfig:
+    """The actor of a task at ``control_dt``: MPC defaults from the task spec (SPEC §6) with
+    ``mpc_overrides`` (MPCConfig fields), the actor rules of :data:`ACTOR_DEFAULTS` with
+    ``actor_overrides`` (ActorConfig fields), and the servo inertia of the task's gripper load."""
+    kw = dict(ACTOR_DEFAULTS, servo_inertia=servo_inertia(spec.held))
+    kw.update(actor_overrides or {})
+    mpc_kw = dict(MPC_DEFAULTS)
+    mpc_kw.update(mpc_overrides)
+    return mpc.ActorConfig(mpc=mpc.MPCConfig.from_task(spec, **mpc_kw), control_dt=control_dt, **kw)
+
+
+def actor_summary(config: mpc.ActorConfig) -> dict:
+    """The settings of an actor that the evaluation varies, as plain JSON values (for results and tables)."""
+    m = config.mpc
+    return {"command": config.command, "no_plan": config.no_plan, "lead": config.lead, "reach": config.goal_reach,
+            "horizon": m.horizon, "stage_dt": m.dt, "lookahead_s": m.horizon * m.dt, "cube_radius": m.cube_radius,
+            "w_slack": m.w_slack, "w_pos": m.w_pos, "subgoal_scale": config.subgoal_scale}
 
 
 def predict_obstacles(env_state, config: mpc.MPCConfig, predictor: str) -> tuple[jax.Array, jax.Array]:
@@ -95,7 +115,7 @@ def predict_obstacles(env_state, config: mpc.MPCConfig, predictor: str) -> tuple
 
 def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, predictor: str = "true",
                 control_dt: float | None = None, actor_config: mpc.ActorConfig | None = None,
-                no_plan: str = "decelerate") -> Policy:
+                no_plan: str | None = None) -> Policy:
     """One of :data:`METHODS` as a :class:`Policy` on one env.
 
     Args:
@@ -105,9 +125,10 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
       predictor: 'true' or 'constant_velocity' (MPC methods).
       control_dt: s per control step; default 1/25 for hgg, 1/100 for the MPC methods.
       actor_config: the MPC actor; default :func:`default_actor_config` at ``control_dt``.
-      no_plan: :data:`NO_PLAN_RULES` ('decelerate' is Algorithm 2).
+      no_plan: replaces the actor's no-plan rule, one of :data:`NO_PLAN_RULES` ('decelerate' is
+        Algorithm 2); None keeps ``actor_config.no_plan``.
     """
-    if no_plan not in NO_PLAN_RULES:
+    if no_plan is not None and no_plan not in NO_PLAN_RULES:
         raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {no_plan!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -119,6 +140,8 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         control_dt = 1.0 / (HGG_RATE_HZ if method == "hgg" else MPC_RATE_HZ)
     if actor_config is None:
         actor_config = default_actor_config(spec, control_dt)
+    if no_plan is not None:
+        actor_config = actor_config.replace(no_plan=no_plan)
     H = actor_config.mpc.horizon
     O = spec.num_obstacles
     if actor_config.mpc.num_obstacles != O:
@@ -153,7 +176,6 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         else:
             rl = jnp.clip(planner(obs, goal), -1.0, 1.0).astype(jnp.float32)
             action, carry, ai = mpc.step(carry, obs, goal, rl, centers, half, actor_config)
-        action = _no_plan_action(action, ai, actor_config, no_plan)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=carry.since_feasible,
                           plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
@@ -161,25 +183,6 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
 
     return Policy(method=method, predictor=predictor, action_mode="position", control_dt=float(control_dt),
                   horizon=H, actor_config=actor_config, init=init, step=step)
-
-
-NO_PLAN_RULES = ("decelerate", "soft")
-"""What the actor plays when the solve is infeasible and no step of a feasible plan is left:
-'decelerate' (Algorithm 2: command the current position) or 'soft' (an option, not the paper's rule:
-the first step of this step's slack-minimising plan, so that a gripper caught inside a keep-out
-region moves out instead of standing in the way of the obstacle)."""
-
-
-def _no_plan_action(action: jax.Array, ai, config: mpc.ActorConfig, rule: str) -> jax.Array:
-    if rule == "decelerate":
-        return action
-    if rule != "soft":
-        raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {rule!r}")
-    sol = ai.solution
-    soft = jnp.clip(sol.positions[0] + config.lead * sol.velocities[0], jnp.asarray(config.mpc.workspace_low),
-                    jnp.asarray(config.mpc.workspace_high))
-    use = ai.decelerate & jnp.all(jnp.isfinite(soft))
-    return jnp.where(use, jnp.concatenate([soft.astype(action.dtype), action[3:]]), action)
 
 
 @struct.dataclass
@@ -206,16 +209,18 @@ class FamilyCarry:
 
 
 def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_dt: float = 1.0 / MPC_RATE_HZ,
-                    actor_config: mpc.ActorConfig | None = None, no_plan: str = "decelerate") -> Policy:
+                    actor_config: mpc.ActorConfig | None = None, no_plan: str | None = None) -> Policy:
     """MPC and MPC-HGG with either predictor as **one** policy, the choice an :class:`MPCMode` given to
     ``init(mode)``: the same computation as :func:`make_policy` ('mpc' / 'mpc_hgg'), compiled once.
 
     Both predictions are computed and one is selected; without a planner ``use_planner`` must be False.
     """
-    if no_plan not in NO_PLAN_RULES:
+    if no_plan is not None and no_plan not in NO_PLAN_RULES:
         raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {no_plan!r}")
     if actor_config is None:
         actor_config = default_actor_config(spec, control_dt)
+    if no_plan is not None:
+        actor_config = actor_config.replace(no_plan=no_plan)
     H, O = actor_config.mpc.horizon, spec.num_obstacles
     if actor_config.mpc.num_obstacles != O:
         raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} has {O}")
@@ -240,7 +245,6 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
         sub = jnp.where(use, subgoal_from_action(obs[0:3], goal, rl, actor_config), goal)
         finger = jnp.where(use, rl[3], 0.0).astype(jnp.float32)
         action, actor, ai = mpc.step_to_subgoal(carry.actor, obs, sub, finger, centers, half, actor_config)
-        action = _no_plan_action(action, ai, actor_config, no_plan)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=actor.since_feasible,
                           plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
@@ -419,4 +423,5 @@ def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...
 __all__ = ["METHODS", "PREDICTORS", "Policy", "PolicyInfo", "EpisodeRecord", "MPCMode", "make_policy",
            "make_mpc_family", "mpc_mode", "NO_PLAN_RULES", "make_eval_env",
            "make_episode_runner", "method_env_overrides", "load_planner", "random_planner", "default_actor_config",
-           "predict_obstacles", "resolve_policy_dir", "checkpoint_task"]
+           "predict_obstacles", "resolve_policy_dir", "checkpoint_task", "actor_summary", "ACTOR_DEFAULTS",
+           "MPC_DEFAULTS"]

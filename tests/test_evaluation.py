@@ -60,3 +60,36 @@ def test_bad_inputs():
         _score(_ep(5), tol=(-1,))
     with pytest.raises(ValueError, match="shape|\\(E, T\\)"):
         E.score(np.zeros((2, 5), bool), np.zeros((2, 4), bool))
+
+
+def test_collision_events_by_branch_and_report():
+    """Events counted by the Algorithm-2 branch of their onset step; one diagnosis row per event."""
+    from types import SimpleNamespace
+
+    T = 8
+    col = np.zeros((2, T), bool)
+    col[0, [2, 3]] = True   # one event, onset in a fallback step
+    col[1, [1, 6]] = True   # two events: a feasible step, then a no-plan step
+    feasible = np.ones((2, T), bool)
+    feasible[0, 1:4] = False
+    feasible[1, 4:7] = False
+    fallback = np.zeros((2, T), bool)
+    fallback[0, 1:4] = True
+    fallback[1, 4:6] = True
+    decel = ~feasible & ~fallback
+    grip = np.zeros((2, T + 1, 3))
+    grip[:, :, 1] = 0.01 * np.arange(T + 1)  # 1 m/s in y at 100 Hz
+    obst = np.zeros((2, T + 1, 1, 3))
+    obst[:, :, 0, 0] = 0.05 + 0.008 * np.arange(T + 1)  # 0.8 m/s in x
+    rec = SimpleNamespace(collision=col, success=np.zeros((2, T), bool), feasible=feasible, fallback=fallback,
+                          decelerate=decel, nonfinite=np.zeros((2, T), bool), max_slack=np.full((2, T), 0.5),
+                          grip=grip, obstacle_pos=obst)
+    out = E.summarise_record(rec, (0,), 0.01)
+    assert out["events_fallback"] == pytest.approx(0.5) and out["events_feasible"] == pytest.approx(0.5)
+    assert out["events_no_plan"] == pytest.approx(0.5) and out["collision_events"] == pytest.approx(1.5)
+    rows = E.collision_report(rec, 0.01)
+    assert [(r["episode"], r["step"], r["branch"], r["steps"]) for r in rows] == [
+        (0, 2, "fallback", 2), (1, 1, "feasible", 1), (1, 6, "no_plan", 1)]
+    assert rows[0]["infeasible_for"] == 2 and rows[2]["infeasible_for"] == 3
+    assert rows[0]["obstacle_speed"] == pytest.approx(0.8) and rows[0]["grip_speed"] == pytest.approx(1.0)
+    assert E.collision_report(rec, 0.01, limit=1) == rows[:1]

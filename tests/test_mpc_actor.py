@@ -103,6 +103,88 @@ def test_first_step_infeasible_decelerates_and_vmaps():
     np.testing.assert_allclose(action[:, 3], 1.0)
 
 
+def test_plan_state_is_the_double_integrator_at_any_time():
+    from mpchgg_jax.mpc import model
+    from mpchgg_jax.mpc.actor import plan_state
+
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.uniform(-30, 30, (8, 3)), jnp.float32)
+    p0, v0 = jnp.array([1.3, 0.9, 0.43]), jnp.array([0.2, -0.5, 0.0])
+    pos, vel = model.rollout(p0, v0, a, 0.01)
+    start = jnp.concatenate([p0, v0])
+    at_stages = plan_state(start, a, pos, vel, 0.01 * jnp.arange(0, 9, dtype=jnp.float32), 0.01)
+    np.testing.assert_allclose(at_stages[0], np.concatenate([p0[None], pos]), atol=1e-6)
+    np.testing.assert_allclose(at_stages[1], np.concatenate([v0[None], vel]), atol=1e-5)
+    # Half-way through stage 3: one exact step of half a stage from p_3, v_3.
+    p, v, acc = plan_state(start, a, pos, vel, jnp.float32(0.035), 0.01)
+    want_p, want_v = model.step(pos[2], vel[2], a[3], 0.005)
+    np.testing.assert_allclose(p, want_p, atol=1e-6)
+    np.testing.assert_allclose(v, want_v, atol=1e-5)
+    np.testing.assert_allclose(acc, a[3])
+
+
+def test_servo_command_is_the_servo_inverse():
+    """'servo': target = p(Δt/2) + (kv/kp)·v(Δt/2) + (m/kp)·a_0, so kp(target − p) − kv·v = m·a."""
+    from mpchgg_jax.mpc.actor import plan_state, servo_inertia
+    from mpchgg_jax.envs import scene
+
+    cfg = ActorConfig(mpc=MPC, command="servo")
+    assert cfg.servo_lead == pytest.approx(scene.HAND_KV / scene.HAND_KP)
+    assert cfg.servo_inertia == pytest.approx(servo_inertia(True)) and servo_inertia(False) < servo_inertia(True)
+    half = jnp.full((2, 3), 0.03)
+    far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    obs = _obs([1.3, 0.9, 0.427], [0.0, -0.3, 0.0], far[0], half, np.zeros((2, 3)))
+    action, state, info = step_to_subgoal(init_state(cfg), obs, jnp.array([1.35, 0.85, 0.427]), jnp.float32(0),
+                                          far, half, cfg)
+    assert bool(info.feasible)
+    p, v, a = plan_state(state.start, state.plan_inputs, state.positions, state.velocities, jnp.float32(0.005), MPC.dt)
+    m = cfg.servo_inertia * scene.HAND_KP
+    force = scene.HAND_KP * (action[:2] - p[:2]) - scene.HAND_KV * v[:2]
+    np.testing.assert_allclose(force, m * a[:2], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(state.start[:3], obs[0:3])
+    with pytest.raises(ValueError, match="command"):
+        ActorConfig(mpc=MPC, command="mocap")
+
+
+def test_longer_stage_plan_is_played_by_time():
+    """Ts = 2Δt: a stored plan lasts 2N − 1 control steps, played at its state Δt later each step."""
+    from mpchgg_jax.mpc.actor import plan_state
+
+    mpc2 = MPC.replace(dt=0.02)
+    cfg = ActorConfig(mpc=mpc2, control_dt=0.01)
+    assert cfg.plan_steps == 2 * mpc2.horizon - 1 and cfg.since_cap == cfg.plan_steps
+    half = jnp.full((2, 3), 0.03)
+    far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    on_top = jnp.broadcast_to(jnp.array([[1.3, 0.9, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    obs = _obs([1.3, 0.9, 0.427], [0.0, -0.3, 0.0], far[0], half, np.zeros((2, 3)))
+    goal = jnp.array([1.3, 0.8, 0.427])
+    f = jax.jit(lambda s, c: step_to_subgoal(s, obs, goal, jnp.float32(0), c, half, cfg))
+    state = init_state(cfg)
+    _, state, info = f(state, far)
+    assert bool(info.feasible)
+    plan = state
+    for k in range(1, cfg.plan_steps + 1):
+        action, state, info = f(state, on_top)
+        if k < cfg.plan_steps:
+            assert bool(info.fallback)
+            p, v, _ = plan_state(plan.start, plan.plan_inputs, plan.positions, plan.velocities,
+                                 jnp.float32(0.01 * k + 0.02), 0.02)
+            np.testing.assert_allclose(action[:2], (p + cfg.lead * v)[:2], atol=1e-6)
+        else:
+            assert bool(info.decelerate)
+
+
+def test_warm_start_shifts_by_one_control_step():
+    from mpchgg_jax.mpc.actor import _warm_start
+    from mpchgg_jax.mpc.solver import shift_inputs
+
+    u = jnp.arange(24, dtype=jnp.float32).reshape(8, 3)
+    np.testing.assert_array_equal(_warm_start(u, ACTOR), shift_inputs(u))
+    np.testing.assert_array_equal(_warm_start(u, ActorConfig(mpc=MPC.replace(dt=0.02))), u)
+    np.testing.assert_array_equal(_warm_start(u, ActorConfig(mpc=MPC, control_dt=0.02)),
+                                  jnp.concatenate([u[2:], u[-1:], u[-1:]]))
+
+
 # Closed loop in the env (MPC-only controller, sub-goal = final goal) -----------------------
 def _closed_loop(batch: int, steps: int, seed: int, predictor: str = "true"):
     env = mpchgg_jax.make_env("DynamicSquareObstacles", substeps=5, episode_steps=240, action_mode="position")

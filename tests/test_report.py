@@ -29,7 +29,7 @@ def cli_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
     results = evaluate.main(["--methods", "mpc", "--tasks", TASK, "--episodes", "2", "--runs", "2",
                              "--predictor", "true", "--clock-s", "0.3", "--tolerances", "0", "2", "4",
-                             "--out", str(out)])
+                             "--command", "paper", "--stage-dt", "0.02", "--out", str(out)])
     return out, results
 
 
@@ -44,6 +44,9 @@ def test_cli_writes_table_json_and_figures(cli_run):
     assert entry["method"] == "mpc" and entry["predictor"] == "true" and len(entry["runs"]) == 2
     assert entry["steps"] == 30 and entry["runs"][0]["steps"] == 30
     assert 0.0 <= entry["mean"]["mpc_infeasible"] <= 1.0
+    assert entry["actor"]["command"] == "paper" and entry["actor"]["stage_dt"] == pytest.approx(0.02)
+    assert data["meta"]["mpc_overrides"] == {"dt": 0.02}
+    assert {"events_feasible", "events_fallback", "events_no_plan"} <= set(entry["mean"])
     md = (out / "results.md").read_text()
     assert "success N=4" in md and "2 × 2" in md and "MPC infeasible" in md
     assert data["meta"]["device"] and data["meta"]["jax"]
@@ -85,6 +88,8 @@ def test_cli_errors(tmp_path, capsys):
     with pytest.raises(SystemExit, match="experiments/train.py"):
         evaluate.main(["--methods", "hgg", "--tasks", TASK, "--checkpoint", str(tmp_path / "none"),
                        "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="horizon"):
+        evaluate.main(["--methods", "mpc", "--tasks", TASK, "--horizon", "0", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="unknown task"):
         evaluate.main(["--methods", "mpc", "--tasks", "NoSuchTask", "--out", str(tmp_path)])
 

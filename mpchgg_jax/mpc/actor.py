@@ -1,30 +1,59 @@
 """The MPC actor of Algorithm 2 (paper §IV-D) as a pure, vmappable policy step.
 
 Per control step: sub-goal = grip + ``subgoal_scale``·a_RL (or the final goal once it is within
-N·Ts·v_max), solve the MPC from the measured grip position/velocity, and
+``goal_reach``, by default N·Ts·v_max), solve the MPC from the measured grip position/velocity, and
 
-* feasible: play the new plan's first step and reset the fallback counter;
+* feasible: play the new plan and reset the fallback counter;
 * infeasible: play the next step of the last feasible plan while one is left;
-* else decelerate: command the current grip position.
+* else (no plan left) the ``no_plan`` rule: 'decelerate' (Algorithm 2: command the current grip
+  position) or 'soft' (play this step's slack-minimising plan, which moves out of the keep-out).
 
-A plan step (p, v) becomes an env ``position``-mode target ``p + lead·v`` (the original used
-``p₁ + v₁/2·0.07``, i.e. lead = 0.035 s, tuned for a mocap gripper; see :class:`ActorConfig`).
+A plan is a start state (p_0, v_0) and inputs a_0 … a_{N−1}, each held for Ts, so its state is known
+at any time τ (exact double integrator). ``command`` turns it into an env ``position``-mode target:
+
+* 'paper': ``p(τ) + lead·v(τ)`` at τ = s·Δt + (plan_index + 1)·Ts, s control steps after the
+  plan was solved (the original's ``p₁ + v₁/2·0.07``, lead = 0.035 s, tuned for a mocap gripper);
+* 'servo': ``p(τ) + (kv/kp)·v(τ) + (m/kp)·a(τ)`` at the middle of the control step,
+  τ = (s + ½)·Δt: the inverse of the env's position servo ``F = kp(target − p) − kv·v`` on the
+  gripper of mass m, so that the servo produces the plan's acceleration (our gripper is a
+  servoed body with a 100 N cap, not a mocap). Identified on the native env: 1.1 mm worst tracking
+  error on a ±30 m/s² dodge against 6.9 mm for the 'paper' rule.
+
+With Ts = Δt and ``plan_index`` = 0 the 'paper' rule plays p_k, v_k at fallback step k, as Algorithm 2.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
+from mpchgg_jax.envs import scene, tasks
 from mpchgg_jax.mpc.config import MPCConfig
-from mpchgg_jax.mpc.solver import Solution, shift_inputs, solve
+from mpchgg_jax.mpc.solver import Solution, solve
 
 OBS_GRIP_POS = slice(0, 3)
 OBS_GRIP_VEL = slice(20, 23)
+
+COMMAND_RULES = ("paper", "servo")
+"""How a plan becomes a position target (see the module docstring)."""
+NO_PLAN_RULES = ("decelerate", "soft")
+"""What the actor plays when the solve is infeasible and no step of a feasible plan is left."""
+
+SERVO_LEAD = scene.HAND_KV / scene.HAND_KP
+"""kv/kp of the env's hand servo, s."""
+HAND_MASS_EMPTY = scene.HAND_MASS + 2 * scene.PAD_MASS
+"""Mass the hand servo moves without the object, kg."""
+
+
+def servo_inertia(held: bool = True) -> float:
+    """m/kp of the env's hand servo (hand, pads and, if held, the cube), s²."""
+    return (HAND_MASS_EMPTY + (tasks.OBJECT_MASS if held else 0.0)) / scene.HAND_KP
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -36,34 +65,81 @@ class ActorConfig:
     subgoal_scale: float = 0.05
     """Sub-goal = grip + this · a_RL[:3], m."""
     control_dt: float = 0.01
-    """Seconds per env control step (the fallback advances the stored plan by this)."""
+    """Δt, seconds per env control step (a stored plan is advanced by this per step)."""
+    command: Literal["paper", "servo"] = "paper"
+    """Plan → position target: 'paper' (p + lead·v, the original's rule) or 'servo' (the servo's inverse)."""
     lead: float = 0.035
-    """Position target = p + lead · v of the played plan step, s."""
+    """'paper' rule: target = p + lead · v of the played plan state, s."""
     plan_index: int = 0
-    """Which plan step a fresh feasible plan plays (0 → p_1, v_1)."""
+    """'paper' rule: which plan step a fresh feasible plan plays (0 → p_1, v_1)."""
+    servo_lead: float = SERVO_LEAD
+    """'servo' rule: kv/kp of the gripper's position servo, s."""
+    servo_inertia: float = dataclasses.field(default_factory=servo_inertia)
+    """'servo' rule: m/kp of the gripper's position servo (default: hand + pads + held cube), s²."""
+    no_plan: Literal["decelerate", "soft"] = "decelerate"
+    """Infeasible and no stored plan step left: 'decelerate' (Algorithm 2) or 'soft' (this step's plan)."""
+    reach: float | None = None
+    """Track the final goal itself within this distance, m; None: N·Ts·v_max (Algorithm 2 line 9)."""
 
     def __post_init__(self):
         for f in ("subgoal_scale", "control_dt"):
             v = getattr(self, f)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{f} must be a finite number > 0, got {v!r}")
-        if not (self.lead >= 0 and math.isfinite(self.lead)):
-            raise ValueError(f"lead must be a finite number >= 0, got {self.lead!r}")
+        for f in ("lead", "servo_lead", "servo_inertia"):
+            v = getattr(self, f)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
         if not (0 <= self.plan_index < self.mpc.horizon):
             raise ValueError(f"plan_index must be in [0, horizon), got {self.plan_index!r}")
+        if self.command not in COMMAND_RULES:
+            raise ValueError(f"command must be one of {COMMAND_RULES}, got {self.command!r}")
+        if self.no_plan not in NO_PLAN_RULES:
+            raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {self.no_plan!r}")
+        if self.reach is not None and not (self.reach >= 0 and math.isfinite(self.reach)):
+            raise ValueError(f"reach must be None or a finite number >= 0, got {self.reach!r}")
+
+    @property
+    def goal_reach(self) -> float:
+        """Distance within which the final goal is tracked itself, m."""
+        return self.mpc.reach if self.reach is None else float(self.reach)
+
+    @property
+    def command_offset(self) -> float:
+        """τ of the state a fresh plan plays, s after its start."""
+        if self.command == "servo":
+            return 0.5 * self.control_dt
+        return (self.plan_index + 1) * self.mpc.dt
+
+    @property
+    def plan_steps(self) -> int:
+        """Control steps a feasible plan can be played for (fresh one included)."""
+        span = self.mpc.horizon * self.mpc.dt - self.command_offset
+        return int(math.floor(span / self.control_dt + 1e-6)) + 1
+
+    @property
+    def since_cap(self) -> int:
+        """Where the counter of steps since the last feasible plan stops (≥ plan_steps: no plan left)."""
+        return max(self.mpc.horizon, self.plan_steps)
 
     @property
     def steps_per_control(self) -> int:
         """Plan stages per control step (≥ 1)."""
         return max(1, round(self.control_dt / self.mpc.dt))
 
+    def replace(self, **overrides) -> "ActorConfig":
+        """A copy with fields replaced (validated again)."""
+        return dataclasses.replace(self, **overrides)
+
 
 @struct.dataclass
 class ActorState:
     """What Algorithm 2 carries between steps."""
 
-    positions: jax.Array  # (H, 3) f32: last feasible plan's positions, m
+    positions: jax.Array  # (H, 3) f32: last feasible plan's positions p_1..p_N, m
     velocities: jax.Array  # (H, 3) f32: last feasible plan's velocities, m/s
+    plan_inputs: jax.Array  # (H, 3) f32: last feasible plan's inputs a_0..a_{N-1}, m/s²
+    start: jax.Array  # (6,) f32: last feasible plan's start state [p_0, v_0]
     inputs: jax.Array  # (H, 3) f32: last solve's inputs (warm start), m/s²
     since_feasible: jax.Array  # () i32: control steps since the last feasible plan
     has_plan: jax.Array  # () bool: a feasible plan has been found this episode
@@ -73,23 +149,57 @@ class ActorState:
 class ActorInfo:
     feasible: jax.Array  # () bool: this step's solve was feasible
     fallback: jax.Array  # () bool: played a step of an older plan
-    decelerate: jax.Array  # () bool: no plan left, commanded the current position
+    decelerate: jax.Array  # () bool: no plan left (the no_plan rule acted)
     subgoal: jax.Array  # (3,) the tracked sub-goal, m
     solution: Solution
 
 
 def init_state(config: ActorConfig) -> ActorState:
-    """Empty state at the start of an episode (no plan: the first infeasible step decelerates)."""
+    """Empty state at the start of an episode (no plan: the first infeasible step has none left)."""
     H = config.mpc.horizon
     z = jnp.zeros((H, 3), jnp.float32)
-    return ActorState(positions=z, velocities=z, inputs=z, since_feasible=jnp.asarray(H, jnp.int32),
-                      has_plan=jnp.asarray(False))
+    return ActorState(positions=z, velocities=z, plan_inputs=z, start=jnp.zeros((6,), jnp.float32), inputs=z,
+                      since_feasible=jnp.asarray(config.since_cap, jnp.int32), has_plan=jnp.asarray(False))
 
 
 def subgoal_from_action(grip: jax.Array, goal: jax.Array, rl_action: jax.Array, config: ActorConfig) -> jax.Array:
-    """Algorithm 2 lines 8–10: grip + scale·a_RL, or the goal itself once within N·Ts·v_max."""
+    """Algorithm 2 lines 8–10: grip + scale·a_RL, or the goal itself once within ``goal_reach``."""
     sub = grip + config.subgoal_scale * jnp.clip(rl_action[:3], -1.0, 1.0)
-    return jnp.where(jnp.linalg.norm(goal - grip) <= config.mpc.reach, goal, sub)
+    return jnp.where(jnp.linalg.norm(goal - grip) <= config.goal_reach, goal, sub)
+
+
+def plan_state(start: jax.Array, inputs: jax.Array, positions: jax.Array, velocities: jax.Array,
+               tau: jax.Array, dt: float):
+    """Position, velocity, acceleration (3,) of a plan at τ s after its start (clipped to [0, H·Ts]).
+
+    ``start`` (6,) [p_0, v_0]; ``inputs``, ``positions``, ``velocities`` (H, 3). τ may be batched (K,).
+    """
+    H = inputs.shape[0]
+    tau = jnp.clip(tau, 0.0, H * dt)
+    j = jnp.clip(jnp.floor(tau / dt), 0, H - 1).astype(jnp.int32)
+    delta = (tau - j * dt)[..., None]
+    P = jnp.concatenate([start[None, :3], positions], axis=0)
+    V = jnp.concatenate([start[None, 3:], velocities], axis=0)
+    a = inputs[j]
+    return P[j] + V[j] * delta + 0.5 * a * delta * delta, V[j] + a * delta, a
+
+
+def _target(p, v, a, config: ActorConfig) -> jax.Array:
+    if config.command == "servo":
+        return p + config.servo_lead * v + config.servo_inertia * a
+    return p + config.lead * v
+
+
+def _warm_start(inputs: jax.Array, config: ActorConfig) -> jax.Array:
+    """Last solve's inputs resampled one control step later (the shifted plan when Ts = Δt)."""
+    H, dt = config.mpc.horizon, config.mpc.dt
+    idx = np.minimum(np.floor((config.control_dt + dt * np.arange(H)) / dt + 1e-6), H - 1).astype(np.int32)
+    return inputs[idx]
+
+
+def _plan_start(x0: jax.Array, sol: Solution, config: MPCConfig) -> jax.Array:
+    v0 = sol.velocities[0] - config.dt * sol.inputs[0]  # v_0 as the solver saw it (planar: v_z = 0)
+    return jnp.concatenate([x0[:3], v0])
 
 
 def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Array, finger: jax.Array,
@@ -106,27 +216,36 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
       action (4,) position-mode env action, the new state, an :class:`ActorInfo`.
     """
     mpc = config.mpc
-    H = mpc.horizon
+    H, Ts = mpc.horizon, mpc.dt
     grip = observation[OBS_GRIP_POS]
     x0 = jnp.concatenate([grip, observation[OBS_GRIP_VEL]])
-    sol = solve(x0, subgoal, centers, half_sizes, mpc, warm_start=shift_inputs(state.inputs))
+    sol = solve(x0, subgoal, centers, half_sizes, mpc, warm_start=_warm_start(state.inputs, config))
     feasible = sol.feasible
     since = jnp.where(feasible, 0, state.since_feasible + 1)
     positions = jnp.where(feasible, sol.positions, state.positions)
     velocities = jnp.where(feasible, sol.velocities, state.velocities)
+    plan_inputs = jnp.where(feasible, sol.inputs, state.plan_inputs)
+    start = jnp.where(feasible, _plan_start(x0, sol, mpc), state.start)
     has_plan = state.has_plan | feasible
-    index = config.plan_index + since * config.steps_per_control
-    usable = has_plan & (index < H)
-    k = jnp.clip(index, 0, H - 1)
-    target = positions[k] + config.lead * velocities[k]
-    target = jnp.where(usable, target, grip)
+    usable = has_plan & (since < config.plan_steps)
+    tau = since * config.control_dt + config.command_offset
+    p, v, a = plan_state(start, plan_inputs, positions, velocities, tau, Ts)
+    target = _target(p, v, a, config)
+    if config.no_plan == "soft":
+        ps, vs, as_ = plan_state(_plan_start(x0, sol, mpc), sol.inputs, sol.positions, sol.velocities,
+                                 jnp.asarray(config.command_offset, jnp.float32), Ts)
+        fallback_target = _target(ps, vs, as_, config)
+        fallback_target = jnp.where(jnp.all(jnp.isfinite(fallback_target)), fallback_target, grip)
+    else:
+        fallback_target = grip
+    target = jnp.where(usable, target, fallback_target)
     lo = jnp.asarray(mpc.workspace_low, jnp.float32)
     hi = jnp.asarray(mpc.workspace_high, jnp.float32)
     target = jnp.clip(target, lo, hi)
     target = jnp.where(jnp.all(jnp.isfinite(target)), target, grip)
     action = jnp.concatenate([target, jnp.reshape(finger, (1,)).astype(jnp.float32)])
-    new = ActorState(positions=positions, velocities=velocities, inputs=sol.inputs,
-                     since_feasible=jnp.minimum(since, H).astype(jnp.int32), has_plan=has_plan)
+    new = ActorState(positions=positions, velocities=velocities, plan_inputs=plan_inputs, start=start,
+                     inputs=sol.inputs, since_feasible=jnp.minimum(since, config.since_cap).astype(jnp.int32), has_plan=has_plan)
     info = ActorInfo(feasible=feasible, fallback=~feasible & usable, decelerate=~usable, subgoal=subgoal,
                      solution=sol)
     return action, new, info
