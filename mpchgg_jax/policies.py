@@ -46,11 +46,19 @@ HGG_RATE_HZ = 25.0
 """The planner's training (and HGG evaluation) control rate."""
 MPC_RATE_HZ = 100.0
 """The MPC and MPC-HGG evaluation control rate."""
-ACTOR_DEFAULTS: dict = {}
+ACTOR_DEFAULTS: dict = {"no_plan": "soft"}
 """Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
-(whose defaults are Algorithm 2 and the original code)."""
-MPC_DEFAULTS: dict = {}
-"""MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values."""
+(whose defaults are Algorithm 2 and the original code). Departure from the paper, chosen by ablation
+(benchmarks/RESULTS.md, MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
+step left, play this step's slack-minimising plan instead of stopping ('decelerate'): a stopped
+gripper is where a 0.6–0.9 m/s obstacle runs into it (every collision event of the paper's rule
+started in that branch)."""
+MPC_DEFAULTS: dict = {"dt": 0.02}
+"""MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
+Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
+MPC sees 0.16 s ahead instead of 0.08 s (an obstacle at 0.9 m/s covers 7 cm in 0.08 s, less than the
+11 cm keep-out radius), and the original plan → target rule p_1 + 0.035·v_1 then leads the servoed
+gripper by 20 ms of plan. A plan is played by time, so one control step (0.01 s) advances half a stage."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
 """π(observation (obs,), goal (3,)) -> action (4,) in [−1, 1]."""

@@ -102,12 +102,20 @@ def _sort_key(e: dict):
     return (t, e["task"], e.get("variant", ""), m, p)
 
 
+def actor_label(actor: dict | None) -> str:
+    """Short label of an entry's MPC actor settings (``policies.actor_summary``), e.g. 'servo, soft, N=8×20 ms'."""
+    if not actor:
+        return "—"
+    return (f"{actor['command']}, {actor['no_plan']}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms, "
+            f"r={actor['cube_radius']:.3g}")
+
+
 def markdown_table(results: dict) -> str:
     """Mean ± std over runs of success@N, next to the paper's, plus collisions, MPC infeasibility, time to goal."""
     tol = results["tolerances"]
     head = (["task", "method", "predictor", "planner"] + [f"success N={n}" for n in tol]
             + ["paper N=0/1/2", "Δ N=0 vs paper", "collision events / ep", "steps in collision / ep",
-               "collision-free eps", "MPC infeasible steps", "time to goal (s)", "episodes × runs"])
+               "collision-free eps", "MPC infeasible steps", "time to goal (s)", "MPC actor", "episodes × runs"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in sorted(results["entries"], key=_sort_key):
         m, s = e["mean"], e["std"]
@@ -123,7 +131,7 @@ def markdown_table(results: dict) -> str:
         row += [_pm(m["collision_events"], s["collision_events"]), _pm(m["collision_steps"], s["collision_steps"], 1),
                 _pm(m["collision_free"], s["collision_free"]),
                 _pm(m.get("mpc_infeasible", float("nan")), s.get("mpc_infeasible", float("nan")), 3),
-                _pm(m["time_to_goal"], s["time_to_goal"]),
+                _pm(m["time_to_goal"], s["time_to_goal"]), actor_label(e.get("actor")),
                 f"{int(m.get('episodes', 0))} × {len(e['runs'])}"]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)

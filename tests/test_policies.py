@@ -76,19 +76,19 @@ def test_same_clock_envs():
 
 def test_mpc_hgg_finite_and_fallback_rules(mpc_hgg_run):
     env, policy, r = mpc_hgg_run
-    H = policy.horizon
+    cfg = policy.actor_config
+    cap = cfg.since_cap
     assert np.all(np.isfinite(r.action)) and not r.nonfinite.any()
     assert np.all(np.isfinite(r.plan)) and np.all(np.isfinite(r.subgoal))
     # Exactly one rule per step: a fresh plan, a step of the last feasible plan, or decelerate.
     np.testing.assert_array_equal(r.feasible.astype(int) + r.fallback + r.decelerate, 1)
-    # The fallback counter resets on every feasible solve and counts up otherwise (capped at H).
-    prev = np.concatenate([np.full((E, 1), H), r.since_feasible[:, :-1]], axis=1)
-    np.testing.assert_array_equal(r.since_feasible, np.where(r.feasible, 0, np.minimum(prev + 1, H)))
+    # The fallback counter resets on every feasible solve and counts up otherwise (capped); a stored
+    # plan lasts plan_steps control steps (N·Ts of plan, Ts = 2Δt by default).
+    assert cfg.mpc.dt == pytest.approx(2 * cfg.control_dt) and cfg.plan_steps == 2 * cfg.mpc.horizon - 1
+    prev = np.concatenate([np.full((E, 1), cap), r.since_feasible[:, :-1]], axis=1)
+    np.testing.assert_array_equal(r.since_feasible, np.where(r.feasible, 0, np.minimum(prev + 1, cap)))
     has_plan = np.maximum.accumulate(r.feasible, axis=1)
-    np.testing.assert_array_equal(r.fallback, ~r.feasible & has_plan & (r.since_feasible < H))
-    # Decelerate commands the current grip position.
-    grip = r.grip[:, :-1]
-    np.testing.assert_allclose(r.action[..., :3][r.decelerate], grip[r.decelerate], atol=1e-5)
+    np.testing.assert_array_equal(r.fallback, ~r.feasible & has_plan & (r.since_feasible < cfg.plan_steps))
     assert r.feasible.any() and r.fallback.any()
 
 
@@ -96,7 +96,7 @@ def test_mpc_hgg_subgoal_rule(mpc_hgg_run, planner):
     env, policy, r = mpc_hgg_run
     cfg = policy.actor_config
     grip, goal = r.grip[:, :-1], r.goal[:, None]
-    far = np.linalg.norm(goal - grip, axis=-1) > cfg.mpc.reach
+    far = np.linalg.norm(goal - grip, axis=-1) > cfg.goal_reach
     expect = grip + cfg.subgoal_scale * np.clip(r.rl_action[..., :3], -1, 1)
     np.testing.assert_allclose(r.subgoal[far], expect[far], atol=1e-5)
     # The planner is queried at every 100 Hz step on the current observation.
@@ -105,9 +105,10 @@ def test_mpc_hgg_subgoal_rule(mpc_hgg_run, planner):
 
 
 def test_true_motion_prediction_matches_env(mpc_hgg_run):
-    _, _, r = mpc_hgg_run
-    # The k = 1 prediction at step t is where the obstacles are after that step.
-    np.testing.assert_allclose(r.predicted[:, :-1, 0], r.obstacle_pos[:, 1:-1], atol=1e-5)
+    _, policy, r = mpc_hgg_run
+    # The k = 1 prediction at step t is where the obstacles are Ts later (s = Ts/Δt steps).
+    s = round(policy.actor_config.mpc.dt / policy.control_dt)
+    np.testing.assert_allclose(r.predicted[:, :T + 1 - s, 0], r.obstacle_pos[:, s:], atol=1e-5)
 
 
 def test_no_feasible_plan_decelerates():
@@ -115,7 +116,7 @@ def test_no_feasible_plan_decelerates():
     env = P.make_eval_env(TASK, "mpc")
     spec = env.spec
     cfg = P.default_actor_config(spec, 0.01, cube_radius=1.0)
-    policy = P.make_policy("mpc", spec, predictor="constant_velocity", actor_config=cfg)
+    policy = P.make_policy("mpc", spec, predictor="constant_velocity", actor_config=cfg, no_plan="decelerate")
     r = jax.device_get(P.make_episode_runner(env, policy, 2, 10)(jax.random.key(0)))
     assert not r.feasible.any() and r.decelerate.all()
     np.testing.assert_allclose(r.action[..., :3], r.grip[:, :-1], atol=1e-5)
@@ -131,6 +132,7 @@ def test_soft_no_plan_rule_moves_out():
     env = P.make_eval_env(TASK, "mpc")
     cfg = P.default_actor_config(env.spec, 0.01, cube_radius=1.0)
     policy = P.make_policy("mpc", env.spec, actor_config=cfg, no_plan="soft")
+    assert P.make_policy("mpc", env.spec).actor_config.no_plan == "soft"  # the default
     r = jax.device_get(P.make_episode_runner(env, policy, 2, 10)(jax.random.key(0)))
     assert r.decelerate.all() and np.all(np.isfinite(r.action))
     lo, hi = np.asarray(cfg.mpc.workspace_low), np.asarray(cfg.mpc.workspace_high)
@@ -138,6 +140,19 @@ def test_soft_no_plan_rule_moves_out():
     assert np.abs(r.action[..., :2] - r.grip[:, :-1, :2]).max() > 1e-3
     with pytest.raises(ValueError, match="no_plan"):
         P.make_policy("mpc", env.spec, no_plan="stop")
+
+
+def test_default_actor_and_the_papers_settings():
+    """The evaluation defaults depart from Algorithm 2 in two documented settings; both can be put back."""
+    spec = make_point_env("DynamicSquareObstacles").spec
+    cfg = P.default_actor_config(spec)
+    assert cfg.no_plan == "soft" and cfg.mpc.dt == pytest.approx(0.02) and cfg.mpc.horizon == 8
+    assert cfg.command == "paper" and cfg.lead == pytest.approx(0.035)
+    paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate"}, dt=0.01)
+    assert paper.no_plan == "decelerate" and paper.mpc.dt == pytest.approx(0.01) and paper.plan_steps == 8
+    assert P.actor_summary(paper)["lookahead_s"] == pytest.approx(0.08)
+    with pytest.raises(ValueError, match="command"):
+        P.default_actor_config(spec, actor_overrides={"command": "mocap"})
 
 
 def test_hgg_policy_is_the_planner(planner):

@@ -48,7 +48,7 @@ def test_cli_writes_table_json_and_figures(cli_run):
     assert data["meta"]["mpc_overrides"] == {"dt": 0.02}
     assert {"events_feasible", "events_fallback", "events_no_plan"} <= set(entry["mean"])
     md = (out / "results.md").read_text()
-    assert "success N=4" in md and "2 × 2" in md and "MPC infeasible" in md
+    assert "success N=4" in md and "2 × 2" in md and "MPC infeasible" in md and "N=8×20 ms" in md
     assert data["meta"]["device"] and data["meta"]["jax"]
     assert R.load_results(out / "results.json")["entries"][0]["task"] == TASK
     assert results["entries"][0]["mean"]["success@0"] == pytest.approx(entry["mean"]["success@0"])
