@@ -1,7 +1,8 @@
 """Latency of the whole MPC-HGG step (issue 7) next to the paper's "< 3 ms per timestep".
 
 One step = planner forward + obstacle prediction + MPC solve + Algorithm-2 fallback + conversion to
-the env's position action (``mpchgg_jax.policies.make_policy('mpc_hgg', ...).step``), jitted.
+the env's position action (``mpchgg_jax.policies.make_policy('mpc_hgg', ...).step``, the evaluation's
+default actor, recorded in each row), jitted.
 At batch 1 each call is host-synchronised (``block_until_ready``) and timed alone; the env is
 stepped between calls (untimed) so the states, warm starts and fallbacks are those of real
 episodes. At ``--batch`` the vmapped step's time per call is divided by the batch (per-env cost).
@@ -109,6 +110,7 @@ def main(argv=None) -> list[dict]:
                          "calls": int(lat.size), "compile_s": c1, "batch": args.batch,
                          "per_env_us": per_env * 1e6, "per_env_us_range": [lo * 1e6, hi * 1e6],
                          "batch_compile_s": cb, "paper_claim_ms": PAPER_CLAIM_LATENCY_MS,
+                         "actor": P.actor_summary(policy.actor_config),
                          "p99_over_claim": float(np.percentile(lat, 99) * 1e3) / PAPER_CLAIM_LATENCY_MS, **meta})
         fwd = jax.jit(planner)
         s = env.reset(jax.random.key(0))
