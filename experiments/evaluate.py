@@ -3,6 +3,10 @@
     python experiments/evaluate.py --methods mpc --tasks DynamicSquareObstacles --episodes 50 --runs 1
     python experiments/evaluate.py --checkpoint 'runs/{task}-s0' --tasks all --out runs/eval
     python experiments/evaluate.py --tasks Point:DynamicSquareObstacles --checkpoint runs/Point-DynamicSquareObstacles-s0
+    python experiments/evaluate.py --no-plan decelerate --stage-dt 0.01 --variant paper-actor ...   # Algorithm 2 as written
+
+The MPC actor's defaults are ``mpchgg_jax.policies.ACTOR_DEFAULTS`` / ``MPC_DEFAULTS`` (two documented
+departures from the paper: the soft no-plan rule and Ts = 0.02 s); the flags below override them.
 
 All methods run on the same physical clock (2.4 s): HGG at 25 Hz (60 steps, delta actions), MPC and
 MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes from the same keys for
@@ -53,6 +57,9 @@ class Args:
     command: Literal["paper", "servo"] | None = None
     """Plan → position target: 'paper' (p_1 + 0.035·v_1, the original's mocap rule) or 'servo' (the
     inverse of the gripper's position servo). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
+    fallback: bool | None = None
+    """Infeasible solve: replay the last feasible plan while it lasts (True, Algorithm 2; the default)
+    or go to the no-plan rule at once (False)."""
     lead: float | None = None
     """'paper' command rule: target = p + lead·v, s (original 0.035)."""
     reach: float | None = None
@@ -99,7 +106,7 @@ def expand_tasks(tasks) -> list[str]:
 
 def actor_overrides(args: Args) -> tuple[dict, dict]:
     """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
-    actor = {k: getattr(args, k) for k in ("no_plan", "command", "lead", "reach") if getattr(args, k) is not None}
+    actor = {k: getattr(args, k) for k in ("no_plan", "command", "fallback", "lead", "reach") if getattr(args, k) is not None}
     names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack"}
     mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}
     return actor, mpc

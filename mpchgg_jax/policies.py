@@ -107,7 +107,8 @@ def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, 
 def actor_summary(config: mpc.ActorConfig) -> dict:
     """The settings of an actor that the evaluation varies, as plain JSON values (for results and tables)."""
     m = config.mpc
-    return {"command": config.command, "no_plan": config.no_plan, "lead": config.lead, "reach": config.goal_reach,
+    return {"command": config.command, "no_plan": config.no_plan, "fallback": config.fallback, "lead": config.lead,
+            "reach": config.goal_reach,
             "horizon": m.horizon, "stage_dt": m.dt, "lookahead_s": m.horizon * m.dt, "cube_radius": m.cube_radius,
             "w_slack": m.w_slack, "w_pos": m.w_pos, "subgoal_scale": config.subgoal_scale}
 

@@ -174,6 +174,21 @@ def test_longer_stage_plan_is_played_by_time():
             assert bool(info.decelerate)
 
 
+def test_no_fallback_goes_to_the_no_plan_rule_at_once():
+    cfg = ActorConfig(mpc=MPC, fallback=False, no_plan="soft")
+    half = jnp.full((2, 3), 0.03)
+    far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    on_top = jnp.broadcast_to(jnp.array([[1.3, 0.9, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    obs = _obs([1.3, 0.9, 0.427], [0.0, -0.3, 0.0], far[0], half, np.zeros((2, 3)))
+    goal = jnp.array([1.3, 0.85, 0.427])
+    _, state, info = step_to_subgoal(init_state(cfg), obs, goal, jnp.float32(0), far, half, cfg)
+    assert bool(info.feasible)
+    action, _, info = step_to_subgoal(state, obs, goal, jnp.float32(0), on_top, half, cfg)
+    assert not bool(info.feasible) and bool(info.decelerate) and not bool(info.fallback)
+    sol = info.solution
+    np.testing.assert_allclose(action[:2], (sol.positions[0] + cfg.lead * sol.velocities[0])[:2], atol=1e-6)
+
+
 def test_warm_start_shifts_by_one_control_step():
     from mpchgg_jax.mpc.actor import _warm_start
     from mpchgg_jax.mpc.solver import shift_inputs

@@ -78,6 +78,9 @@ class ActorConfig:
     """'servo' rule: m/kp of the gripper's position servo (default: hand + pads + held cube), s²."""
     no_plan: Literal["decelerate", "soft"] = "decelerate"
     """Infeasible and no stored plan step left: 'decelerate' (Algorithm 2) or 'soft' (this step's plan)."""
+    fallback: bool = True
+    """Infeasible solve: replay the last feasible plan while it lasts (Algorithm 2); False: go to the
+    ``no_plan`` rule at once."""
     reach: float | None = None
     """Track the final goal itself within this distance, m; None: N·Ts·v_max (Algorithm 2 line 9)."""
 
@@ -228,6 +231,8 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
     start = jnp.where(feasible, _plan_start(x0, sol, mpc), state.start)
     has_plan = state.has_plan | feasible
     usable = has_plan & (since < config.plan_steps)
+    if not config.fallback:
+        usable = usable & feasible
     tau = since * config.control_dt + config.command_offset
     p, v, a = plan_state(start, plan_inputs, positions, velocities, tau, Ts)
     target = _target(p, v, a, config)
