@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mpchgg_jax import PAPER_TASKS, get_task
-from mpchgg_jax.mpc import MPCConfig, shift_inputs, solve
+from mpchgg_jax.mpc import CostWeights, MPCConfig, shift_inputs, solve
 from mpchgg_jax.mpc.model import rollout_matrices
 from mpchgg_jax.mpc.scenarios import random_scenarios
 
@@ -145,18 +145,25 @@ def test_vmap_equals_single_solves():
 
 
 # Gradients ---------------------------------------------------------------------------------
-def test_grad_matches_finite_differences_x64():
+def _grad_case(dtype):
+    """One obstacle close enough to be active (moving), one far away."""
+    x0 = jnp.array([1.30, 0.95, 0.427, 0.1, -0.2, 0.0], dtype)
+    goal = jnp.array([1.36, 0.88, 0.427], dtype)
+    c = jnp.array([[1.40, 0.83, 0.435], [1.10, 0.60, 0.435]], dtype)
+    vel = jnp.array([[-0.3, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype)
+    t = 0.01 * jnp.arange(1, 9, dtype=dtype)
+    return x0, goal, c[None] + t[:, None, None] * vel[None], jnp.full((2, 3), 0.03, dtype)
+
+
+@pytest.mark.parametrize("gradient,outer,inner", [("unrolled", 2, 3), ("implicit", 4, 4)])
+def test_grad_matches_finite_differences_x64(gradient, outer, inner):
+    # 'unrolled' differentiates the finite-iteration solver, so it matches the finite differences of
+    # that same solver at any iteration count; 'implicit' is the sensitivity of the optimum, so it
+    # matches once the solve has converged (x64, default iterations).
     with jax.enable_x64(True):
         spec = get_task("DynamicSquareObstacles")
-        cfg = MPCConfig.from_task(spec, outer_iterations=2, inner_iterations=3)
-        x0 = jnp.array([1.30, 0.95, 0.427, 0.1, -0.2, 0.0], jnp.float64)
-        goal = jnp.array([1.36, 0.88, 0.427], jnp.float64)
-        # One obstacle close enough to be active, one far away.
-        c = jnp.array([[1.40, 0.83, 0.435], [1.10, 0.60, 0.435]], jnp.float64)
-        vel = jnp.array([[-0.3, 0.0, 0.0], [0.0, 0.0, 0.0]], jnp.float64)
-        t = cfg.dt * jnp.arange(1, cfg.horizon + 1, dtype=jnp.float64)
-        centers = c[None] + t[:, None, None] * vel[None]
-        half = jnp.full((2, 3), 0.03, jnp.float64)
+        cfg = MPCConfig.from_task(spec, outer_iterations=outer, inner_iterations=inner, gradient=gradient)
+        x0, goal, centers, half = _grad_case(jnp.float64)
 
         def f(goal, centers, w_pos):
             w = cfg.weights
@@ -168,16 +175,45 @@ def test_grad_matches_finite_differences_x64():
         g_goal, g_cen, g_w = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(goal, centers, w0)
         f = jax.jit(f)
         h = 1e-6
+        tol = dict(rtol=1e-4, atol=1e-4) if gradient == "unrolled" else dict(rtol=1e-3, atol=1e-3)
         for i in (0, 1):
             e = jnp.zeros(3).at[i].set(h)
             fd = (f(goal + e, centers, w0) - f(goal - e, centers, w0)) / (2 * h)
-            np.testing.assert_allclose(float(g_goal[i]), float(fd), rtol=1e-4, atol=1e-4)
+            np.testing.assert_allclose(float(g_goal[i]), float(fd), **tol)
         e = jnp.zeros_like(centers).at[:, 0, 0].set(h)
         fd = (f(goal, centers + e, w0) - f(goal, centers - e, w0)) / (2 * h)
-        np.testing.assert_allclose(float(jnp.sum(g_cen[:, 0, 0])), float(fd), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(float(jnp.sum(g_cen[:, 0, 0])), float(fd), **tol)
         fd = (f(goal, centers, w0 + h) - f(goal, centers, w0 - h)) / (2 * h)
-        np.testing.assert_allclose(float(g_w), float(fd), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(float(g_w), float(fd), **tol)
         assert float(jnp.abs(jnp.sum(g_cen[:, 0, 0]))) > 0  # the active obstacle does move the plan
+
+
+@pytest.mark.parametrize("gradient", ["implicit", "unrolled"])
+def test_weight_gradients_finite_in_float32_and_match_float64(gradient):
+    """The weight-tuning gradient (d cost and d first input / d log-weights) in f32 is finite and
+    equals the x64 one. (The earlier solver's reverse pass through an unrolled conjugate-gradient
+    solve gave NaN here: once CG converged, rz and pᵀAp underflowed and the guarded divisions had
+    derivatives ~1e30, i.e. inf·0.)"""
+    spec = get_task("DynamicSquareObstacles")
+    cfg = MPCConfig.from_task(spec, gradient=gradient)
+
+    def grad_at(dtype):
+        x0, goal, centers, half = _grad_case(dtype)
+
+        def f(logw):
+            w = jnp.exp(logw)
+            weights = CostWeights(pos=w[0], input=w[1], slack=w[2], terminal_vel=w[3])
+            sol = solve(x0, goal, centers, half, cfg, weights=weights)
+            return sol.cost + sol.inputs[0, 0] / cfg.a_max
+
+        return np.asarray(jax.jit(jax.grad(f))(jnp.log(jnp.array([10.0, 0.01, 100.0, 0.1], dtype))))
+
+    g32 = grad_at(jnp.float32)
+    with jax.enable_x64(True):
+        g64 = grad_at(jnp.float64)
+    assert np.all(np.isfinite(g32))
+    np.testing.assert_allclose(g32, g64, rtol=2e-3, atol=1e-5)
+    assert np.abs(g64).max() > 0
 
 
 # Bad input ---------------------------------------------------------------------------------

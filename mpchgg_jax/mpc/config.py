@@ -96,6 +96,14 @@ class MPCConfig:
     """… and the exact violation (see :func:`mpchgg_jax.mpc.problem.exact_violation`) ≤ this."""
     clamp_bounds: bool = True
     """After solving, clamp each input so the velocity and workspace bounds hold where they can."""
+    unroll: bool = False
+    """Unroll the fixed-count iteration loops into straight-line code (compiles more slowly; on the
+    CPU measured no faster at batch 1 beyond ~2 iterations, since every unrolled step gets its own
+    kernels)."""
+    gradient: Literal["implicit", "unrolled"] = "implicit"
+    """How reverse mode differentiates the solve: 'implicit' (implicit function theorem at the
+    returned plan: one linear solve, the sensitivity of the optimum) or 'unrolled' (through every
+    iteration: the sensitivity of the finite-iteration solver)."""
 
     def __post_init__(self):
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -117,6 +125,8 @@ class MPCConfig:
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{f} must be an integer >= 1, got {v!r}")
+        if self.gradient not in ("implicit", "unrolled"):
+            raise ValueError(f"gradient must be 'implicit' or 'unrolled', got {self.gradient!r}")
         shapes = tuple(self.shapes)
         if any(s not in ("cube", "rect") for s in shapes):
             raise ValueError(f"shapes must be 'cube' or 'rect', got {shapes!r}")

@@ -4,26 +4,39 @@ Why this shape (issue 4, "what is known about the difficulty"): a fixed-step pro
 this NLP either crawls or diverges because the input Hessian (~1e-5 in m/s²) and the slack weight
 (100–1000) differ by eight orders of magnitude. Here
 
-* the inputs are scaled to ``u = a / a_max ∈ [−1, 1]`` and the slack is eliminated exactly
-  (see :mod:`mpchgg_jax.mpc.problem`), so the decision vector is just ``u (H, 3)``;
-* the objective is a sum of squared residuals — tracking, effort and terminal velocity (linear in
+* the inputs are scaled to ``u = a / a_max ∈ [−1, 1]``, only the axes that move are variables
+  (planar: x, y), and the slack is eliminated exactly (see :mod:`mpchgg_jax.mpc.problem`), so the
+  decision vector is ``u (H, d)``, d = 2 or 3;
+* the dynamics are linear, so ``p = p_free + M_p u`` and ``v = v_0 + M_v u`` with constant
+  matrices: the objective is a sum of squares — tracking, effort and terminal velocity (linear in
   u), ``√w_ξ·ξ_k(u)`` (the obstacle part) and the augmented-Lagrangian terms of the velocity and
-  workspace bounds (linear in u) — so its Gauss–Newton Hessian ``2JᵀJ`` is the exact, constant
-  Hessian of the quadratic part plus a PSD curvature term for the obstacles: a Newton-quality step
-  at gradient cost (H·3 = 24 variables, one 24×24 Cholesky);
+  workspace bounds (linear in u) — whose Gauss–Newton Hessian is written in closed form as
+  ``Σ_k M[k]ᵀM[k] ⊗ W_k`` with a d×d weight ``W_k`` per stage (diagonal for the quadratic and bound
+  rows, plus ``n nᵀ`` for the obstacle normal ``n``): no autodiff Jacobians in the loop, and a
+  Newton-quality step from one small Cholesky;
 * the input box is kept by projection: a projected Newton step (Bertsekas) on the variables that
-  are not held at a bound, globalised by trying the step lengths 1, ½, …, and 0 and keeping the
-  best (a fixed-width backtracking with no while loop, so it never ascends and stays differentiable);
+  are not held at a bound, globalised by trying the step lengths 1, ½, …, and 0 on every direction
+  at once (one batched merit evaluation) and keeping the best, so it never ascends;
 * the velocity/workspace multipliers and penalty are updated ``outer_iterations`` times.
 
-Everything runs in ``lax.scan`` with fixed counts, so the solve is jittable, vmappable and
-reverse-mode differentiable (gradients flow through the unrolled iterations).
+Everything runs in ``lax.scan`` with fixed counts (unrolled by default: the loop bodies are small and
+XLA's per-iteration overhead dominates at batch 1), so the solve is jittable and vmappable.
+
+Gradients (``MPCConfig.gradient``): ``"implicit"`` (default) differentiates the converged plan by
+the implicit function theorem — at the solution the free inputs satisfy ∇_u L(u*, θ) = 0 (L the
+augmented-Lagrangian merit with the final multipliers; inputs held at a bound have du = 0), so
+``du*/dθ = −H_FF⁻¹ ∂²L/∂u_F∂θ`` with the exact Hessian ``H`` — one n×n solve in the backward pass
+instead of the reverse sweep through every iteration. ``"unrolled"`` differentiates through the
+iterations themselves (the sensitivity of the finite-iteration solver, not of the optimum).
 """
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mpchgg_jax.mpc import model, problem
@@ -31,7 +44,7 @@ from mpchgg_jax.mpc.config import CostWeights, MPCConfig
 
 _FAR = 1.0e3
 _EPS_ACTIVE = 0.05  # width of the bound-active set in u = a/a_max
-_NEAR = 0.3  # obstacle constraints with 1 − h ≥ −_NEAR count as nearly active
+_NEAR = 0.3  # constraints with 1 − h ≥ −_NEAR count as nearly active in the boundary-following model
 
 
 @struct.dataclass
@@ -54,161 +67,276 @@ def shift_inputs(inputs: jax.Array) -> jax.Array:
 
 
 class _Data(struct.PyTreeNode):
-    """Problem data in coordinates relative to the start position (better f32 resolution)."""
+    """Problem data on the d moving axes, relative to the start position (better f32 resolution)."""
 
-    v0: jax.Array  # (3,)
-    goal: jax.Array  # (3,) relative
-    centers: jax.Array  # (H, O, 3) relative
-    half_sizes: jax.Array  # (O, 3)
-    low: jax.Array  # (3,) relative workspace corner
-    high: jax.Array  # (3,)
+    v0: jax.Array  # (d,) m/s
+    goal: jax.Array  # (d,) relative, m
+    centers: jax.Array  # (H, O, d) relative, m
+    keepout: jax.Array  # (O, d) 'rect' denominators h + m, m
+    low: jax.Array  # (d,) relative workspace corner, m
+    high: jax.Array  # (d,)
     weights: CostWeights
 
 
-def _rollout(u, data: _Data, config: MPCConfig):
-    return model.rollout(jnp.zeros_like(data.v0), data.v0, u * config.a_max, config.dt)
+def _axes(config: MPCConfig) -> slice:
+    """The moving axes: x, y (planar) or x, y, z."""
+    return slice(0, 2 if config.planar else 3)
 
 
-def _bound_constraints(p, v, data: _Data, config: MPCConfig) -> jax.Array:
-    """(4, H, 3) scaled linear constraints c ≤ 0: v ≤ v_max, −v ≤ v_max, p ≤ high, −p ≤ −low."""
-    scale_p = 1.0 / config.reach
+class _Consts:
+    """Constant matrices of the scaled problem (numpy, cast at trace time)."""
+
+    def __init__(self, config: MPCConfig, dtype):
+        H = config.horizon
+        steps, mp, mv = model.rollout_matrices(H, config.dt)
+        mp, mv = mp * config.a_max, mv * config.a_max
+        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        self.steps = f(steps[:, None])  # (H, 1) s
+        self.mp = f(mp)  # (H, H) m per unit u
+        self.mv = f(mv)  # (H, H) m/s per unit u
+        # (2H, H, H): M[k, i] M[k, j] for the position rows, then the velocity rows.
+        self.kron = f(np.concatenate([np.einsum("ki,kj->kij", mp, mp), np.einsum("ki,kj->kij", mv, mv)]))
+        self.kdiag = f(np.concatenate([mp * mp, mv * mv]))  # (2H, H): M[k, i]²
+        last = np.zeros((H, 1))
+        last[-1] = 1.0
+        self.last = f(last)  # (H, 1) selects v_N
+        self.is_rect = [s == "rect" for s in config.shapes]
+
+
+# Small axes (d ≤ 3 coordinates, O obstacles) are summed and maximised by explicit Python loops:
+# XLA keeps elementwise chains in one fused kernel, while every reduction starts a new one, and at
+# batch 1 the solve's time is the number of kernels it launches.
+def _sum(xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = out + x
+    return out
+
+
+def _rollout(u, data: _Data, k: _Consts):
+    """(…, H, d) scaled inputs → relative positions and velocities (…, H, d)."""
+    uj = u[..., None, :, :]  # (…, 1, H_j, d)
+    p = k.steps * data.v0 + jnp.sum(k.mp[:, :, None] * uj, -2)
+    v = data.v0 + jnp.sum(k.mv[:, :, None] * uj, -2)
+    return p, v
+
+
+def _bounds(p, v, data: _Data, config: MPCConfig):
+    """(4, …, H, d) scaled linear constraints c ≤ 0: v ≤ v_max, −v ≤ v_max, p ≤ high, −p ≤ −low."""
+    s = 1.0 / config.reach
     return jnp.stack([(v - config.v_max) / config.v_max, (-v - config.v_max) / config.v_max,
-                      (p - data.high) * scale_p, (data.low - p) * scale_p])
+                      (p - data.high) * s, (data.low - p) * s])
 
 
-def _residuals(u, lam, rho, data: _Data, config: MPCConfig, with_model_rows: bool = False):
-    """Residual vector r(u) with Σ r² = augmented-Lagrangian merit (up to a constant in u).
+def _gaps(p, data: _Data, config: MPCConfig, k: _Consts, with_normal: bool):
+    """Per obstacle i: gap 1 − h_i(p_k) (…, H) (> 0: inside) and, optionally, ∂gap/∂p (…, H, d)."""
+    r2 = config.cube_radius ** 2
+    out = []
+    for i, rect in enumerate(k.is_rect):
+        delta = [p[..., a] - data.centers[:, i, a] for a in range(p.shape[-1])]
+        if not rect:
+            gap = 1.0 - _sum([x * x for x in delta]) / r2
+            normal = [(-2.0 / r2) * x for x in delta] if with_normal else None
+        else:
+            x = [jnp.abs(dx) / data.keepout[i, a] for a, dx in enumerate(delta)]
+            top = x[0]
+            for xa in x[1:]:
+                top = jnp.maximum(top, xa)
+            e = [jnp.exp(config.alpha * (xa - top)) for xa in x]
+            z = _sum(e)
+            w = [ea / z for ea in e]
+            smax = _sum([wa * xa for wa, xa in zip(w, x)])
+            gap = 1.0 - smax
+            normal = ([-(wa * (1.0 + config.alpha * (xa - smax))) * jnp.sign(dx) / data.keepout[i, a]
+                       for a, (wa, xa, dx) in enumerate(zip(w, x, delta))] if with_normal else None)
+        out.append((gap, None if normal is None else jnp.stack(normal, -1)))
+    return out
 
-    With ``with_model_rows`` also returns the quadratic rows alone, every bound and obstacle
-    constraint row without its hinge, and which of those are nearly active: the model of the
-    boundary-following step (see :func:`_newton_step`).
-    """
-    mask = jnp.asarray(problem.axis_mask(config), u.dtype)
+
+def _max_gap(gaps):
+    """(…, H) the largest gap over obstacles and (…, H, d) its normal (None without normals)."""
+    g, n = gaps[0]
+    for gi, ni in gaps[1:]:
+        if n is not None:
+            n = jnp.where((gi > g)[..., None], ni, n)
+        g = jnp.maximum(g, gi)
+    return g, n
+
+
+def _merit(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
+    """Augmented-Lagrangian merit (up to a constant) of scaled inputs ``u`` (…, H, d) with their
+    positions and velocities → (…)."""
     w = data.weights
-    p, v = _rollout(u, data, config)
-    parts = [jnp.sqrt(w.pos) * ((p - data.goal) * mask).ravel(),
-             jnp.sqrt(w.input) * (u * mask).ravel(),
-             jnp.sqrt(w.terminal_vel) * (v[-1] * mask)]
-    quad = jnp.concatenate(parts)
-    shifted = (jnp.sqrt(0.5 * rho) * (_bound_constraints(p, v, data, config) + lam / rho) * mask).ravel()
-    bounds = jnp.maximum(0.0, shifted)
+    e = p - data.goal
+    per = w.pos * e * e + w.input * u * u + w.terminal_vel * k.last * v * v  # (…, H, d)
+    lam = lam.reshape(lam.shape[:1] + (1,) * (p.ndim - 2) + lam.shape[1:])  # (4, [1,] H, d)
+    sh = jnp.maximum(0.0, _bounds(p, v, data, config) + lam / rho)
+    per = _sum([per[..., a] for a in range(per.shape[-1])]) + (0.5 * rho) * _sum(
+        [sh[i, ..., a] * sh[i, ..., a] for i in range(4) for a in range(per.shape[-1])])  # (…, H)
     if config.num_obstacles:
-        gap = 1.0 - problem.constraint_values(p, data.centers, data.half_sizes, config)  # (H, O)
-        hinge = jnp.sqrt(w.slack) * jnp.maximum(0.0, jnp.max(gap, axis=-1))
-        model_rows = jnp.concatenate([shifted, jnp.sqrt(w.slack) * gap.ravel()])
-        near = jnp.concatenate([shifted >= -_NEAR * jnp.sqrt(0.5 * rho),
-                                gap.ravel() >= -_NEAR])
-    else:
-        hinge = jnp.zeros((0,), u.dtype)
-        model_rows, near = shifted, shifted >= -_NEAR * jnp.sqrt(0.5 * rho)
-    if with_model_rows:
-        return (jnp.concatenate([quad, bounds, hinge]), quad, model_rows), near
-    return jnp.concatenate([quad, bounds, hinge])
+        xi = jnp.maximum(0.0, _max_gap(_gaps(p, data, config, k, with_normal=False))[0])  # (…, H)
+        per = per + w.slack * xi * xi
+    return jnp.sum(per, -1)
 
 
-def _merit(u, lam, rho, data, config):
-    r = _residuals(u, lam, rho, data, config)
-    return jnp.sum(r * r)
+def _merit_u(u, lam, rho, data, config, k):
+    p, v = _rollout(u, data, k)
+    return _merit(u, p, v, lam, rho, data, config, k)
 
 
-def _pcg(a: jax.Array, b: jax.Array, iterations: int) -> jax.Array:
-    """Solve the SPD system a·x = b (n ≤ ~30) by Jacobi-preconditioned conjugate gradients.
-
-    Matmul-only on purpose: LAPACK custom calls (Cholesky) inside the vmapped iteration loop hung
-    the XLA CPU runtime at batch ≥ 256 (jax 0.10.2), and n iterations are exact in exact arithmetic.
-    """
-    inv_diag = 1.0 / jnp.diagonal(a)
-
-    def body(_, carry):
-        x, r, z, p, rz = carry
-        ap = a @ p
-        alpha = rz / jnp.maximum(p @ ap, 1e-30)
-        x = x + alpha * p
-        r = r - alpha * ap
-        z = inv_diag * r
-        rz_new = r @ z
-        p = z + (rz_new / jnp.maximum(rz, 1e-30)) * p
-        return x, r, z, p, rz_new
-
-    z0 = inv_diag * b
-    init = (jnp.zeros_like(b), b, z0, z0, b @ z0)
-    return jax.lax.fori_loop(0, iterations, body, init)[0]
+def _cho_solve(a, b, diag):
+    """Solve SPD a x = b for a stack (…, n, n) with known diagonal, Jacobi-scaled first."""
+    s = jax.lax.rsqrt(diag)
+    a_s = a * s[..., :, None] * s[..., None, :]
+    c = jax.lax.linalg.cholesky(a_s, symmetrize_input=False)
+    y = jax.lax.linalg.triangular_solve(c, (s * b)[..., :, None], left_side=True, lower=True)
+    x = jax.lax.linalg.triangular_solve(c, y, left_side=True, lower=True, transpose_a=True)
+    return s * x[..., 0]
 
 
-def _newton_step(u, lam, rho, data: _Data, config: MPCConfig):
-    """One projected Gauss–Newton step with a fixed-width backtracking.
+def _gn_parts(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
+    """Gradient (H, d) of the merit, two Gauss–Newton Hessians (2, n, n) and their diagonals (2, n),
+    in closed form: the merit's own, and one that also has the curvature of every nearly active
+    constraint (as if its hinge were active) — it keeps a step that approaches an obstacle or bound
+    from outside from diving through it, since the plain model cannot see a constraint before it is
+    violated."""
+    H, d = u.shape
+    w = data.weights
+    e = p - data.goal
+    sh = _bounds(p, v, data, config) + lam / rho  # (4, H, d)
+    val = jnp.maximum(sh, 0.0)
+    sp, sv = 1.0 / config.reach, 1.0 / config.v_max
+    gp = 2.0 * w.pos * e + rho * sp * (val[2] - val[3])  # (H, d)
+    gv = rho * sv * (val[0] - val[1]) + 2.0 * w.terminal_vel * k.last * v
+    act = [(sh[i] > 0).astype(u.dtype) for i in range(4)]
+    near = [(sh[i] >= -_NEAR).astype(u.dtype) for i in range(4)]
+    dp = jnp.stack([2.0 * w.pos + rho * sp * sp * (act[2] + act[3]),
+                    2.0 * w.pos + rho * sp * sp * (near[2] + near[3])])  # (2, H, d)
+    dv = jnp.stack([rho * sv * sv * (act[0] + act[1]), rho * sv * sv * (near[0] + near[1])]) \
+        + 2.0 * w.terminal_vel * k.last
+    eye = np.eye(d)
+    wp = dp[..., None] * eye  # (2, H, d, d)
+    if config.num_obstacles:
+        gaps = _gaps(p, data, config, k, with_normal=True)
+        g, n = _max_gap(gaps)
+        hinge = jnp.maximum(0.0, g)
+        gp = gp + (2.0 * w.slack) * hinge[:, None] * n
+        outer = lambda m: m[:, :, None] * m[:, None, :]  # noqa: E731
+        wp = wp + (2.0 * w.slack) * jnp.stack([
+            (hinge > 0).astype(u.dtype)[:, None, None] * outer(n),
+            _sum([(gi >= -_NEAR).astype(u.dtype)[:, None, None] * outer(ni) for gi, ni in gaps])])
+    wv = dv[..., None] * eye
+    grad = jnp.sum(k.mp[:, :, None] * gp[:, None, :] + k.mv[:, :, None] * gv[:, None, :], 0) + 2.0 * w.input * u
+    wall = jnp.concatenate([wp, wv], axis=1)  # (2, 2H, d, d)
+    hess = jnp.sum(k.kron[None, :, :, None, :, None] * wall[:, :, None, :, None, :], 1)  # (2, H, d, H, d)
+    hess = hess.reshape(2, H * d, H * d) + (2.0 * w.input) * np.eye(H * d)
+    wdiag = jnp.diagonal(wall, axis1=-2, axis2=-1)  # (2, 2H, d)
+    diag = jnp.sum(k.kdiag[None, :, :, None] * wdiag[:, :, None, :], 1).reshape(2, H * d) + 2.0 * w.input
+    return grad, hess, diag
 
-    Two directions are tried. The plain one is Gauss–Newton on the merit; at a plan that just
-    touches an obstacle its hinge is inactive, so that model cannot see the obstacle and its step
-    dives in (every step length is rejected and the solve stalls). The second direction also
-    linearises every obstacle constraint within ``_NEAR`` of being active as if it were active —
-    a step that slides along the keep-out boundary. The best candidate of both is kept.
+
+def _newton_step(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
+    """One projected Gauss–Newton step with a fixed-width backtracking; returns the new u, p, v.
+
+    Three directions are tried: Gauss–Newton on the merit; Gauss–Newton with the curvature of the
+    nearly active constraints added (see :func:`_gn_parts`); and a diagonally scaled gradient step.
+    All step lengths of all three are scored in one batched merit evaluation; the best wins (the
+    current point is a candidate, so the merit never increases).
     """
     shape = u.shape
     x = u.ravel()
-    fun = lambda y: _residuals(y.reshape(shape), lam, rho, data, config, with_model_rows=True)
-    jac, near = jax.jacfwd(fun, has_aux=True)(x)
-    rows, _ = fun(x)
-    free_axis = jnp.broadcast_to(jnp.asarray(problem.axis_mask(config), x.dtype), shape).ravel() > 0
+    grad, hess, hd = _gn_parts(u, p, v, lam, rho, data, config, k)
+    g = grad.ravel()
+    diag = hd[0]
+    # Bertsekas' projected Newton: variables within eps of a bound that the gradient pushes
+    # outwards are held out of the Newton system and take a diagonally scaled gradient step
+    # instead (onto the bound after clipping); the others take the reduced Newton step.
+    pg = x - jnp.clip(x - g / diag, -1.0, 1.0)
+    eps = jnp.minimum(_EPS_ACTIVE, jnp.max(jnp.abs(pg)))
+    held = ((x <= -1.0 + eps) & (g > 0)) | ((x >= 1.0 - eps) & (g < 0))
+    free = (~held).astype(x.dtype)
+    n = x.shape[0]
+    eye = np.eye(n)
+    red_diag = (1.0 - free) + free * ((1.0 + config.damping) * hd + 1e-9)  # (2, n)
+    reduced = hess * (free[:, None] * free[None, :]) * (1.0 - eye) + red_diag[:, :, None] * eye
+    step = -_cho_solve(reduced, jnp.broadcast_to(free * g, (2, n)), red_diag) - (1.0 - free) * g / diag
+    step = jnp.where(jnp.isfinite(step), step, -g / diag)
+    dirs = jnp.concatenate([step, (-g / hd[1])[None]])  # (3, n)
+    lengths = np.asarray([2.0 ** -i for i in range(config.line_search_steps)])
+    cands = jnp.clip(x + lengths[None, :, None] * dirs[:, None, :], -1.0, 1.0).reshape((-1,) + shape)
+    cands = jnp.concatenate([u[None], cands])
+    cp, cv = _rollout(cands, data, k)
+    merits = _merit(cands, cp, cv, lam, rho, data, config, k)
+    best = jnp.argmin(jnp.where(jnp.isfinite(merits), merits, jnp.inf))
+    return cands[best], cp[best], cv[best]
 
-    def direction(r, j, grad):
-        # Bertsekas' projected Newton: variables within eps of a bound that the gradient pushes
-        # outwards are held out of the Newton system and take a diagonally scaled gradient step
-        # instead (onto the bound after clipping); the others take the reduced Newton step.
-        hess = 2.0 * j.T @ j
-        diag = jnp.diagonal(hess)
-        pg = x - jnp.clip(x - grad / (diag + 1e-12), -1.0, 1.0)
-        eps = jnp.minimum(_EPS_ACTIVE, jnp.max(jnp.abs(pg)))
-        held = ((x <= -1.0 + eps) & (grad > 0)) | ((x >= 1.0 - eps) & (grad < 0))
-        free = (~held & free_axis).astype(x.dtype)
-        reduced = hess * free[:, None] * free[None, :]
-        reduced = reduced + jnp.diag((1.0 - free) + free * (config.damping * diag + 1e-9))
-        g = 2.0 * j.T @ r
-        d = -_pcg(reduced, free * g, 2 * x.shape[0])
-        d = d - (held & free_axis).astype(x.dtype) * grad / (diag + 1e-12)
-        return jnp.where(jnp.isfinite(d), d, -jnp.where(free_axis, grad, 0.0))  # a failed factorisation: gradient
 
-    (r_n, quad, model_rows), (j_n, j_quad, j_model) = rows, jac
-    grad = 2.0 * j_n.T @ r_n
-    near = near.astype(x.dtype)
-    r_c = jnp.concatenate([quad, model_rows * near])
-    j_c = jnp.concatenate([j_quad, j_model * near[:, None]])
-    dirs = [direction(r_n, j_n, grad), direction(r_c, j_c, grad)]
-    dirs.append(-jnp.where(free_axis, grad, 0.0) / (jnp.max(jnp.abs(jnp.diagonal(2.0 * j_n.T @ j_n))) + 1e-12))
-    steps = jnp.asarray([2.0 ** -i for i in range(config.line_search_steps)], x.dtype)
-    cands = [x[None]] + [jnp.clip(x[None] + steps[:, None] * d[None], -1.0, 1.0) for d in dirs]
-    cands = jnp.concatenate(cands)
-    merits = jax.vmap(lambda c: _merit(c.reshape(shape), lam, rho, data, config))(cands)
-    merits = jnp.where(jnp.isfinite(merits), merits, jnp.inf)
-    best = jnp.argmin(merits)
-    return cands[best].reshape(shape)
+def _run(u0, data: _Data, config: MPCConfig):
+    """Fixed-count AL outer loop around projected Gauss–Newton steps. Returns (u, λ, ρ) where u was
+    last optimised with the returned λ, ρ (what the implicit gradient needs)."""
+    k = _Consts(config, u0.dtype)
+    unroll = bool(config.unroll)
+
+    def inner(carry, _):
+        u, p, v, lam, rho = carry
+        return _newton_step(u, p, v, lam, rho, data, config, k) + (lam, rho), None
+
+    def outer(carry, _):
+        u, p, v, lam, rho = carry
+        lam = jnp.maximum(0.0, lam + rho * _bounds(p, v, data, config))
+        rho = jnp.minimum(rho * config.penalty_growth, config.penalty_max)
+        return jax.lax.scan(inner, (u, p, v, lam, rho), None, length=config.inner_iterations,
+                            unroll=unroll)[0], None
+
+    p0, v0 = _rollout(u0, data, k)
+    carry = (u0, p0, v0, jnp.zeros((4,) + u0.shape, u0.dtype), jnp.asarray(config.penalty_init, u0.dtype))
+    carry = jax.lax.scan(inner, carry, None, length=config.inner_iterations, unroll=unroll)[0]
+    if config.outer_iterations > 1:
+        carry = jax.lax.scan(outer, carry, None, length=config.outer_iterations - 1, unroll=unroll)[0]
+    u, _, _, lam, rho = carry
+    return u, lam, rho
 
 
 def _optimise(u0, data: _Data, config: MPCConfig):
-    dtype = u0.dtype
-    lam0 = jnp.zeros((4,) + u0.shape, dtype)
+    if config.gradient == "unrolled":
+        return _run(u0, data, config)[0]
+    return _implicit(config, u0, data)
 
-    def inner(carry, _):
-        u, lam, rho = carry
-        return (_newton_step(u, lam, rho, data, config), lam, rho), None
 
-    def outer(carry, _):
-        (u, lam, rho), _ = jax.lax.scan(inner, carry, None, length=config.inner_iterations)
-        p, v = _rollout(u, data, config)
-        c = _bound_constraints(p, v, data, config)
-        lam = jnp.maximum(0.0, lam + rho * c)
-        rho = jnp.minimum(rho * config.penalty_growth, config.penalty_max)
-        return (u, lam, rho), None
+def _implicit_vjp(config: MPCConfig, res, u_bar):
+    """Backward pass of the implicit gradient: solve H_FF w = ū_F, θ̄ = −(∂²L/∂θ∂u) w."""
+    u, lam, rho, data = res
+    k = _Consts(config, u.dtype)
+    shape = u.shape
+    grad_u = lambda x, dd: jax.grad(lambda y: _merit_u(y.reshape(shape), lam, rho, dd, config, k))(x)  # noqa: E731
+    x = u.ravel()
+    hess = jax.jacfwd(grad_u)(x, data)
+    free = (jnp.abs(x) < 1.0 - 1e-6).astype(x.dtype)
+    hd = jnp.abs(jnp.diagonal(hess))
+    reduced = hess * (free[:, None] * free[None, :]) + jnp.diag((1.0 - free) + free * (1e-6 * hd + 1e-12))
+    w = free * jnp.linalg.solve(reduced, free * u_bar.ravel())
+    w = jnp.where(jnp.all(jnp.isfinite(w)), w, 0.0)
+    _, vjp = jax.vjp(lambda dd: grad_u(x, dd), data)
+    (d_bar,) = vjp(-w)
+    return jnp.zeros_like(u), d_bar
 
-    init = (u0, lam0, jnp.asarray(config.penalty_init, dtype))
-    (u, _, _), _ = jax.lax.scan(outer, init, None, length=config.outer_iterations)
-    return u
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _implicit(config: MPCConfig, u0, data: _Data):
+    return _run(u0, data, config)[0]
+
+
+def _implicit_fwd(config, u0, data):
+    u, lam, rho = _run(u0, data, config)
+    return u, (u, lam, rho, data)
+
+
+_implicit.defvjp(_implicit_fwd, _implicit_vjp)
 
 
 def _clamp(a, data: _Data, config: MPCConfig):
-    """Clamp each input, in order, so that the next velocity and position stay inside their bounds
-    where the input bound allows it (velocity first, then the workspace)."""
-    mask = jnp.asarray(problem.axis_mask(config), a.dtype) > 0
+    """Clamp each input (H, d), in order, so that the next velocity and position stay inside their
+    bounds where the input bound allows it (velocity first, then the workspace)."""
     dt = config.dt
     p = jnp.zeros_like(data.v0)
     v = data.v0
@@ -222,7 +350,7 @@ def _clamp(a, data: _Data, config: MPCConfig):
         ok1, ok2 = lo1 <= hi1, v_lo <= v_hi
         lo = jnp.where(ok1, lo1, jnp.where(ok2, v_lo, -config.a_max))
         hi = jnp.where(ok1, hi1, jnp.where(ok2, v_hi, config.a_max))
-        ak = jnp.where(mask, jnp.clip(a[k], lo, hi), 0.0)
+        ak = jnp.clip(a[k], lo, hi)
         p, v = model.step(p, v, ak, dt)
         out.append(ak)
     return jnp.stack(out)
@@ -248,6 +376,7 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
       a start inside an obstacle, or any plan that needs slack > ``config.slack_tol``.
     """
     H, O = config.horizon, config.num_obstacles
+    axes = _axes(config)
     dtype = jnp.result_type(x0.dtype, jnp.float32) if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.float32
     x0 = jnp.asarray(x0, dtype)
     subgoal = jnp.asarray(subgoal, dtype)
@@ -264,28 +393,33 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
     subgoal = jnp.where(jnp.isfinite(subgoal), subgoal, p0)
     centers = jnp.where(jnp.isfinite(centers), centers, p0 + _FAR)
     half_sizes = jnp.where(jnp.isfinite(half_sizes), half_sizes, 0.01)
-    data = _Data(v0=v0, goal=(subgoal - p0) * mask, centers=centers - p0, half_sizes=half_sizes,
-                 low=jnp.asarray(config.workspace_low, dtype) - p0,
-                 high=jnp.asarray(config.workspace_high, dtype) - p0, weights=weights)
+    rel_c = centers - p0
+    low = jnp.asarray(config.workspace_low, dtype) - p0
+    high = jnp.asarray(config.workspace_high, dtype) - p0
+    keepout = half_sizes + jnp.asarray(config.margins, dtype).reshape(-1, 3)
+    data = _Data(v0=v0[axes], goal=(subgoal - p0)[axes], centers=rel_c[..., axes], keepout=keepout[:, axes],
+                 low=low[axes], high=high[axes], weights=weights)
 
     u0 = jnp.zeros((H, 3), dtype) if warm_start is None else jnp.asarray(warm_start, dtype) / config.a_max
-    u0 = jnp.clip(jnp.where(jnp.isfinite(u0), u0, 0.0), -1.0, 1.0) * mask
+    u0 = jnp.clip(jnp.where(jnp.isfinite(u0), u0, 0.0), -1.0, 1.0)[:, axes]
     u = _optimise(u0, data, config)
-    a = u * config.a_max
+    a_d = u * config.a_max
     if config.clamp_bounds:
-        a = _clamp(a, data, config)
+        a_d = _clamp(a_d, data, config)
+    a = jnp.zeros((H, 3), dtype).at[:, axes].set(a_d)
     a = jnp.where(jnp.all(jnp.isfinite(a)), a, 0.0)
     p, v = model.rollout(jnp.zeros_like(v0), v0, a, config.dt)
-    slack = problem.required_slack(p, data.centers, half_sizes, config)
-    total = problem.cost(p, v, a, slack, data.goal, weights, config)
+    goal = (subgoal - p0) * mask
+    slack = problem.required_slack(p, rel_c, half_sizes, config)
+    total = problem.cost(p, v, a, slack, goal, weights, config)
     # Exact violations (the workspace is checked in the relative frame the plan lives in).
     mask_b = mask > 0
     v_in = jnp.max(jnp.where(mask_b, jnp.maximum(0.0, jnp.abs(a) - config.a_max), 0.0))
     v_vel = jnp.max(jnp.where(mask_b, jnp.maximum(0.0, jnp.abs(v) - config.v_max), 0.0))
-    v_ws = jnp.max(jnp.where(mask_b, jnp.maximum(0.0, jnp.maximum(p - data.high, data.low - p)), 0.0))
+    v_ws = jnp.max(jnp.where(mask_b, jnp.maximum(0.0, jnp.maximum(p - high, low - p)), 0.0))
     viol = jnp.maximum(jnp.maximum(v_in, v_vel), v_ws)
     if O:
-        viol = jnp.maximum(viol, jnp.max(problem.exact_obstacle_violation(p, data.centers, half_sizes, config)))
+        viol = jnp.maximum(viol, jnp.max(problem.exact_obstacle_violation(p, rel_c, half_sizes, config)))
     max_slack = jnp.max(slack)
     feasible = finite & (max_slack <= config.slack_tol) & (viol <= config.violation_tol) & jnp.isfinite(total)
     return Solution(positions=p + p0, velocities=v, inputs=a, slack=slack, cost=total,
