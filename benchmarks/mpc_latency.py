@@ -1,77 +1,123 @@
-"""MPC actor latency (issue 4): the whole Algorithm 2 step at batch 1, solve throughput against batch
-size, and forward vs forward + backward, on whatever device JAX runs on. Compile time is reported
-apart; every call is host-synchronised (``block_until_ready``). The reference in the same run is
-CasADi + IPOPT on the same batch-1 problems (median per solve), and the paper's "< 3 ms per step".
+"""MPC latency (issue 4): one solve at batch 1 next to CasADi + IPOPT, the whole Algorithm 2 actor
+step at batch 1, solve throughput against batch size, and forward vs forward + backward.
+
+Compile time is reported apart; every call is host-synchronised (``block_until_ready``). IPOPT is
+timed on the same batch-1 problems in the same run, interleaved with the JAX calls (one problem
+each in turn) so both see the same machine load; every row carries its IPOPT figure and the ratio.
+On a machine without CasADi (the GPU box) pass ``--no-ipopt``: the rows then carry no reference.
 
     python benchmarks/mpc_latency.py [--task DynamicSquareObstacles] [--batches 1,16,256,4096]
-                                     [--outer 4 --inner 4] [--horizon 8] [--json PATH]
+                                     [--outer 4 --inner 4] [--horizon 8] [--no-ipopt] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import time
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mpchgg_jax import get_task
 from mpchgg_jax.envs.obstacles import sample_obstacle_params
 from mpchgg_jax.mpc import ActorConfig, MPCConfig, init_state, prediction, solve, step
-from mpchgg_jax.mpc.ipopt_reference import IpoptReference
 from mpchgg_jax.mpc.scenarios import random_scenarios
 
-PAPER_STEP_MS = 3.0
+PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
+TARGET_STEP_MS = 0.3  # issue 4: actor step at batch 1 on the CPU
 
 
-def _time(fn, args, repeats):
+def _stats(seconds) -> dict:
+    s = np.asarray(seconds) * 1e3
+    return {"ms_median": float(np.median(s)), "ms_p10": float(np.percentile(s, 10)),
+            "ms_p99": float(np.percentile(s, 99)), "ms_min": float(s.min()), "calls": int(s.size)}
+
+
+def _timed(fn, args, repeats):
     jax.block_until_ready(fn(*args))
     out = []
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         out.append(time.perf_counter() - t)
-    return np.asarray(out)
+    return out
 
 
-def _compile_time(fn, args):
+def _compile_s(fn, args):
     t = time.perf_counter()
     jax.block_until_ready(fn(*args))
     return time.perf_counter() - t
 
 
+def _env(args, mpc: MPCConfig) -> dict:
+    try:
+        import mujoco
+        mj = mujoco.__version__
+    except ImportError:  # pragma: no cover
+        mj = None
+    return {"jax": jax.__version__, "mujoco": mj, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "task": args.task,
+            "horizon": mpc.horizon, "outer": mpc.outer_iterations, "inner": mpc.inner_iterations,
+            "line_search_steps": mpc.line_search_steps, "gradient": mpc.gradient, "unroll": mpc.unroll}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="DynamicSquareObstacles")
-    ap.add_argument("--batches", default="1,16,256,4096", help="comma-separated batch sizes")
+    ap.add_argument("--batches", default="1,16,256,4096", help="comma-separated batch sizes (up to 65536)")
     ap.add_argument("--outer", type=int, default=None, help="outer iterations (default: config default)")
     ap.add_argument("--inner", type=int, default=None, help="inner iterations")
+    ap.add_argument("--line-search", type=int, default=None, help="line-search steps")
     ap.add_argument("--horizon", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=200)
-    ap.add_argument("--ipopt", type=int, default=50, help="IPOPT problems timed (0: skip)")
+    ap.add_argument("--repeats", type=int, default=20, help="batch-1 JAX calls per problem")
+    ap.add_argument("--ipopt", type=int, default=50, help="problems timed at batch 1 (IPOPT and JAX)")
+    ap.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
     spec = get_task(args.task)
     kw = {"horizon": args.horizon}
-    if args.outer:
-        kw["outer_iterations"] = args.outer
-    if args.inner:
-        kw["inner_iterations"] = args.inner
+    for name, val in (("outer_iterations", args.outer), ("inner_iterations", args.inner),
+                      ("line_search_steps", args.line_search)):
+        if val:
+            kw[name] = val
     mpc = MPCConfig.from_task(spec, **kw)
     actor = ActorConfig(mpc=mpc, control_dt=0.01)
-    env = {"jax": jax.__version__, "mujoco": mujoco.__version__, "device": str(jax.devices()[0]),
-           "backend": jax.default_backend(), "task": args.task, "horizon": mpc.horizon,
-           "outer": mpc.outer_iterations, "inner": mpc.inner_iterations}
+    env = _env(args, mpc)
+    env["load_avg_start"] = os.getloadavg()
     rows = []
+    n = max(args.ipopt, 1)
+
+    # (a) one solve at batch 1, interleaved with IPOPT on the same problems.
+    sc = random_scenarios(jax.random.key(1), spec, mpc, n)
+    one = jax.jit(lambda x0, g, c, h: solve(x0, g, c, h, mpc))
+    probs = [(sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k]) for k in range(n)]
+    comp = _compile_s(one, probs[0])
+    ref = None
+    if not args.no_ipopt:
+        from mpchgg_jax.mpc.ipopt_reference import IpoptReference
+        ref = IpoptReference(mpc)
+        scn = jax.tree.map(np.asarray, sc)
+    jax_t, ip_t = [], []
+    for k in range(n):
+        if ref is not None:
+            ip_t.append(ref.solve(scn.x0[k], scn.subgoal[k], scn.centers[k], scn.half_sizes[k]).seconds)
+        jax_t += _timed(one, probs[k], args.repeats)
+    ipopt_ms = float(np.median(ip_t) * 1e3) if ip_t else None
+    row = {"what": "solve", "batch": 1, "compile_s": comp, **_stats(jax_t)}
+    if ipopt_ms:
+        row.update(ipopt_ms_median=ipopt_ms, ipopt_ms_p10=float(np.percentile(ip_t, 10) * 1e3),
+                   speedup_vs_ipopt=ipopt_ms / row["ms_median"])
+    rows.append(row)
 
     # (b) the whole actor step at batch 1: prediction (true motion) + solve + fallback + conversion.
-    key_obs, key_sc = jax.random.split(jax.random.key(0))
-    params = sample_obstacle_params(key_obs, spec)
-    obs = jnp.zeros(spec.observation_size).at[0:3].set(jnp.asarray(spec.gripper_start)).at[20:23].set(jnp.array([0.0, -0.4, 0.0]))
+    params = sample_obstacle_params(jax.random.key(0), spec)
+    obs = (jnp.zeros(spec.observation_size).at[0:3].set(jnp.asarray(spec.gripper_start))
+           .at[20:23].set(jnp.array([0.0, -0.4, 0.0])))
     goal = jnp.asarray(spec.goal_center)
     rl = jnp.array([0.0, -1.0, 0.0, 0.0])
 
@@ -82,61 +128,63 @@ def main():
 
     st = init_state(actor)
     t0 = jnp.float32(0.5)
-    comp = _compile_time(actor_step, (st, obs, t0))
-    lat = _time(actor_step, (st, obs, t0), args.repeats)
-    rows.append({"what": "actor_step", "batch": 1, "compile_s": comp, "ms_median": float(np.median(lat) * 1e3),
-                 "ms_p99": float(np.percentile(lat, 99) * 1e3), "paper_ms": PAPER_STEP_MS,
-                 "ratio_vs_paper": PAPER_STEP_MS / float(np.median(lat) * 1e3)})
-
-    # (a) one solve at batch 1 vs IPOPT on the same problems.
-    sc = random_scenarios(key_sc, spec, mpc, max(args.ipopt, 1))
-    one = jax.jit(lambda x0, g, c, h: solve(x0, g, c, h, mpc))
-    a0 = (sc.x0[0], sc.subgoal[0], sc.centers[0], sc.half_sizes[0])
-    comp = _compile_time(one, a0)
-    lat = _time(one, a0, args.repeats)
-    row = {"what": "solve", "batch": 1, "compile_s": comp, "ms_median": float(np.median(lat) * 1e3),
-           "ms_p99": float(np.percentile(lat, 99) * 1e3)}
-    if args.ipopt:
-        ref = IpoptReference(mpc)
-        scn = jax.tree.map(np.asarray, sc)
-        ips = [ref.solve(scn.x0[k], scn.subgoal[k], scn.centers[k], scn.half_sizes[k]).seconds for k in range(args.ipopt)]
-        row["ipopt_ms_median"] = float(np.median(ips) * 1e3)
-        row["speedup_vs_ipopt"] = row["ipopt_ms_median"] / row["ms_median"]
+    comp = _compile_s(actor_step, (st, obs, t0))
+    row = {"what": "actor_step", "batch": 1, "compile_s": comp,
+           **_stats(_timed(actor_step, (st, obs, t0), args.repeats * 10)),
+           "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS}
+    row["ratio_vs_paper"] = PAPER_STEP_MS / row["ms_median"]
+    if ipopt_ms:
+        row.update(ipopt_ms_median=ipopt_ms, speedup_vs_ipopt=ipopt_ms / row["ms_median"])
     rows.append(row)
 
-    # (c, d) throughput vs batch size, forward and forward + backward (d cost / d sub-goal, centres).
-    def fwd(s):
-        return jax.vmap(lambda x0, g, c, h: solve(x0, g, c, h, mpc).cost)(s.x0, s.subgoal, s.centers, s.half_sizes)
+    # (c, d) throughput vs batch size; forward and forward + backward of Σ(cost + a_0,x / a_max)
+    # with respect to the sub-goals, the obstacle centres and the cost weights.
+    def objective(s, w):
+        sol = jax.vmap(lambda x0, g, c, h, w: solve(x0, g, c, h, mpc, weights=w))(
+            s.x0, s.subgoal, s.centers, s.half_sizes, w)
+        return jnp.sum(sol.cost + sol.inputs[:, 0, 0] / mpc.a_max)
 
-    def fwd_bwd(s):
-        f = lambda g, c: jnp.sum(fwd(s.replace(subgoal=g, centers=c)))
-        return jax.grad(f, argnums=(0, 1))(s.subgoal, s.centers)
-
+    fwd = jax.jit(objective)
+    fwd_bwd = jax.jit(jax.grad(lambda g, c, w, s: objective(s.replace(subgoal=g, centers=c), w), argnums=(0, 1, 2)))
     for b in [int(x) for x in args.batches.split(",")]:
         sb = random_scenarios(jax.random.key(b), spec, mpc, b)
-        for name, fn in (("forward", jax.jit(fwd)), ("forward+backward", jax.jit(fwd_bwd))):
-            comp = _compile_time(fn, (sb,))
-            lat = _time(fn, (sb,), max(3, min(args.repeats, 20)))
-            med = float(np.median(lat))
-            rows.append({"what": name, "batch": b, "compile_s": comp, "ms_median": med * 1e3,
-                         "ms_p99": float(np.percentile(lat, 99) * 1e3), "solves_per_s": b / med})
+        wb = jax.tree.map(lambda x: jnp.full((b,), x), mpc.weights)
+        reps = max(3, min(20, int(2e4 // b)))
+        for name, fn, a in (("forward", fwd, (sb, wb)), ("forward+backward", fwd_bwd, (sb.subgoal, sb.centers, wb, sb))):
+            comp = _compile_s(fn, a)
+            r = {"what": name, "batch": b, "compile_s": comp, **_stats(_timed(fn, a, reps))}
+            r["solves_per_s"] = b / (r["ms_median"] * 1e-3)
+            if ipopt_ms:
+                r.update(ipopt_solves_per_s=1e3 / ipopt_ms, speedup_vs_ipopt=r["solves_per_s"] * ipopt_ms * 1e-3)
+            rows.append(r)
+    fb = {(r["what"], r["batch"]): r["ms_median"] for r in rows}
+    for r in rows:
+        if r["what"] == "forward+backward":
+            r["backward_over_forward"] = r["ms_median"] / fb[("forward", r["batch"])]
 
+    env["load_avg_end"] = os.getloadavg()
     for r in rows:
         r.update(env)
-    print(f"device {env['device']}, jax {env['jax']}, mujoco {env['mujoco']}, {args.task}, "
-          f"H={mpc.horizon}, {mpc.outer_iterations}x{mpc.inner_iterations} iterations")
-    print(f"{'what':18s} {'batch':>6s} {'ms med':>9s} {'ms p99':>9s} {'solves/s':>11s} {'compile s':>9s}  reference")
+    print(f"device {env['device']} ({env['backend']}), jax {env['jax']}, {args.task}, H={mpc.horizon}, "
+          f"{mpc.outer_iterations}x{mpc.inner_iterations} iterations, gradient={mpc.gradient}, "
+          f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}")
+    print(f"{'what':17s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'solves/s':>10s} "
+          f"{'compile s':>9s}  reference")
     for r in rows:
-        ref = ""
-        if "speedup_vs_ipopt" in r:
-            ref = f"IPOPT {r['ipopt_ms_median']:.2f} ms ({r['speedup_vs_ipopt']:.1f}x)"
-        elif "paper_ms" in r:
-            ref = f"paper < {r['paper_ms']} ms ({r['ratio_vs_paper']:.1f}x under)"
-        sps = f"{r['solves_per_s']:11.0f}" if "solves_per_s" in r else f"{'':11s}"
-        print(f"{r['what']:18s} {r['batch']:6d} {r['ms_median']:9.3f} {r['ms_p99']:9.3f} {sps} {r['compile_s']:9.1f}  {ref}")
-    fb = {(r["what"], r["batch"]): r["ms_median"] for r in rows}
-    for b in [int(x) for x in args.batches.split(",")]:
-        print(f"backward/forward at batch {b}: {fb[('forward+backward', b)] / fb[('forward', b)]:.2f}x")
+        ref_s = ""
+        if r["what"] == "solve" and "speedup_vs_ipopt" in r:
+            ref_s = f"IPOPT {r['ipopt_ms_median']:.3f} ms/solve: {r['speedup_vs_ipopt']:.1f}x faster"
+        elif r["what"] == "actor_step":
+            ref_s = f"paper < {PAPER_STEP_MS} ms: {r['ratio_vs_paper']:.1f}x under; target {TARGET_STEP_MS} ms"
+            if "speedup_vs_ipopt" in r:
+                ref_s += f"; IPOPT solve alone {r['speedup_vs_ipopt']:.1f}x slower"
+        elif "speedup_vs_ipopt" in r:
+            ref_s = f"{r['speedup_vs_ipopt']:.1f}x IPOPT's solves/s"
+        if "backward_over_forward" in r:
+            ref_s += f"  (backward/forward {r['backward_over_forward']:.2f}x)"
+        sps = f"{r['solves_per_s']:10.0f}" if "solves_per_s" in r else f"{'':10s}"
+        print(f"{r['what']:17s} {r['batch']:6d} {r['ms_median']:8.3f} {r['ms_p10']:8.3f} {r['ms_p99']:8.3f} {sps} "
+              f"{r['compile_s']:9.1f}  {ref_s}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"env": env, "rows": rows}, f, indent=1)

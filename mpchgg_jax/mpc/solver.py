@@ -115,9 +115,8 @@ def _sum(xs):
 
 def _rollout(u, data: _Data, k: _Consts):
     """(…, H, d) scaled inputs → relative positions and velocities (…, H, d)."""
-    uj = u[..., None, :, :]  # (…, 1, H_j, d)
-    p = k.steps * data.v0 + jnp.sum(k.mp[:, :, None] * uj, -2)
-    v = data.v0 + jnp.sum(k.mv[:, :, None] * uj, -2)
+    p = k.steps * data.v0 + jnp.einsum("kj,...jd->...kd", k.mp, u)
+    v = data.v0 + jnp.einsum("kj,...jd->...kd", k.mv, u)
     return p, v
 
 
@@ -228,7 +227,7 @@ def _gn_parts(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
     wv = dv[..., None] * eye
     grad = jnp.sum(k.mp[:, :, None] * gp[:, None, :] + k.mv[:, :, None] * gv[:, None, :], 0) + 2.0 * w.input * u
     wall = jnp.concatenate([wp, wv], axis=1)  # (2, 2H, d, d)
-    hess = jnp.sum(k.kron[None, :, :, None, :, None] * wall[:, :, None, :, None, :], 1)  # (2, H, d, H, d)
+    hess = jnp.einsum("kij,skab->siajb", k.kron, wall)  # (2, H, d, H, d)
     hess = hess.reshape(2, H * d, H * d) + (2.0 * w.input) * np.eye(H * d)
     wdiag = jnp.diagonal(wall, axis1=-2, axis2=-1)  # (2, 2H, d)
     diag = jnp.sum(k.kdiag[None, :, :, None] * wdiag[:, :, None, :], 1).reshape(2, H * d) + 2.0 * w.input
@@ -336,7 +335,12 @@ _implicit.defvjp(_implicit_fwd, _implicit_vjp)
 
 def _clamp(a, data: _Data, config: MPCConfig):
     """Clamp each input (H, d), in order, so that the next velocity and position stay inside their
-    bounds where the input bound allows it (velocity first, then the workspace)."""
+    bounds where the input bound allows it (velocity first, then the workspace).
+
+    The clamp limits are constants to the gradient (stop_gradient): a clamped input has zero
+    derivative, an unclamped one passes it through. Differentiating the limits themselves (they
+    depend on the earlier inputs) made XLA's fused reverse pass ~10x slower than the whole solve.
+    """
     dt = config.dt
     p = jnp.zeros_like(data.v0)
     v = data.v0
@@ -348,8 +352,8 @@ def _clamp(a, data: _Data, config: MPCConfig):
         p_hi = (data.high - p - dt * v) / (0.5 * dt * dt)
         lo1, hi1 = jnp.maximum(v_lo, p_lo), jnp.minimum(v_hi, p_hi)
         ok1, ok2 = lo1 <= hi1, v_lo <= v_hi
-        lo = jnp.where(ok1, lo1, jnp.where(ok2, v_lo, -config.a_max))
-        hi = jnp.where(ok1, hi1, jnp.where(ok2, v_hi, config.a_max))
+        lo = jax.lax.stop_gradient(jnp.where(ok1, lo1, jnp.where(ok2, v_lo, -config.a_max)))
+        hi = jax.lax.stop_gradient(jnp.where(ok1, hi1, jnp.where(ok2, v_hi, config.a_max)))
         ak = jnp.clip(a[k], lo, hi)
         p, v = model.step(p, v, ak, dt)
         out.append(ak)
