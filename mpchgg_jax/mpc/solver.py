@@ -19,8 +19,10 @@ this NLP either crawls or diverges because the input Hessian (~1e-5 in m/s²) an
   at once (one batched merit evaluation) and keeping the best, so it never ascends;
 * the velocity/workspace multipliers and penalty are updated ``outer_iterations`` times.
 
-Everything runs in ``lax.scan`` with fixed counts (unrolled by default: the loop bodies are small and
-XLA's per-iteration overhead dominates at batch 1), so the solve is jittable and vmappable.
+Everything runs in ``lax.scan`` with fixed counts (``MPCConfig.unroll`` unrolls them), so the solve is
+jittable and vmappable. At batch 1 on the CPU the time is the number of XLA kernels launched, not
+arithmetic: small axes (coordinates, obstacles) are summed by Python loops so their elementwise
+chains fuse, and the chosen candidate's positions and velocities are carried instead of recomputed.
 
 Gradients (``MPCConfig.gradient``): ``"implicit"`` (default) differentiates the converged plan by
 the implicit function theorem — at the solution the free inputs satisfy ∇_u L(u*, θ) = 0 (L the
@@ -374,6 +376,9 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
       warm_start: (H, 3) initial inputs, m/s² (e.g. :func:`shift_inputs` of the last plan);
         default zeros. Projected onto the input box.
       weights: cost weights as arrays (differentiable); default ``config.weights``.
+
+    Differentiable in every array argument (``config.gradient``); with 'implicit' the warm start
+    gets a zero gradient (the optimum does not depend on it).
 
     Returns:
       A :class:`Solution`. ``feasible`` is False (and the plan finite) for non-finite inputs,
