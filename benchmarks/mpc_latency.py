@@ -31,20 +31,25 @@ PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
 TARGET_STEP_MS = 0.3  # issue 4: actor step at batch 1 on the CPU
 
 
-def _stats(seconds) -> dict:
-    s = np.asarray(seconds) * 1e3
+def _stats(timed) -> dict:
+    """Wall-clock statistics and the median process CPU time (all threads; on an oversubscribed
+    machine the wall time includes waiting for a core, the CPU time does not)."""
+    wall, cpu = timed
+    s = np.asarray(wall) * 1e3
     return {"ms_median": float(np.median(s)), "ms_p10": float(np.percentile(s, 10)),
-            "ms_p99": float(np.percentile(s, 99)), "ms_min": float(s.min()), "calls": int(s.size)}
+            "ms_p99": float(np.percentile(s, 99)), "ms_min": float(s.min()), "calls": int(s.size),
+            "cpu_ms_median": float(np.median(cpu) * 1e3)}
 
 
 def _timed(fn, args, repeats):
     jax.block_until_ready(fn(*args))
-    out = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(*args))
-        out.append(time.perf_counter() - t)
-    return out
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return wall, cpu
 
 
 def _compile_s(fn, args):
@@ -102,13 +107,15 @@ def main():
         from mpchgg_jax.mpc.ipopt_reference import IpoptReference
         ref = IpoptReference(mpc)
         scn = jax.tree.map(np.asarray, sc)
-    jax_t, ip_t = [], []
+    jax_t, jax_c, ip_t = [], [], []
     for k in range(n):
         if ref is not None:
             ip_t.append(ref.solve(scn.x0[k], scn.subgoal[k], scn.centers[k], scn.half_sizes[k]).seconds)
-        jax_t += _timed(one, probs[k], args.repeats)
+        w, c = _timed(one, probs[k], args.repeats)
+        jax_t += w
+        jax_c += c
     ipopt_ms = float(np.median(ip_t) * 1e3) if ip_t else None
-    row = {"what": "solve", "batch": 1, "compile_s": comp, **_stats(jax_t)}
+    row = {"what": "solve", "batch": 1, "compile_s": comp, **_stats((jax_t, jax_c))}
     if ipopt_ms:
         row.update(ipopt_ms_median=ipopt_ms, ipopt_ms_p10=float(np.percentile(ip_t, 10) * 1e3),
                    speedup_vs_ipopt=ipopt_ms / row["ms_median"])
@@ -168,7 +175,7 @@ def main():
     print(f"device {env['device']} ({env['backend']}), jax {env['jax']}, {args.task}, H={mpc.horizon}, "
           f"{mpc.outer_iterations}x{mpc.inner_iterations} iterations, gradient={mpc.gradient}, "
           f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}")
-    print(f"{'what':17s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'solves/s':>10s} "
+    print(f"{'what':17s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'cpu ms':>8s} {'solves/s':>10s} "
           f"{'compile s':>9s}  reference")
     for r in rows:
         ref_s = ""
@@ -183,7 +190,8 @@ def main():
         if "backward_over_forward" in r:
             ref_s += f"  (backward/forward {r['backward_over_forward']:.2f}x)"
         sps = f"{r['solves_per_s']:10.0f}" if "solves_per_s" in r else f"{'':10s}"
-        print(f"{r['what']:17s} {r['batch']:6d} {r['ms_median']:8.3f} {r['ms_p10']:8.3f} {r['ms_p99']:8.3f} {sps} "
+        print(f"{r['what']:17s} {r['batch']:6d} {r['ms_median']:8.3f} {r['ms_p10']:8.3f} {r['ms_p99']:8.3f} "
+              f"{r['cpu_ms_median']:8.3f} {sps} "
               f"{r['compile_s']:9.1f}  {ref_s}")
     if args.json:
         with open(args.json, "w") as f:
