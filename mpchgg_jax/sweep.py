@@ -521,9 +521,9 @@ def tune_mpc_weights(config, scen: ClosedLoopScenarios, steps: int, clearance: f
                      iterations: int = 50, lr: float = 0.05):
     """Adam on log(w_pos, w_input, w_slack, w_terminal_vel) through the differentiable solver.
 
-    Run it with ``jax_enable_x64``: in float32 the solver's reverse pass returns NaN gradients for
-    the weights (measured on DynamicSquareObstacles scenarios; they are zeroed here, so an f32 run
-    leaves the weights where they were). Inputs held at the a_max bound pass no gradient, so
+    Works in float32 and float64: the solver's weight gradients are finite in both and agree
+    (tests/test_mpc_solver.py); a non-finite gradient, should one occur, is zeroed here so the step
+    leaves the weights where they were. Inputs held at the a_max bound pass no gradient, so
     scenarios that saturate the input on every step give zero gradients too.
 
     Returns (history of the objective (iterations,), the tuned CostWeights, its objective, info).
