@@ -154,6 +154,8 @@ def evaluate(args: Args) -> tuple[dict, dict]:
         runners = {}
         for method, pred in jobs:
             group = "hgg" if method == "hgg" else "mpc"
+            options = None if group == "hgg" else P.mpc_mode(method, pred)
+            t_compile = 0.0
             if group not in runners:
                 env = P.make_eval_env(task, method, clock_s=args.clock_s, physics=args.physics)
                 if group == "hgg":
@@ -168,15 +170,10 @@ def evaluate(args: Args) -> tuple[dict, dict]:
                     policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
                                                actor_config=actor_config)
                 run = P.make_episode_runner(env, policy, args.episodes)
-                options = None if group == "hgg" else P.mpc_mode(method, pred)
                 t0 = time.perf_counter()
-                compiled = run.lower(jax.random.key(0), options).compile()
-                runners[group] = (env, compiled, time.perf_counter() - t0)
-                t_compile = runners[group][2]
-            else:
-                t_compile = 0.0
-            env, compiled, _ = runners[group]
-            options = None if group == "hgg" else P.mpc_mode(method, pred)
+                runners[group] = (env, run.lower(jax.random.key(0), options).compile())
+                t_compile = time.perf_counter() - t0
+            env, compiled = runners[group]
             summaries, t0 = [], time.perf_counter()
             for r in range(args.runs):
                 rec = jax.block_until_ready(compiled(jax.random.fold_in(jax.random.key(args.seed), r), options))

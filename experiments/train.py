@@ -79,14 +79,9 @@ PRESETS = {
 
 def make_task_env(args: Args):
     """The env of ``args.task`` with the learner's collision reward."""
+    from mpchgg_jax.sweep import EnvFactory
     overrides = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
-    eta = args.train.ddpg.eta
-    if args.task == "Point" or args.task.startswith("Point:"):
-        from mpchgg_jax.envs.point import make_point_env
-        name = "Point" if args.task == "Point" else args.task.split(":", 1)[1]
-        return make_point_env(name, eta=eta, **overrides)
-    from mpchgg_jax import make_env
-    return make_env(args.task, eta=eta, physics=args.physics, **overrides)
+    return EnvFactory(task=args.task, physics=args.physics)(overrides, args.train)
 
 
 def main(argv: list[str] | None = None) -> Path:

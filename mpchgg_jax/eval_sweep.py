@@ -55,6 +55,7 @@ from mpchgg_jax import evaluation as E
 from mpchgg_jax import mpc
 from mpchgg_jax import policies as P
 from mpchgg_jax.sweep import SweepSpecError, _convert, grid_settings
+from mpchgg_jax.sweep import parse_grid as _parse_grid
 
 __all__ = ["MODE_KEYS", "EvalGroup", "GroupArrays", "SweepSpecError", "parse_value", "parse_grid", "grid_settings",
            "vmappable", "plan", "with_values", "make_group_eval", "summarise_group", "step_latency",
@@ -66,10 +67,6 @@ STATIC_KEYS = {"no_plan": P.NO_PLAN_RULES}
 """Keys that are Python choices of the policy (static)."""
 DERIVED = {"mpc.margin_scale": float}
 """Sweep-only knobs: ``mpc.margin_scale`` multiplies every obstacle's (mx, my, mz) margins."""
-_NO_PLAN_IN_ACTOR = "no_plan" in {f.name for f in dataclasses.fields(mpc.ActorConfig)}
-# Where the no-plan rule lives: an ActorConfig field (set on the static group config), or else a
-# make_mpc_family argument. Passing the argument when the config has the field would make the
-# family re-validate (replace) a config whose swept fields are tracers.
 _UNSWEPT = {"mpc": {"shapes", "planar", "workspace_low", "workspace_high", "margins"}, "actor": {"mpc", "control_dt"}}
 """Fields not swept: the task fixes them (shapes, planar, workspace, the clock), or a derived key stands in (margins)."""
 
@@ -101,19 +98,7 @@ def parse_value(key: str, value: Any):
 
 def parse_grid(specs: list[str]) -> dict[str, list]:
     """``["mpc.w_slack=100,1000", "mpc.horizon=8,12"]`` -> ``{key: [typed values]}``."""
-    grid: dict[str, list] = {}
-    for spec in specs:
-        if "=" not in spec:
-            raise SweepSpecError(f"grid entry {spec!r} is not KEY=V1,V2,...")
-        key, _, values = spec.partition("=")
-        key = key.strip()
-        if key in grid:
-            raise SweepSpecError(f"sweep key {key!r} given twice")
-        items = [v.strip() for v in values.split(",") if v.strip()]
-        if not items:
-            raise SweepSpecError(f"sweep key {key!r} has no values")
-        grid[key] = [parse_value(key, v) for v in items]
-    return grid
+    return _parse_grid(specs, parse_value)
 
 
 # Configs with traced fields -------------------------------------------------------------------
@@ -171,8 +156,7 @@ class EvalGroup:
     """Settings that share one compiled evaluation: static keys equal, vmapped keys as data."""
 
     static: dict  # the static keys of the group
-    actor: mpc.ActorConfig  # base + static keys (validated)
-    no_plan: str
+    actor: mpc.ActorConfig  # base + static keys (validated; no_plan included)
     vmapped: tuple[str, ...]  # the keys carried as data (mode keys included)
     settings: tuple[int, ...]  # indices into the sweep's settings
     values: dict  # vmapped key -> (S_g,) values (floats; mode keys as strings)
@@ -188,8 +172,8 @@ class EvalGroup:
         return vals, mode
 
 
-def _configs(base: mpc.ActorConfig, setting: dict) -> tuple[mpc.ActorConfig, str]:
-    """The validated actor config and no_plan rule of one setting (SweepSpecError naming it)."""
+def _configs(base: mpc.ActorConfig, setting: dict) -> mpc.ActorConfig:
+    """The validated actor config of one setting (SweepSpecError naming it)."""
     mpc_kw, actor_kw = {}, {}
     for k, v in setting.items():
         parse_value(k, v)  # unknown key / wrong type
@@ -202,12 +186,11 @@ def _configs(base: mpc.ActorConfig, setting: dict) -> tuple[mpc.ActorConfig, str
             mpc_kw[name] = v
         elif head == "actor":
             actor_kw[name] = v
-        elif k == "no_plan" and _NO_PLAN_IN_ACTOR:
+        elif k == "no_plan":
             actor_kw["no_plan"] = v
     try:
         m = base.mpc.replace(**mpc_kw)
-        actor = dataclasses.replace(base, mpc=m, **actor_kw)
-        return actor, setting.get("no_plan", getattr(actor, "no_plan", "decelerate"))
+        return dataclasses.replace(base, mpc=m, **actor_kw)
     except ValueError as e:
         raise SweepSpecError(f"setting {setting}: {e}") from None
 
@@ -240,17 +223,12 @@ def plan(base: mpc.ActorConfig, settings: list[dict], env, planner=None, *,
     out = []
     for tag, idx in groups.items():
         static = json.loads(tag)
-        actor, no_plan = _configs(base, static)
-        out.append(EvalGroup(static=static, actor=actor, no_plan=no_plan, vmapped=tuple(data), settings=tuple(idx),
+        out.append(EvalGroup(static=static, actor=_configs(base, static), vmapped=tuple(data), settings=tuple(idx),
                              values={k: [settings[i][k] for i in idx] for k in data}))
     for g in out:  # each vmapped value is validated on its group's config too (e.g. plan_index < horizon)
         for i in g.settings:
             _configs(g.actor, {k: settings[i][k] for k in data if k not in MODE_KEYS})
     return out
-
-
-def _no_plan_kw(group: EvalGroup) -> dict:
-    return {} if _NO_PLAN_IN_ACTOR else {"no_plan": group.no_plan}
 
 
 # Evaluation --------------------------------------------------------------------------------------
@@ -281,7 +259,7 @@ def make_group_eval(env, planner, group: EvalGroup, num_episodes: int,
     def one(values, mode, key):
         actor = with_values(group.actor, values)
         policy = P.make_mpc_family(env.spec, planner=planner, control_dt=env.spec.control_dt,
-                                   actor_config=actor, **_no_plan_kw(group))
+                                   actor_config=actor)
         rec = P.make_episode_runner(env, policy, num_episodes, num_steps)(key, mode)
         return GroupArrays(collision=rec.collision, success=rec.success, feasible=rec.feasible,
                            fallback=rec.fallback, decelerate=rec.decelerate, nonfinite=rec.nonfinite,
@@ -316,8 +294,7 @@ def step_latency(env, planner, group: EvalGroup, *, steps: int = 100, seed: int 
     """
     vals, mode = group.arrays()
     actor = with_values(group.actor, {k: v[0] for k, v in vals.items()})
-    policy = P.make_mpc_family(env.spec, planner=planner, control_dt=env.spec.control_dt, actor_config=actor,
-                               **_no_plan_kw(group))
+    policy = P.make_mpc_family(env.spec, planner=planner, control_dt=env.spec.control_dt, actor_config=actor)
     mode0 = jax.tree.map(lambda x: x[0], mode)
     step, env_step, reset = jax.jit(policy.step), jax.jit(env.step), jax.jit(env.reset)
     key = jax.random.key(seed)

@@ -157,12 +157,14 @@ def collision_report(record, control_dt: float, limit: int | None = None) -> lis
         end = t
         while end + 1 < col.shape[1] and col[e, end + 1]:
             end += 1
-        ov = (obst[e, t + 1, i] - obst[e, t, i]) / control_dt if obst.shape[2] else np.zeros(3)
+        t1 = min(t + 1, col.shape[1] - 1)  # speeds over the onset step (the step before it at the end)
+        t0 = max(t1 - 1, 0)
+        ov = (obst[e, t1, i] - obst[e, t0, i]) / control_dt if obst.shape[2] else np.zeros(3)
         rows.append({"episode": int(e), "step": int(t),
                      "branch": "feasible" if feas[e, t] else ("fallback" if fb[e, t] else "no_plan"),
                      "infeasible_for": int(t - k), "distance": float(d[i]),
                      "obstacle_speed": float(np.linalg.norm(ov)),
-                     "grip_speed": float(np.linalg.norm((grip[e, t + 1] - grip[e, t]) / control_dt)),
+                     "grip_speed": float(np.linalg.norm((grip[e, t1] - grip[e, t0]) / control_dt)),
                      "max_slack": float(slack[e, t]), "steps": int(end - t + 1),
                      "success_before": bool(succ[e, :t].any())})
     return rows

@@ -122,6 +122,20 @@ def predict_obstacles(env_state, config: mpc.MPCConfig, predictor: str) -> tuple
     raise ValueError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
 
 
+def _resolve_actor(spec: TaskSpec, control_dt: float, actor_config: mpc.ActorConfig | None,
+                   no_plan: str | None) -> mpc.ActorConfig:
+    """The actor of a policy: ``actor_config`` (default :func:`default_actor_config`), its no-plan
+    rule replaced by ``no_plan`` if given (validated by ActorConfig), checked against the task."""
+    if actor_config is None:
+        actor_config = default_actor_config(spec, control_dt)
+    if no_plan is not None:
+        actor_config = actor_config.replace(no_plan=no_plan)
+    if actor_config.mpc.num_obstacles != spec.num_obstacles:
+        raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} "
+                         f"has {spec.num_obstacles}")
+    return actor_config
+
+
 def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, predictor: str = "true",
                 control_dt: float | None = None, actor_config: mpc.ActorConfig | None = None,
                 no_plan: str | None = None) -> Policy:
@@ -137,8 +151,6 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
       no_plan: replaces the actor's no-plan rule, one of :data:`NO_PLAN_RULES` ('decelerate' is
         Algorithm 2); None keeps ``actor_config.no_plan``.
     """
-    if no_plan is not None and no_plan not in NO_PLAN_RULES:
-        raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {no_plan!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if predictor not in PREDICTORS:
@@ -147,14 +159,8 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         raise ValueError(f"method {method!r} needs a planner (a trained policy); 'mpc' does not")
     if control_dt is None:
         control_dt = 1.0 / (HGG_RATE_HZ if method == "hgg" else MPC_RATE_HZ)
-    if actor_config is None:
-        actor_config = default_actor_config(spec, control_dt)
-    if no_plan is not None:
-        actor_config = actor_config.replace(no_plan=no_plan)
-    H = actor_config.mpc.horizon
-    O = spec.num_obstacles
-    if actor_config.mpc.num_obstacles != O:
-        raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} has {O}")
+    actor_config = _resolve_actor(spec, control_dt, actor_config, no_plan)
+    H, O = actor_config.mpc.horizon, spec.num_obstacles
 
     if method == "hgg":
         def init(options=None):
@@ -224,15 +230,8 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
 
     Both predictions are computed and one is selected; without a planner ``use_planner`` must be False.
     """
-    if no_plan is not None and no_plan not in NO_PLAN_RULES:
-        raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {no_plan!r}")
-    if actor_config is None:
-        actor_config = default_actor_config(spec, control_dt)
-    if no_plan is not None:
-        actor_config = actor_config.replace(no_plan=no_plan)
-    H, O = actor_config.mpc.horizon, spec.num_obstacles
-    if actor_config.mpc.num_obstacles != O:
-        raise ValueError(f"the MPC config has {actor_config.mpc.num_obstacles} obstacles, task {spec.name!r} has {O}")
+    actor_config = _resolve_actor(spec, control_dt, actor_config, no_plan)
+    H = actor_config.mpc.horizon
 
     def init(mode: MPCMode | None = None):
         mode = mpc_mode("mpc_hgg" if planner is not None else "mpc", "true") if mode is None else mode

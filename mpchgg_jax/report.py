@@ -243,7 +243,7 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
                 fig.savefig(path, dpi=dpi, bbox_inches="tight")
                 plt.close(fig)
                 figures.append(path)
-    for task, (spec, record, title) in (episodes or {} if draw else {}).items():
+    for task, (spec, record, title) in ((episodes or {}) if draw else {}).items():
         ep = pick_episode(record)
         fig = episode_figure(spec, record, ep, title=f"{title} (episode {ep})")
         path = folder / _slug(f"episode_{task}.png")

@@ -138,8 +138,11 @@ def parse_value(key: str, value: Any):
     return _convert(key, _field_type(key), value)
 
 
-def parse_grid(specs: list[str]) -> dict[str, list]:
-    """``["ddpg.gamma=0.95,0.98", "ddpg.hidden=64x64,128x128"]`` -> ``{key: [values]}`` (typed)."""
+def parse_grid(specs: list[str], parse: Callable[[str, Any], Any] | None = None) -> dict[str, list]:
+    """``["ddpg.gamma=0.95,0.98", "ddpg.hidden=64x64,128x128"]`` -> ``{key: [values]}`` (typed).
+
+    ``parse(key, text)`` types one value (default :func:`parse_value`; the evaluation sweeps pass theirs)."""
+    parse = parse_value if parse is None else parse
     grid: dict[str, list] = {}
     for spec in specs:
         if "=" not in spec:
@@ -151,7 +154,7 @@ def parse_grid(specs: list[str]) -> dict[str, list]:
         items = [v.strip() for v in values.split(",") if v.strip()]
         if not items:
             raise SweepSpecError(f"sweep key {key!r} has no values")
-        grid[key] = [parse_value(key, v) for v in items]
+        grid[key] = [parse(key, v) for v in items]
     return grid
 
 
@@ -351,10 +354,12 @@ def split_groups(groups: list[Group], max_settings: int) -> list[Group]:
 
 @dataclasses.dataclass(frozen=True)
 class EnvFactory:
-    """Builds a group's env from its task name (picklable, so a Ray worker can build it too).
+    """Builds a group's env from its task name (picklable, so a Ray worker can build it too; also
+    the env of ``experiments/train.py``).
 
     ``task``: 'Point' (pure JAX), 'Point:<task>' (the point env with a task's obstacles) or a
-    registered MJX task; ``physics``: its backend ('mjx'; the native C backend does not vmap).
+    registered MJX task; ``physics``: its backend ('mjx' for sweeps: the native C backend does not
+    vmap; a single run may use 'auto' or 'native').
     """
 
     task: str = "Point"

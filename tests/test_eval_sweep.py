@@ -81,7 +81,7 @@ def test_traced_settings_reach_the_actor_as_the_concrete_config_does(env, base):
 
     batched = jax.jit(jax.vmap(lambda v: step(base, v)))(values)
     for n in (1,):  # the non-default values (each reference is a compile of its own)
-        alone = es._configs(base, {k: float(v[n]) for k, v in values.items()})[0]
+        alone = es._configs(base, {k: float(v[n]) for k, v in values.items()})
         assert alone.mpc.cube_radius == pytest.approx(float(values["mpc.cube_radius"][n]))
         ref = jax.jit(lambda: step(alone))()
         np.testing.assert_array_equal(ref[1], batched[1][n])

@@ -125,11 +125,6 @@ class ActorConfig:
         """Where the counter of steps since the last feasible plan stops (≥ plan_steps: no plan left)."""
         return max(self.mpc.horizon, self.plan_steps)
 
-    @property
-    def steps_per_control(self) -> int:
-        """Plan stages per control step (≥ 1)."""
-        return max(1, round(self.control_dt / self.mpc.dt))
-
     def replace(self, **overrides) -> "ActorConfig":
         """A copy with fields replaced (validated again)."""
         return dataclasses.replace(self, **overrides)
@@ -219,7 +214,7 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
       action (4,) position-mode env action, the new state, an :class:`ActorInfo`.
     """
     mpc = config.mpc
-    H, Ts = mpc.horizon, mpc.dt
+    Ts = mpc.dt
     grip = observation[OBS_GRIP_POS]
     x0 = jnp.concatenate([grip, observation[OBS_GRIP_VEL]])
     sol = solve(x0, subgoal, centers, half_sizes, mpc, warm_start=_warm_start(state.inputs, config))
