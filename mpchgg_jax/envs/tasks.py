@@ -264,6 +264,18 @@ def _rect() -> TaskSpec:
     )
 
 
+# Departure from SPEC §2/§6 (gripper z ≤ 0.49, bar z margin 0.02): the held cube's centre is at the
+# grip point and its bottom 2.5 cm below, so at z = 0.49 it rests exactly on the bar's top (0.465):
+# measured in C MuJoCo with the moving obstacles removed, every crossing at the SPEC's limit has a
+# penetrating contact with the bar (6 control steps per episode, collision-free 0/32) and every
+# crossing with the limit at 0.495 or 0.50 is free (32/32). Lifted could not be solved collision-free
+# at all, so the limit is raised by 1 cm, and the MPC's z margin of the bar by 1 cm with it (the MPC
+# plans the grip point; 0.02 would let the cube's bottom sink 5 mm into the bar), which keeps the
+# original's 5 mm band of grip heights that clear the bar in the MPC model ([0.495, 0.50]).
+LIFTED_Z_MAX = 0.50
+LIFTED_BAR_MARGIN_Z = 0.03
+
+
 def _lifted() -> TaskSpec:
     return TaskSpec(
         name="DynamicLiftedObstacles",
@@ -272,11 +284,11 @@ def _lifted() -> TaskSpec:
             ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.465), half_size=(0.12, 0.03, 0.06),
                          speed=(0.2, 0.6), shape="rect", mpc_margin=(0.075, 0.07, 0.02)),
             ObstacleSpec(name="obstacle2", center=(1.3, 0.60, 0.435), half_size=(0.25, 0.03, 0.03),
-                         shape="rect", mpc_margin=(0.055, 0.05, 0.02)),
+                         shape="rect", mpc_margin=(0.055, 0.05, LIFTED_BAR_MARGIN_Z)),
         ),
         planar=False,
         blocked_gripper=False,
-        workspace_high=(1.55, 1.10, 0.49),
+        workspace_high=(1.55, 1.10, LIFTED_Z_MAX),
         mpc_w_pos=390.0,
         mpc_w_slack=1000.0,
     )

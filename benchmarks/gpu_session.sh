@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# One GPU-machine call: install the carried wheels, then run the named stages in order, each under
+# its own time limit, writing everything small under $OUT (the device tool returns at most 8 files).
+#
+#   bash benchmarks/gpu_session.sh mpc_latency reproduce:DynamicSquareObstacles:330
+#
+# Stages: mpc_latency[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+#         reproduce:<task>[:S] (HGG planner, gpu preset, eta -4, MJX; archive copied to $OUT).
+# A stage past its limit is killed and the next one runs; the log says which.
+set -uo pipefail
+OUT=${OUT:-/tmp/gpu_out}
+mkdir -p "$OUT"
+LOG="$OUT/log.txt"
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl \
+  >>"$LOG" 2>&1 || { echo "wheel install failed" >>"$LOG"; exit 1; }
+export PYTHONPATH=$PWD/.site:$PWD
+export JAX_DEFAULT_MATMUL_PRECISION=highest
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >>"$LOG" 2>&1
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >>"$LOG" 2>&1
+
+run_stage() {  # name limit command...
+  local name=$1 limit=$2; shift 2
+  echo "=== $name (limit ${limit}s) $(date -u +%T)" >>"$LOG"
+  local t0=$SECONDS
+  timeout "$limit" "$@" >>"$LOG" 2>&1
+  echo "=== $name rc=$? wall=$((SECONDS - t0))s" >>"$LOG"
+}
+
+for spec in "$@"; do
+  IFS=: read -r stage a b <<<"$spec"
+  case $stage in
+    mpc_latency)
+      run_stage "$spec" "${a:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
+        --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu.json" ;;
+    mpc_hgg_latency)
+      run_stage "$spec" "${a:-120}" python3 benchmarks/mpc_hgg_latency.py --physics mjx \
+        --json "$OUT/mpc_hgg_latency_gpu.json" ;;
+    matching)
+      run_stage "$spec" "${a:-90}" python3 benchmarks/matching.py --json "$OUT/matching_gpu.json" ;;
+    sweep_scaling)
+      run_stage "$spec" "${a:-240}" python3 benchmarks/sweep_scaling.py --task Push --sizes 1 4 16 \
+        --num-cycles 1 --episode-steps 25 --repeats 2 --sequential-max 4 --parallel-compile \
+        --json "$OUT/sweep_scaling_gpu.json" ;;
+    reproduce)
+      task=$a
+      run_stage "$spec" "${b:-330}" python3 experiments/reproduce.py --tasks "$task" --preset gpu \
+        --physics mjx --etas -4 --out "/tmp/rep-$task"
+      cp "/tmp/rep-$task/reproduce.tar.gz" "$OUT/reproduce-$task.tar.gz" 2>>"$LOG" || {
+        # no archive (stopped early): keep the training log and metrics at least
+        tar czf "$OUT/partial-$task.tar.gz" -C "/tmp/rep-$task" --exclude='*checkpoint*' . 2>>"$LOG"; } ;;
+    *) echo "unknown stage $stage" >>"$LOG" ;;
+  esac
+done
+ls -la "$OUT" >>"$LOG"
