@@ -24,7 +24,8 @@ import numpy as np
 
 from mpchgg_jax import get_task
 from mpchgg_jax.envs.obstacles import sample_obstacle_params
-from mpchgg_jax.mpc import ActorConfig, MPCConfig, init_state, prediction, solve, step
+from mpchgg_jax.mpc import MPCConfig, init_state, prediction, solve, step
+from mpchgg_jax.policies import actor_summary, default_actor_config
 from mpchgg_jax.mpc.scenarios import random_scenarios
 
 PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
@@ -91,7 +92,9 @@ def main():
         if val:
             kw[name] = val
     mpc = MPCConfig.from_task(spec, **kw)
-    actor = ActorConfig(mpc=mpc, control_dt=0.01)
+    # The actor step is the evaluation's default actor (mpchgg_jax.policies.default_actor_config: its
+    # stage length and warm-started iteration count), with --outer/--inner/--horizon if given.
+    actor = default_actor_config(spec, **kw)
     env = _env(args, mpc)
     env["load_avg_start"] = os.getloadavg()
     rows = []
@@ -130,7 +133,7 @@ def main():
 
     @jax.jit
     def actor_step(state, obs, t):
-        centers = prediction.true_motion(params, t, mpc)
+        centers = prediction.true_motion(params, t, actor.mpc)
         return step(state, obs, goal, rl, centers, params.half_size, actor)
 
     st = init_state(actor)
@@ -138,7 +141,7 @@ def main():
     comp = _compile_s(actor_step, (st, obs, t0))
     row = {"what": "actor_step", "batch": 1, "compile_s": comp,
            **_stats(_timed(actor_step, (st, obs, t0), args.repeats * 10)),
-           "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS}
+           "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS, "actor": actor_summary(actor)}
     row["ratio_vs_paper"] = PAPER_STEP_MS / row["ms_median"]
     if ipopt_ms:
         row.update(ipopt_ms_median=ipopt_ms, speedup_vs_ipopt=ipopt_ms / row["ms_median"])
@@ -182,7 +185,8 @@ def main():
         if r["what"] == "solve" and "speedup_vs_ipopt" in r:
             ref_s = f"IPOPT {r['ipopt_ms_median']:.3f} ms/solve: {r['speedup_vs_ipopt']:.1f}x faster"
         elif r["what"] == "actor_step":
-            ref_s = f"paper < {PAPER_STEP_MS} ms: {r['ratio_vs_paper']:.1f}x under; target {TARGET_STEP_MS} ms"
+            ref_s = (f"paper < {PAPER_STEP_MS} ms: {r['ratio_vs_paper']:.1f}x under; target {TARGET_STEP_MS} ms "
+                     f"(actor {r['actor']['iterations']} iterations, Ts {r['actor']['stage_dt']} s)")
             if "speedup_vs_ipopt" in r:
                 ref_s += f"; IPOPT solve alone {r['speedup_vs_ipopt']:.1f}x slower"
         elif "speedup_vs_ipopt" in r:

@@ -68,6 +68,10 @@ class Args:
     """MPC horizon N (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 8)."""
     stage_dt: float | None = None
     """MPC stage length Ts, s (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 0.01)."""
+    outer_iterations: int | None = None
+    """MPC augmented-Lagrangian outer iterations per control step (default: mpchgg_jax.policies.MPC_DEFAULTS)."""
+    inner_iterations: int | None = None
+    """MPC Gauss–Newton steps per outer iteration (default: MPCConfig's 4)."""
     cube_radius: float | None = None
     """Keep-out radius around cube obstacles, m (default: the task's, 0.10–0.11)."""
     w_slack: float | None = None
@@ -107,7 +111,8 @@ def expand_tasks(tasks) -> list[str]:
 def actor_overrides(args: Args) -> tuple[dict, dict]:
     """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
     actor = {k: getattr(args, k) for k in ("no_plan", "command", "fallback", "lead", "reach") if getattr(args, k) is not None}
-    names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack"}
+    names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack",
+             "outer_iterations": "outer_iterations", "inner_iterations": "inner_iterations"}
     mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}
     return actor, mpc
 

@@ -106,7 +106,8 @@ def actor_label(actor: dict | None) -> str:
     """Short label of an entry's MPC actor settings (``policies.actor_summary``), e.g. 'servo, soft, N=8×20 ms'."""
     if not actor:
         return "—"
-    return (f"{actor['command']}, {actor['no_plan']}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms, "
+    its = f", {actor['iterations']} it" if actor.get("iterations") else ""
+    return (f"{actor['command']}, {actor['no_plan']}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms{its}, "
             f"r={actor['cube_radius']:.3g}")
 
 
