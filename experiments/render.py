@@ -77,8 +77,13 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
         renderer.close()
     if path.suffix == ".gif":
         imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
-    else:
-        imageio.mimsave(path, frames, fps=fps)
+        return
+    try:
+        import imageio_ffmpeg  # noqa: F401, PLC0415
+    except ImportError as e:
+        raise SystemExit("MP4 output needs imageio-ffmpeg: pip install 'mpchgg_jax[render]' "
+                         "(or imageio-ffmpeg), or pass --video gif") from e
+    imageio.mimsave(path, frames, fps=fps)
 
 
 def method_episode(args: Args):
@@ -123,6 +128,8 @@ def _write(args: Args, env, traj, fig, stats) -> None:
         try:
             write_video(env, traj, vid, args.camera, args.width, args.height, fps=1.0 / env.dt)
             print(f"video: {vid}")
+        except SystemExit:
+            raise
         except Exception as e:  # noqa: BLE001  (no OpenGL backend: say how to get one)
             raise SystemExit(f"video rendering failed ({e!r}); install an OpenGL backend, e.g. "
                              "`apt-get install libosmesa6` and set MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa, "
