@@ -66,7 +66,7 @@ class TrainState:
     eval_key: jax.Array  # (2,) u32: fixed; evaluation c uses fold_in(eval_key, c)
     cycle: jax.Array  # () i32: cycles done
     env_steps: jax.Array  # () i32: training env steps done
-    best_success: jax.Array  # () f32: best test success so far (-1 before any evaluation)
+    best_success: jax.Array  # () f32: best selection score so far (test success + a tie-break; -1 before any)
     goals: Any = None  # the GoalHook's state (e.g. HGG's trajectory pool), None without a hook
 
 
@@ -430,8 +430,13 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
             if cycle_no % cfg.eval_every == 0 or cycle_no == cfg.num_cycles:
                 e = trainer.evaluate(state)
                 row.update(_scalars("eval_", e))
-                if row["eval_success"] > float(state.best_success):
-                    state = state.replace(best_success=jnp.asarray(row["eval_success"], jnp.float32))
+                # Best = highest test success; ties go to the higher collision-free success, then to
+                # the later checkpoint (measured: on Mixed the first checkpoint at 1.0 (352k steps) gave
+                # MPC-HGG 0.93, a later one at 1.0 (616k) 0.99). The tie-break term is below one
+                # episode's share of the success (1/episodes), so it never reorders success itself.
+                score = row["eval_success"] + 0.5 / cfg.eval_episodes * row.get("eval_collision_free_success", 0.0)
+                if score >= float(state.best_success):
+                    state = state.replace(best_success=jnp.asarray(score, jnp.float32))
                     if run_dir is not None:
                         ckpt.export_policy(run_dir / "best_policy", state.agent.policy, trainer,
                                            {**meta, "cycle": cycle_no, "eval_success": row["eval_success"]})

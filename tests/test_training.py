@@ -123,6 +123,11 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     assert _rows(tmp_path / "full") == _rows(tmp_path / "killed")
     for name in ("config.json", "metrics.csv", "best_policy/policy.json", "final_policy/policy.msgpack"):
         assert (tmp_path / "killed" / name).exists(), name
+    # best_policy is the highest test success, ties to the higher collision-free success, then the later cycle.
+    evals = [r for r in map(json.loads, (tmp_path / "full" / "metrics.jsonl").read_text().splitlines())
+             if "eval_success" in r]
+    want = max(evals, key=lambda r: (r["eval_success"], r["eval_collision_free_success"], r["cycle"]))
+    assert json.loads((tmp_path / "full" / "best_policy" / "policy.json").read_text())["meta"]["cycle"] == want["cycle"]
     # The policy export reproduces the trained actor.
     loaded = ckpt.load_policy(tmp_path / "full" / "final_policy")
     obs, goal = jnp.ones((3, ENV.observation_size)), jnp.ones((3, 3))
