@@ -12,6 +12,7 @@ from mpchgg_jax import report as R
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import evaluate  # noqa: E402
+import report as report_cli  # noqa: E402
 
 TASK = "Point:DynamicSquareObstacles"
 
@@ -110,3 +111,22 @@ def test_reproduce_smoke(tmp_path):
     reproduce.main(argv)
     assert json.loads((report / "results.json").read_text())["entries"] == data["entries"]
     assert (report / "results.json").stat().st_mtime_ns >= before
+
+
+def test_report_cli_merges_results_and_lists_paper_differences(cli_run, tmp_path):
+    out, _ = cli_run
+    other = R.make_results([R.make_entry("DynamicSquareObstacles", "mpc_hgg", "true", [_summary(0.5)] * 2)],
+                           tolerances=(0, 2, 4), meta={"clock_s": 2.4})
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "results.json").write_text(json.dumps(other))
+    merged = report_cli.main([str(out), str(tmp_path / "b" / "results.json"), "--out", str(tmp_path / "rep")])
+    assert {(e["task"], e["method"]) for e in merged["entries"]} == {(TASK, "mpc"), ("DynamicSquareObstacles", "mpc_hgg")}
+    md = (tmp_path / "rep" / "results.md").read_text()
+    assert "DynamicSquareObstacles MPC-HGG N=0: 0.50 vs paper 1.00 (-0.50)" in md  # paper's MPC-HGG: 1.0
+    assert (tmp_path / "rep" / "episode_Point-DynamicSquareObstacles.png").is_file()  # copied from the input
+    bad = R.make_results([], tolerances=(0, 1, 2))
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(SystemExit, match="cannot merge"):  # tolerances differ
+        report_cli.main([str(out), str(tmp_path / "bad.json"), "--out", str(tmp_path / "rep2")])
+    with pytest.raises(SystemExit, match="no results file"):
+        report_cli.main([str(tmp_path / "missing"), "--out", str(tmp_path / "rep3")])
