@@ -69,7 +69,7 @@ class Args:
     stage_dt: float | None = None
     """MPC stage length Ts, s (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 0.01)."""
     outer_iterations: int | None = None
-    """MPC augmented-Lagrangian outer iterations per control step (default: mpchgg_jax.policies.MPC_DEFAULTS)."""
+    """MPC augmented-Lagrangian outer iterations per control step (default: 4; 2 is faster, see MPC_DEFAULTS)."""
     inner_iterations: int | None = None
     """MPC Gauss–Newton steps per outer iteration (default: MPCConfig's 4)."""
     cube_radius: float | None = None

@@ -53,17 +53,17 @@ ACTOR_DEFAULTS: dict = {"no_plan": "soft"}
 step left, play this step's slack-minimising plan instead of stopping ('decelerate'): a stopped
 gripper is where a 0.6–0.9 m/s obstacle runs into it (every collision event of the paper's rule
 started in that branch)."""
-MPC_DEFAULTS: dict = {"dt": 0.02, "outer_iterations": 2}
+MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
 MPC sees 0.16 s ahead instead of 0.08 s (an obstacle at 0.9 m/s covers 7 cm in 0.08 s, less than the
 11 cm keep-out radius), and the original plan → target rule p_1 + 0.035·v_1 then leads the servoed
 gripper by 20 ms of plan. A plan is played by time, so one control step (0.01 s) advances half a stage.
-Iterations: 2 outer × 4 inner (8 Gauss–Newton steps) instead of :func:`mpchgg_jax.mpc.solve`'s 4 × 4.
-The actor warm-starts every solve from its shifted last plan, and warm-started 2 × 4 matches 4 × 4
-warm (cost gap p95 to IPOPT 0.65 / 1.07 / 0.99 / 3.7 % against 0.65 / 0.95 / 0.96 / 1.6 % on
-Square / Mixed / Rect / Lifted) and closed loop (MPC-HGG on Square 1.000 against 0.996 at N = 0 over
-256 episodes, no collision events either way) at half the solve time (benchmarks/RESULTS.md)."""
+Iterations stay at :func:`mpchgg_jax.mpc.solve`'s 4 outer × 4 inner. Fewer are faster and nearly as
+good, because the actor warm-starts every solve from its shifted last plan: 2 × 4 takes the batch-1
+actor step from 0.42 to 0.30 ms on the CPU with MPC-HGG unchanged on Square (1.000 vs 0.996) and
+Mixed, but 0.983 against 0.990 on Rect (200 × 3 episodes; benchmarks/RESULTS.md); pass
+``outer_iterations=2`` (``evaluate.py --outer-iterations 2``) for the faster actor."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
 """π(observation (obs,), goal (3,)) -> action (4,) in [−1, 1]."""
