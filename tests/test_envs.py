@@ -192,8 +192,8 @@ def _bar_crossing_contacts(spec) -> tuple[int, float]:
 
 
 def test_lifted_bar_can_be_crossed_without_touching_it():
-    """The held cube clears the bar at the Lifted workspace's top (the reason for the 1 cm departure
-    from SPEC's z ≤ 0.49: there the cube's bottom rests on the bar's top and every crossing touches)."""
+    """The held cube clears the bar at the Lifted workspace's top (the reason for the departure from
+    SPEC's z ≤ 0.49: there the cube's bottom rests on the bar's top and every crossing touches)."""
     spec = get_task("DynamicLiftedObstacles")
     hits, y = _bar_crossing_contacts(spec)
     assert y < 0.55 and hits == 0, (hits, y)

@@ -268,12 +268,13 @@ def _rect() -> TaskSpec:
 # grip point and its bottom 2.5 cm below, so at z = 0.49 it rests exactly on the bar's top (0.465):
 # measured in C MuJoCo with the moving obstacles removed, every crossing at the SPEC's limit has a
 # penetrating contact with the bar (6 control steps per episode, collision-free 0/32) and every
-# crossing with the limit at 0.495 or 0.50 is free (32/32). Lifted could not be solved collision-free
-# at all, so the limit is raised by 1 cm, and the MPC's z margin of the bar by 1 cm with it (the MPC
-# plans the grip point; 0.02 would let the cube's bottom sink 5 mm into the bar), which keeps the
-# original's 5 mm band of grip heights that clear the bar in the MPC model ([0.495, 0.50]).
-LIFTED_Z_MAX = 0.50
-LIFTED_BAR_MARGIN_Z = 0.03
+# crossing with the limit at 0.495 or 0.50 is free (32/32). The MPC plans the grip point, so its z
+# margin of the bar must cover the cube's half-size and its slip in the friction grasp: at the
+# collisions of MPC-HGG with a 3 cm margin the cube hung 6–9 mm below the grip. Hence the limit is
+# raised by 2 cm and the margin to 4 cm, which keeps the original's 5 mm band of grip heights that
+# clear the bar in the MPC model ([0.505, 0.51]) and leaves the cube's bottom ≥ 1.5 cm above the bar.
+LIFTED_Z_MAX = 0.51
+LIFTED_BAR_MARGIN_Z = 0.04
 
 
 def _lifted() -> TaskSpec:
