@@ -18,7 +18,7 @@ Which settings share a compile: a float field of the configs is **vmapped** (one
 evaluation for all its values) when the actor computes with it only as array data — the cost
 weights (carried as arrays for this), the radius, the margins, α, the lead. That is probed, not
 listed: the field is replaced by a tracer and one actor step traced (:func:`vmappable`); a field the
-code turns into a Python number or shape (``mpc.dt`` into the plan stages per control step) stays
+code turns into a Python number or shape (``mpc.dt`` into how many control steps a plan lasts) stays
 **static**, like the integers (horizon, iteration counts), the shapes and ``no_plan``. Every distinct
 static combination is a group, compiled once. ``method`` and ``predictor`` are
 :class:`~mpchgg_jax.policies.MPCMode` data, vmapped too.

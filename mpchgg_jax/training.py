@@ -434,7 +434,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
                 # the later checkpoint (measured: on Mixed the first checkpoint at 1.0 (352k steps) gave
                 # MPC-HGG 0.93, a later one at 1.0 (616k) 0.99). The tie-break term is below one
                 # episode's share of the success (1/episodes), so it never reorders success itself.
-                score = row["eval_success"] + 0.5 / cfg.eval_episodes * row.get("eval_collision_free_success", 0.0)
+                score = row["eval_success"] + 0.5 / cfg.eval_episodes * row["eval_collision_free_success"]
                 if score >= float(state.best_success):
                     state = state.replace(best_success=jnp.asarray(score, jnp.float32))
                     if run_dir is not None:

@@ -12,7 +12,7 @@ import mpchgg_jax as M
 from mpchgg_jax.envs import obstacles as O
 from mpchgg_jax.envs import scene
 from mpchgg_jax.envs.reward import compute_reward
-from mpchgg_jax.envs.scripted import scripted_policy
+from mpchgg_jax.envs.scripted import bar_crossing_contacts, scripted_policy
 from mpchgg_jax.envs.tasks import ObstacleSpec, TaskSpec, get_task
 from mpchgg_jax.envs.wrappers import AutoReset
 
@@ -161,43 +161,13 @@ def test_held_cube_stays_within_1cm_over_50_full_speed_steps(name):
     assert worst < 0.01, f"{name}: cube moved {worst * 100:.2f} cm from the grip"
 
 
-def _bar_crossing_contacts(spec) -> tuple[int, float]:
-    """Carry the held cube over Lifted's static bar at the workspace's top (the moving obstacles
-    parked far away, C MuJoCo): (control steps with a penetrating bar contact, final cube y)."""
-    m = scene.build_model(spec)
-    d = mujoco.MjData(m)
-    d.qpos[3:5] = scene.OBJECT_HALF
-    jo = m.joint("object").qposadr[0]
-    bar = m.geom("obstacle2").id
-    for name in ("obstacle0", "obstacle1"):  # parked 1 m above the table
-        d.mocap_pos[m.body(name).mocapid[0]] += np.array([0.0, 0.0, 1.0])
-    mujoco.mj_forward(m, d)
-    g0, top = np.asarray(spec.gripper_start), spec.workspace_high[2]
-    target, hits = g0.copy(), 0
-    for _ in range(60):
-        grip = d.site("grip").xpos.copy()
-        # up to the top; across the bar (y 0.60) at the top; down once past it
-        want = np.array([1.3, grip[1] - 0.05 if grip[2] > top - 0.006 or grip[1] < 0.53 else grip[1],
-                         top if grip[1] > 0.53 else spec.goal_center[2]])
-        target = np.clip(np.clip(want, spec.workspace_low, spec.workspace_high),
-                         grip - spec.max_lead, grip + spec.max_lead)
-        d.ctrl[:3] = target - g0
-        d.ctrl[3:] = scene.FINGER_CLOSED
-        hit = False
-        for _ in range(spec.substeps):
-            mujoco.mj_step(m, d)
-            hit |= any(c.dist < 0 and bar in (c.geom1, c.geom2) for c in d.contact[:d.ncon])
-        hits += hit
-    return hits, float(d.qpos[jo + 1])
-
-
 def test_lifted_bar_can_be_crossed_without_touching_it():
     """The held cube clears the bar at the Lifted workspace's top (the reason for the departure from
     SPEC's z ≤ 0.49: there the cube's bottom rests on the bar's top and every crossing touches)."""
     spec = get_task("DynamicLiftedObstacles")
-    hits, y = _bar_crossing_contacts(spec)
+    hits, y = bar_crossing_contacts(spec)
     assert y < 0.55 and hits == 0, (hits, y)
-    hits_spec, y_spec = _bar_crossing_contacts(spec.replace(workspace_high=(1.55, 1.10, 0.49)))
+    hits_spec, y_spec = bar_crossing_contacts(spec.replace(workspace_high=(1.55, 1.10, 0.49)))
     assert y_spec < 0.55 and hits_spec > 0, (hits_spec, y_spec)
 
 

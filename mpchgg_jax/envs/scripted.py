@@ -4,6 +4,8 @@
 until the row's obstacles are predicted (constant velocity, from the observation) to stay clear of
 the crossing corridor. ``push_policy``: go behind the object (opposite to the goal), then push it
 through to the goal. Both read only the observation and goal, like a learned policy.
+``bar_crossing_contacts``: a C MuJoCo check that Lifted's held cube can be carried over the bar at
+the workspace's top without touching it (the reason for the Lifted z-limit departure).
 """
 
 from __future__ import annotations
@@ -69,3 +71,37 @@ def scripted_policy(spec: TaskSpec):
     """The scripted controller for a task: ``policy(obs (obs_dim,), goal (3,)) -> action (4,)``."""
     fn = carry_policy if spec.held else push_policy
     return lambda obs, goal: fn(spec, obs, goal)
+
+
+def bar_crossing_contacts(spec: TaskSpec) -> tuple[int, float]:
+    """Carry the held cube over Lifted's static bar at the workspace's top (the moving obstacles
+    parked far away, C MuJoCo): (control steps with a penetrating bar contact, final cube y)."""
+    import mujoco  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    from mpchgg_jax.envs import scene  # noqa: PLC0415
+    m = scene.build_model(spec)
+    d = mujoco.MjData(m)
+    d.qpos[3:5] = scene.OBJECT_HALF
+    jo = m.joint("object").qposadr[0]
+    bar = m.geom("obstacle2").id
+    for name in ("obstacle0", "obstacle1"):  # parked 1 m above the table
+        d.mocap_pos[m.body(name).mocapid[0]] += np.array([0.0, 0.0, 1.0])
+    mujoco.mj_forward(m, d)
+    g0, top = np.asarray(spec.gripper_start), spec.workspace_high[2]
+    target, hits = g0.copy(), 0
+    for _ in range(60):
+        grip = d.site("grip").xpos.copy()
+        # up to the top; across the bar (y 0.60) at the top; down once past it
+        want = np.array([1.3, grip[1] - 0.05 if grip[2] > top - 0.006 or grip[1] < 0.53 else grip[1],
+                         top if grip[1] > 0.53 else spec.goal_center[2]])
+        target = np.clip(np.clip(want, spec.workspace_low, spec.workspace_high),
+                         grip - spec.max_lead, grip + spec.max_lead)
+        d.ctrl[:3] = target - g0
+        d.ctrl[3:] = scene.FINGER_CLOSED
+        hit = False
+        for _ in range(spec.substeps):
+            mujoco.mj_step(m, d)
+            hit |= any(c.dist < 0 and bar in (c.geom1, c.geom2) for c in d.contact[:d.ncon])
+        hits += hit
+    return hits, float(d.qpos[jo + 1])

@@ -266,9 +266,9 @@ def _rect() -> TaskSpec:
 
 # Departure from SPEC §2/§6 (gripper z ≤ 0.49, bar z margin 0.02): the held cube's centre is at the
 # grip point and its bottom 2.5 cm below, so at z = 0.49 it rests exactly on the bar's top (0.465):
-# measured in C MuJoCo with the moving obstacles removed, every crossing at the SPEC's limit has a
-# penetrating contact with the bar (6 control steps per episode, collision-free 0/32) and every
-# crossing with the limit at 0.495 or 0.50 is free (32/32). The MPC plans the grip point, so its z
+# measured in C MuJoCo with the moving obstacles removed, a crossing at the SPEC's limit has a
+# penetrating contact with the bar for 6 control steps and one with the limit at 0.495–0.51 none
+# (benchmarks/diagnose.py crossing; tested). The MPC plans the grip point, so its z
 # margin of the bar must cover the cube's half-size and its slip in the friction grasp: at the
 # collisions of MPC-HGG with a 3 cm margin the cube hung 6–9 mm below the grip. Hence the limit is
 # raised by 2 cm and the margin to 4 cm, which keeps the original's 5 mm band of grip heights that
