@@ -3,10 +3,15 @@
     python experiments/train.py                          # the small CPU default (Push)
     python experiments/train.py paper --task DynamicSquareObstacles --seed 1
     python experiments/train.py cpu --task Point --num-envs 16 --num-cycles 30 --out runs
-    python experiments/train.py cpu --resume --out runs  # continue the run folder out/<task>-s<seed>
+    python experiments/train.py --resume --out runs --run-name Push-s0  # continue a run with its saved settings
+    python experiments/train.py --resume --out runs --run-name Push-s0 --num-cycles 300  # ...and extend it
     python experiments/train.py gpu --task DynamicSquareObstacles --algo hgg --hgg.c 3 --hgg.lipschitz 5
 
-The run folder holds config.json, metrics.jsonl/.csv, tb/ (TensorBoard), checkpoints/ (full state,
+--resume takes every setting from the run folder's args.json (the arguments the run was started
+with); flags given with --resume override them (a longer --num-cycles extends the run; a setting
+the checkpoint cannot take, such as another task, is refused with the differences named).
+
+The run folder holds args.json, config.json, metrics.jsonl/.csv, tb/ (TensorBoard), checkpoints/ (full state,
 for --resume), best_policy/ (best test success) and final_policy/.
 """
 
@@ -40,7 +45,8 @@ class Args:
     run_name: str | None = None
     """Run folder name under --out. Default: <task>-s<seed>."""
     resume: bool = False
-    """Continue the run folder from its latest checkpoint (bit-identical to an uninterrupted run)."""
+    """Continue the run folder (--out/--run-name) from its latest checkpoint with the settings saved
+    in its args.json, overridden by the flags given (bit-identical to an uninterrupted run)."""
     physics: Literal["auto", "mjx", "native"] = "auto"
     """MJX env physics backend ('auto': native MuJoCo on CPU when available, else MJX)."""
     episode_steps: int | None = None
@@ -84,11 +90,57 @@ def make_task_env(args: Args):
     return EnvFactory(task=args.task, physics=args.physics)(overrides, args.train)
 
 
-def main(argv: list[str] | None = None) -> Path:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _from_json(cls, value):
+    """Rebuild a (nested) dataclass of this module's CLI from its ``dataclasses.asdict`` JSON."""
+    import typing
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in value:
+            continue  # a setting added after the run was started keeps its default
+        v, hint = value[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            v = _from_json(hint, v)
+        elif hint is Path:
+            v = Path(v)
+        elif typing.get_origin(hint) is tuple:
+            v = tuple(v)
+        kwargs[f.name] = v
+    unknown = set(value) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown saved settings {sorted(unknown)}")
+    return cls(**kwargs)
+
+
+def run_dir_of(args: Args) -> Path:
+    return args.out / (args.run_name or f"{args.task.replace(':', '-')}-s{args.seed}")
+
+
+def parse_args(argv: list[str]) -> Args:
+    """The preset CLI; with --resume, the run folder's saved args.json overridden by the flags given."""
+    argv = list(argv)
     if not argv or (argv[0] not in PRESETS and argv[0] not in ("-h", "--help")):
         argv = ["cpu"] + argv  # the CPU preset is the default
     args = tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__)
+    saved_file = run_dir_of(args) / "args.json"
+    if not args.resume or not saved_file.exists():
+        return args
+    try:
+        saved = _from_json(Args, json.loads(saved_file.read_text()))
+    except (ValueError, TypeError, KeyError) as e:
+        raise SystemExit(f"{saved_file}: cannot read the saved settings ({e}); resume with every flag "
+                         "given and without that file") from e
+    # the flags given on this command line, parsed over the saved settings instead of the preset's
+    flags = argv[1:] if argv[0] in PRESETS else argv
+    args = tyro.cli(Args, default=dataclasses.replace(saved, resume=True), args=flags, description=__doc__)
+    if run_dir_of(args) != saved_file.parent:
+        raise SystemExit(f"--resume of {saved_file.parent}: the saved settings name another run folder "
+                         f"({run_dir_of(args)}); pass --run-name")
+    return args
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
 
     from mpchgg_jax.training import make_train, summarise, train
@@ -99,12 +151,14 @@ def main(argv: list[str] | None = None) -> Path:
         from mpchgg_jax.goals.hook import hgg_goal_hook
         hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
     trainer = make_train(env, args.train, goal_hook=hook)
-    run_dir = args.out / (args.run_name or f"{args.task.replace(':', '-')}-s{args.seed}")
+    run_dir = run_dir_of(args)
     print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
           f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
           f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
+    if not (args.resume and (run_dir / "args.json").exists()):
+        # the arguments the run was started with (kept on resume: config.json records what ran last)
+        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
     t0 = time.perf_counter()
     _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
                     progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo})

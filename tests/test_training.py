@@ -327,3 +327,32 @@ def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 3 and all("goal_distance" in r and "goal_pool_count" in r for r in rows)
     assert rows[0].get("goal_num_fallback", 4) == 4  # the empty pool falls back for every target
+
+
+def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path):
+    """--resume with only the run folder named: the saved args.json supplies every setting (here a
+    non-default task, algo and network), a given --num-cycles extends the run, args.json keeps the
+    start's arguments, and a flag the checkpoint cannot take is refused naming the difference."""
+    import json
+    import sys
+    from pathlib import Path
+
+    from mpchgg_jax.checkpoint import CheckpointError
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import train as train_cli
+
+    where = ["--out", str(tmp_path), "--run-name", "r", "--no-progress"]
+    run = train_cli.main(["cpu", "--task", "Point", "--algo", "hgg", "--episode-steps", "10", "--num-envs", "8",
+                          "--batch-size", "64", "--utd", "2", "--num-cycles", "2", "--eval-every", "2",
+                          "--eval-episodes", "8", "--warmup-steps", "0", "--checkpoint-every", "1",
+                          "--ddpg.hidden", "32", "32", "--hgg.pool-size", "16", "--hgg.num-targets", "4"] + where)
+    started = (run / "args.json").read_text()
+    assert train_cli.main(["--resume", "--num-cycles", "3"] + where) == run
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["cycle"] for r in rows] == [1, 2, 3]
+    assert all("goal_distance" in r for r in rows)  # still HGG, as saved
+    assert json.loads((run / "config.json").read_text())["train"]["num_cycles"] == 3
+    assert (run / "args.json").read_text() == started
+    with pytest.raises(CheckpointError, match="hidden"):
+        train_cli.main(["--resume", "--num-cycles", "4", "--ddpg.hidden", "16", "16"] + where)
