@@ -54,6 +54,9 @@ class Args:
     no_plan: Literal["decelerate", "soft"] | None = None
     """Infeasible solve and no feasible plan step left: 'decelerate' (Algorithm 2) or 'soft' (play
     this step's slack-minimising plan). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
+    finger: Literal["planner", "closed"] | None = None
+    """MPC-HGG's finger command: 'planner' (the planner's a_RL[3], the paper) or 'closed' (hold the
+    grasp, as the MPC baseline does). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
     command: Literal["paper", "servo"] | None = None
     """Plan → position target: 'paper' (p_1 + 0.035·v_1, the original's mocap rule) or 'servo' (the
     inverse of the gripper's position servo). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
@@ -110,7 +113,7 @@ def expand_tasks(tasks) -> list[str]:
 
 def actor_overrides(args: Args) -> tuple[dict, dict]:
     """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
-    actor = {k: getattr(args, k) for k in ("no_plan", "command", "fallback", "lead", "reach") if getattr(args, k) is not None}
+    actor = {k: getattr(args, k) for k in ("no_plan", "finger", "command", "fallback", "lead", "reach") if getattr(args, k) is not None}
     names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack",
              "outer_iterations": "outer_iterations", "inner_iterations": "inner_iterations"}
     mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}

@@ -46,13 +46,23 @@ HGG_RATE_HZ = 25.0
 """The planner's training (and HGG evaluation) control rate."""
 MPC_RATE_HZ = 100.0
 """The MPC and MPC-HGG evaluation control rate."""
-ACTOR_DEFAULTS: dict = {"no_plan": "soft"}
+ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed"}
 """Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
-(whose defaults are Algorithm 2 and the original code). Departure from the paper, chosen by ablation
-(benchmarks/RESULTS.md, MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
-step left, play this step's slack-minimising plan instead of stopping ('decelerate'): a stopped
-gripper is where a 0.6–0.9 m/s obstacle runs into it (every collision event of the paper's rule
-started in that branch)."""
+(whose defaults are Algorithm 2 and the original code). Two departures from the paper, chosen by
+ablation (benchmarks/RESULTS.md):
+
+* ``no_plan='soft'`` (MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
+  step left, play this step's slack-minimising plan instead of stopping ('decelerate'): a stopped
+  gripper is where a 0.6–0.9 m/s obstacle runs into it (every collision event of the paper's rule
+  started in that branch).
+* ``finger='closed'`` (MPC-HGG on DynamicLiftedObstacles, 200 × 3 episodes: 0.997 instead of 0.59
+  at N = 0; Rect 0.993 against 0.995, the blocked-gripper tasks unchanged): the actor holds the
+  grasp, as the MPC baseline does, instead of passing the planner's finger command (paper: "we
+  still need RL action to control the gripper"). At 100 Hz under the MPC the Lifted planner's
+  a_RL[3] is positive in 27 % of the steps and above 0.19 — fingers open past the cube's faces —
+  in 14 %; the cube then slips in the grasp (1.5–2 cm down at the bar contacts) or is dropped (8–49 cm
+  from the grip in every failed episode of a 48-episode look). No task needs the fingers to open:
+  the cube starts in the grasp and success is the cube at the goal."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
@@ -112,7 +122,8 @@ def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, 
 def actor_summary(config: mpc.ActorConfig) -> dict:
     """The settings of an actor that the evaluation varies, as plain JSON values (for results and tables)."""
     m = config.mpc
-    return {"command": config.command, "no_plan": config.no_plan, "fallback": config.fallback, "lead": config.lead,
+    return {"command": config.command, "no_plan": config.no_plan, "finger": config.finger,
+            "fallback": config.fallback, "lead": config.lead,
             "reach": config.goal_reach,
             "horizon": m.horizon, "stage_dt": m.dt, "lookahead_s": m.horizon * m.dt,
             "iterations": f"{m.outer_iterations}x{m.inner_iterations}", "cube_radius": m.cube_radius,

@@ -107,7 +107,8 @@ def actor_label(actor: dict | None) -> str:
     if not actor:
         return "—"
     its = f", {actor['iterations']} it" if actor.get("iterations") else ""
-    return (f"{actor['command']}, {actor['no_plan']}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms{its}, "
+    fingers = f", fingers {actor['finger']}" if actor.get("finger") else ""
+    return (f"{actor['command']}, {actor['no_plan']}{fingers}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms{its}, "
             f"r={actor['cube_radius']:.3g}")
 
 

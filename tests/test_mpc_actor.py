@@ -146,6 +146,31 @@ def test_servo_command_is_the_servo_inverse():
         ActorConfig(mpc=MPC, command="mocap")
 
 
+def test_closed_finger_rule_holds_the_grasp_whatever_the_planner_commands():
+    """finger='closed': the env action's finger command is the closed one for any a_RL[3], the
+    position target is the planner rule's; 'planner' passes a_RL[3] through; bad values are refused."""
+    from mpchgg_jax.envs import scene
+    from mpchgg_jax.mpc.actor import FINGER_CLOSED_COMMAND
+
+    half = jnp.full((2, 3), 0.03)
+    far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    obs = _obs([1.3, 0.9, 0.427], [0.0, -0.3, 0.0], far[0], half, np.zeros((2, 3)))
+    goal = jnp.array([1.3, 0.5, 0.425])
+    closed = ActorConfig(mpc=MPC, finger="closed")
+    for opening in (1.0, 0.3, -0.7):
+        rl = jnp.array([0.4, -1.0, 0.0, opening])
+        a_planner, _, _ = step(init_state(ACTOR), obs, goal, rl, far, half, ACTOR)
+        a_closed, _, _ = step(init_state(closed), obs, goal, rl, far, half, closed)
+        assert float(a_planner[3]) == pytest.approx(opening)
+        assert float(a_closed[3]) == FINGER_CLOSED_COMMAND
+        np.testing.assert_array_equal(a_closed[:3], a_planner[:3])
+    env = mpchgg_jax.make_env("DynamicLiftedObstacles", physics="native")
+    np.testing.assert_allclose(env._finger_ctrl(jnp.float32(FINGER_CLOSED_COMMAND)), scene.FINGER_CLOSED)
+    assert float(env._finger_ctrl(jnp.float32(0.3))[0]) > scene.OBJECT_HALF  # an opening past the cube's face
+    with pytest.raises(ValueError, match="finger"):
+        ActorConfig(mpc=MPC, finger="open")
+
+
 def test_longer_stage_plan_is_played_by_time():
     """Ts = 2Δt: a stored plan lasts 2N − 1 control steps, played at its state Δt later each step."""
     from mpchgg_jax.mpc.actor import plan_state

@@ -80,6 +80,9 @@ def test_mpc_hgg_finite_and_fallback_rules(mpc_hgg_run):
     cap = cfg.since_cap
     assert np.all(np.isfinite(r.action)) and not r.nonfinite.any()
     assert np.all(np.isfinite(r.plan)) and np.all(np.isfinite(r.subgoal))
+    # The default actor holds the grasp whatever finger command the planner gives.
+    assert (r.rl_action[..., 3] > 0.2).any()
+    np.testing.assert_array_equal(r.action[..., 3], 0.0)
     # Exactly one rule per step: a fresh plan, a step of the last feasible plan, or decelerate.
     np.testing.assert_array_equal(r.feasible.astype(int) + r.fallback + r.decelerate, 1)
     # The fallback counter resets on every feasible solve and counts up otherwise (capped); a stored
@@ -143,13 +146,15 @@ def test_soft_no_plan_rule_moves_out():
 
 
 def test_default_actor_and_the_papers_settings():
-    """The evaluation defaults depart from Algorithm 2 in two documented settings; both can be put back."""
+    """The evaluation defaults depart from Algorithm 2 in three documented settings; all can be put back."""
     spec = make_point_env("DynamicSquareObstacles").spec
     cfg = P.default_actor_config(spec)
     assert cfg.no_plan == "soft" and cfg.mpc.dt == pytest.approx(0.02) and cfg.mpc.horizon == 8
+    assert cfg.finger == "closed" and P.actor_summary(cfg)["finger"] == "closed"
     assert cfg.command == "paper" and cfg.lead == pytest.approx(0.035)
-    paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate"}, dt=0.01)
+    paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate", "finger": "planner"}, dt=0.01)
     assert paper.no_plan == "decelerate" and paper.mpc.dt == pytest.approx(0.01) and paper.plan_steps == 8
+    assert paper.finger == "planner"
     assert P.actor_summary(paper)["lookahead_s"] == pytest.approx(0.08)
     with pytest.raises(ValueError, match="command"):
         P.default_actor_config(spec, actor_overrides={"command": "mocap"})

@@ -44,6 +44,10 @@ COMMAND_RULES = ("paper", "servo")
 """How a plan becomes a position target (see the module docstring)."""
 NO_PLAN_RULES = ("decelerate", "soft")
 """What the actor plays when the solve is infeasible and no step of a feasible plan is left."""
+FINGER_RULES = ("planner", "closed")
+"""Where the finger command comes from: the planner's a_RL[3] (paper) or a closed grasp."""
+FINGER_CLOSED_COMMAND = 0.0
+"""The env's finger command for a closed grasp (every command <= 0 closes; see the env)."""
 
 SERVO_LEAD = scene.HAND_KV / scene.HAND_KP
 """kv/kp of the env's hand servo, s."""
@@ -83,6 +87,10 @@ class ActorConfig:
     ``no_plan`` rule at once."""
     reach: float | None = None
     """Track the final goal itself within this distance, m; None: N·Ts·v_max (Algorithm 2 line 9)."""
+    finger: Literal["planner", "closed"] = "planner"
+    """The finger command of the env action: 'planner' passes the given one (a_RL[3] in MPC-HGG:
+    "we still need RL action to control the gripper", paper §IV-D) or 'closed' holds the grasp
+    (what the MPC-only baseline commands)."""
 
     def __post_init__(self):
         for f in ("subgoal_scale", "control_dt"):
@@ -99,6 +107,8 @@ class ActorConfig:
             raise ValueError(f"command must be one of {COMMAND_RULES}, got {self.command!r}")
         if self.no_plan not in NO_PLAN_RULES:
             raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {self.no_plan!r}")
+        if self.finger not in FINGER_RULES:
+            raise ValueError(f"finger must be one of {FINGER_RULES}, got {self.finger!r}")
         if self.reach is not None and not (self.reach >= 0 and math.isfinite(self.reach)):
             raise ValueError(f"reach must be None or a finite number >= 0, got {self.reach!r}")
 
@@ -207,7 +217,8 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
     Args:
       state: carried :class:`ActorState`.
       observation: (obs_dim,) env observation (grip position [0:3], grip velocity [20:23]).
-      subgoal: (3,) m. finger: () the finger command passed through.
+      subgoal: (3,) m. finger: () the finger command, passed through unless ``config.finger`` is
+        'closed'.
       centers: (H, O, 3) predicted obstacle centres at t + k·Ts. half_sizes: (O, 3).
 
     Returns:
@@ -243,6 +254,8 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
     hi = jnp.asarray(mpc.workspace_high, jnp.float32)
     target = jnp.clip(target, lo, hi)
     target = jnp.where(jnp.all(jnp.isfinite(target)), target, grip)
+    if config.finger == "closed":
+        finger = jnp.asarray(FINGER_CLOSED_COMMAND, jnp.float32)
     action = jnp.concatenate([target, jnp.reshape(finger, (1,)).astype(jnp.float32)])
     new = ActorState(positions=positions, velocities=velocities, plan_inputs=plan_inputs, start=start,
                      inputs=sol.inputs, since_feasible=jnp.minimum(since, config.since_cap).astype(jnp.int32), has_plan=has_plan)
