@@ -10,7 +10,9 @@
 ``episodes``: MPC-HGG episodes with a planner: success, collision-free rate, each collision event's
 nearest obstacle (box distance of the held object), the Algorithm-2 branch that played its onset
 (mpchgg_jax.evaluation.collision_report), the grip and object heights, and each failed episode's
-final grip and obstacle positions.
+final grip and obstacle positions; how often the planner's finger command opens the grasp and how far
+the cube got from the grip (``--finger planner`` passes that command on, the paper's rule; the
+evaluation's default 'closed' holds the grasp).
 ``flag-misses``: random MPC problems where IPOPT is feasible and the JAX solve's flag is not: max
 slack, exact violation, side and cost gap, per iteration count.
 """
@@ -38,13 +40,19 @@ def episodes(args):
     from mpchgg_jax import policies as P
     env = P.make_eval_env(args.task, "mpc_hgg")
     planner, _ = P.load_planner(args.checkpoint, args.task, env.spec.observation_size)
-    policy = P.make_policy("mpc_hgg", env.spec, planner=planner)
+    actor = P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides={"finger": args.finger})
+    policy = P.make_policy("mpc_hgg", env.spec, planner=planner, actor_config=actor)
     rec = P.make_episode_runner(env, policy, args.episodes)(jax.random.key(args.seed))
     coll, succ = np.asarray(rec.collision), np.asarray(rec.success).any(1)
     grip, obj, obst = np.asarray(rec.grip)[:, 1:], np.asarray(rec.achieved)[:, 1:], np.asarray(rec.obstacle_pos)[:, 1:]
     half = np.array([o.half_size for o in env.spec.obstacles])
-    print(f"{args.task}: success {succ.mean():.3f}, collision-free {(coll.sum(1) == 0).mean():.3f} "
-          f"over {args.episodes} episodes (seed {args.seed})")
+    opening = np.asarray(rec.rl_action)[..., 3]
+    slip = np.linalg.norm(obj - grip, axis=-1).max(axis=1)  # per episode, m
+    print(f"{args.task} (fingers: {args.finger}): success {succ.mean():.3f}, collision-free "
+          f"{(coll.sum(1) == 0).mean():.3f} over {args.episodes} episodes (seed {args.seed})")
+    print(f"planner finger command > 0 in {(opening > 0).mean():.1%} of steps, > 0.19 (open past the cube) in "
+          f"{(opening > 0.19).mean():.1%}; largest object-grip distance per episode: median "
+          f"{100 * np.median(slip):.1f} cm, in failed episodes {[round(100 * float(x), 1) for x in slip[~succ]]} cm")
     counts, rows = Counter(), E.collision_report(rec, env.spec.control_dt)
     for r in rows:
         e, t = r["episode"], r["step"]
@@ -95,6 +103,8 @@ def main():
     e.add_argument("--seed", type=int, default=5)
     e.add_argument("--show-failures", type=int, default=10)
     e.add_argument("--verbose", action="store_true", help="one line per collision event")
+    e.add_argument("--finger", choices=["planner", "closed"], default="closed",
+                   help="MPC-HGG finger rule (planner: the paper's; closed: the evaluation default)")
     f = sub.add_parser("flag-misses")
     f.add_argument("--task", default="DynamicMixedObstacles")
     f.add_argument("--n", type=int, default=300)

@@ -60,9 +60,11 @@ ablation (benchmarks/RESULTS.md):
   grasp, as the MPC baseline does, instead of passing the planner's finger command (paper: "we
   still need RL action to control the gripper"). At 100 Hz under the MPC the Lifted planner's
   a_RL[3] is positive in 27 % of the steps and above 0.19 — fingers open past the cube's faces —
-  in 14 %; the cube then slips in the grasp (1.5–2 cm down at the bar contacts) or is dropped (8–49 cm
-  from the grip in every failed episode of a 48-episode look). No task needs the fingers to open:
-  the cube starts in the grasp and success is the cube at the goal."""
+  in 14 %; the cube then slips in the grasp (largest cube–grip distance per episode: median 2.0 cm,
+  against 0.3 cm with closed fingers; 1.5–2 cm down at the bar contacts) or is dropped (8–56 cm from
+  the grip in every failed episode; ``benchmarks/diagnose.py episodes --finger planner``, 48
+  episodes). No task needs the fingers to open: the cube starts in the grasp and success is the
+  cube at the goal."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
