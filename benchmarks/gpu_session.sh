@@ -2,7 +2,12 @@
 # One GPU-machine call: install the carried wheels, then run the named stages in order, each under
 # its own time limit, writing everything small under $OUT (the device tool returns at most 8 files).
 #
-#   bash benchmarks/gpu_session.sh mpc_latency reproduce:DynamicSquareObstacles:330
+#   bash benchmarks/gpu_session.sh mpc_latency:120          # ~95 s on an H100
+#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles:560   # train 315 s + evaluate ~2 min
+#
+# Measured (H100, fourth session): mpc_latency 85 s; reproduce Square trained in 315 s and was cut off
+# at 400 s inside the MPC-HGG evaluation; mpc_hgg_latency with MJX ran past 100 s. Calls of more
+# than ~5 minutes were often taken back, so keep one long stage per call.
 #
 # Stages: mpc_latency[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
 #         reproduce:<task>[:S] (HGG planner, gpu preset, eta -4, MJX; archive copied to $OUT).
@@ -33,7 +38,7 @@ for spec in "$@"; do
       run_stage "$spec" "${a:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
         --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu.json" ;;
     mpc_hgg_latency)
-      run_stage "$spec" "${a:-120}" python3 benchmarks/mpc_hgg_latency.py --physics mjx \
+      run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx \
         --json "$OUT/mpc_hgg_latency_gpu.json" ;;
     matching)
       run_stage "$spec" "${a:-90}" python3 benchmarks/matching.py --json "$OUT/matching_gpu.json" ;;
@@ -43,7 +48,7 @@ for spec in "$@"; do
         --json "$OUT/sweep_scaling_gpu.json" ;;
     reproduce)
       task=$a
-      run_stage "$spec" "${b:-330}" python3 experiments/reproduce.py --tasks "$task" --preset gpu \
+      run_stage "$spec" "${b:-560}" python3 experiments/reproduce.py --tasks "$task" --preset gpu \
         --physics mjx --etas -4 --out "/tmp/rep-$task"
       cp "/tmp/rep-$task/reproduce.tar.gz" "$OUT/reproduce-$task.tar.gz" 2>>"$LOG" || {
         # no archive (stopped early): keep the training log and metrics at least
