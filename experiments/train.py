@@ -143,7 +143,12 @@ def main(argv: list[str] | None = None) -> Path:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
 
+    from mpchgg_jax.checkpoint import CheckpointError
     from mpchgg_jax.training import make_train, summarise, train
+
+    ckpts = run_dir_of(args) / "checkpoints"
+    if args.resume and not (ckpts.is_dir() and any(ckpts.iterdir())):
+        raise SystemExit(f"error: nothing to resume: {ckpts} holds no checkpoint (start the run without --resume)")
 
     env = make_task_env(args)
     hook = None
@@ -160,8 +165,11 @@ def main(argv: list[str] | None = None) -> Path:
         # the arguments the run was started with (kept on resume: config.json records what ran last)
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
     t0 = time.perf_counter()
-    _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
-                    progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo})
+    try:
+        _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
+                        progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo})
+    except CheckpointError as e:
+        raise SystemExit(f"error: {e}") from e
     print(summarise(rows))
     print(f"done in {time.perf_counter() - t0:.1f}s: {run_dir}")
     return run_dir

@@ -337,8 +337,6 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     import sys
     from pathlib import Path
 
-    from mpchgg_jax.checkpoint import CheckpointError
-
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     import train as train_cli
 
@@ -354,5 +352,8 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     assert all("goal_distance" in r for r in rows)  # still HGG, as saved
     assert json.loads((run / "config.json").read_text())["train"]["num_cycles"] == 3
     assert (run / "args.json").read_text() == started
-    with pytest.raises(CheckpointError, match="hidden"):
+    with pytest.raises(SystemExit, match="hidden"):
         train_cli.main(["--resume", "--num-cycles", "4", "--ddpg.hidden", "16", "16"] + where)
+    with pytest.raises(SystemExit, match="nothing to resume"):
+        train_cli.main(["--resume", "--out", str(tmp_path), "--run-name", "never-started", "--task", "Point"])
+    assert not (tmp_path / "never-started").exists()
