@@ -147,8 +147,12 @@ def main(argv: list[str] | None = None) -> Path:
     from mpchgg_jax.training import make_train, summarise, train
 
     ckpts = run_dir_of(args) / "checkpoints"
-    if args.resume and not (ckpts.is_dir() and any(ckpts.iterdir())):
+    has_ckpts = ckpts.is_dir() and any(ckpts.iterdir())
+    if args.resume and not has_ckpts:
         raise SystemExit(f"error: nothing to resume: {ckpts} holds no checkpoint (start the run without --resume)")
+    if not args.resume and has_ckpts:
+        raise SystemExit(f"error: {run_dir_of(args)} already holds a run: continue it with --resume, or pass another "
+                         "--run-name / --out")
 
     env = make_task_env(args)
     hook = None

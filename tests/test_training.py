@@ -357,3 +357,6 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     with pytest.raises(SystemExit, match="nothing to resume"):
         train_cli.main(["--resume", "--out", str(tmp_path), "--run-name", "never-started", "--task", "Point"])
     assert not (tmp_path / "never-started").exists()
+    with pytest.raises(SystemExit, match="already holds a run"):  # starting again over a run
+        train_cli.main(["cpu", "--task", "Point"] + where)
+    assert (run / "args.json").read_text() == started
