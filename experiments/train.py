@@ -26,7 +26,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig, dataclass_from_dict
 from mpchgg_jax.goals import HGGConfig
 
 
@@ -90,28 +90,6 @@ def make_task_env(args: Args):
     return EnvFactory(task=args.task, physics=args.physics)(overrides, args.train)
 
 
-def _from_json(cls, value):
-    """Rebuild a (nested) dataclass of this module's CLI from its ``dataclasses.asdict`` JSON."""
-    import typing
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in value:
-            continue  # a setting added after the run was started keeps its default
-        v, hint = value[f.name], hints[f.name]
-        if dataclasses.is_dataclass(hint):
-            v = _from_json(hint, v)
-        elif hint is Path:
-            v = Path(v)
-        elif typing.get_origin(hint) is tuple:
-            v = tuple(v)
-        kwargs[f.name] = v
-    unknown = set(value) - {f.name for f in dataclasses.fields(cls)}
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown saved settings {sorted(unknown)}")
-    return cls(**kwargs)
-
-
 def run_dir_of(args: Args) -> Path:
     return args.out / (args.run_name or f"{args.task.replace(':', '-')}-s{args.seed}")
 
@@ -126,7 +104,7 @@ def parse_args(argv: list[str]) -> Args:
     if not args.resume or not saved_file.exists():
         return args
     try:
-        saved = _from_json(Args, json.loads(saved_file.read_text()))
+        saved = dataclass_from_dict(Args, json.loads(saved_file.read_text()))
     except (ValueError, TypeError, KeyError) as e:
         raise SystemExit(f"{saved_file}: cannot read the saved settings ({e}); resume with every flag "
                          "given and without that file") from e
@@ -146,12 +124,13 @@ def main(argv: list[str] | None = None) -> Path:
     from mpchgg_jax.checkpoint import CheckpointError
     from mpchgg_jax.training import make_train, summarise, train
 
-    ckpts = run_dir_of(args) / "checkpoints"
+    run_dir = run_dir_of(args)
+    ckpts = run_dir / "checkpoints"
     has_ckpts = ckpts.is_dir() and any(ckpts.iterdir())
     if args.resume and not has_ckpts:
         raise SystemExit(f"error: nothing to resume: {ckpts} holds no checkpoint (start the run without --resume)")
     if not args.resume and has_ckpts:
-        raise SystemExit(f"error: {run_dir_of(args)} already holds a run: continue it with --resume, or pass another "
+        raise SystemExit(f"error: {run_dir} already holds a run: continue it with --resume, or pass another "
                          "--run-name / --out")
 
     env = make_task_env(args)
@@ -160,7 +139,6 @@ def main(argv: list[str] | None = None) -> Path:
         from mpchgg_jax.goals.hook import hgg_goal_hook
         hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
     trainer = make_train(env, args.train, goal_hook=hook)
-    run_dir = run_dir_of(args)
     print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
           f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
           f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")

@@ -193,10 +193,30 @@ def config_to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def dataclass_from_dict(cls, d: dict):
+    """Inverse of ``dataclasses.asdict`` for a (nested) config dataclass ``cls``: nested dataclasses
+    rebuilt, lists back to tuples, strings back to paths. A missing field keeps its default; an
+    unknown one is a TypeError naming it."""
+    import typing  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no fields {unknown}")
+    kwargs = {}
+    for name, v in d.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            v = dataclass_from_dict(hint, v)
+        elif hint is Path:
+            v = Path(v)
+        elif typing.get_origin(hint) is tuple:
+            v = tuple(v)
+        kwargs[name] = v
+    return cls(**kwargs)
+
+
 def config_from_dict(d: dict) -> TrainConfig:
     """Inverse of :func:`config_to_dict` for :class:`TrainConfig`."""
-    d = dict(d)
-    ddpg = dict(d.pop("ddpg", {}))
-    if "hidden" in ddpg:
-        ddpg["hidden"] = tuple(ddpg["hidden"])
-    return TrainConfig(ddpg=DDPGConfig(**ddpg), replay=ReplayConfig(**d.pop("replay", {})), **d)
+    return dataclass_from_dict(TrainConfig, d)

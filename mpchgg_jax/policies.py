@@ -74,7 +74,8 @@ gripper by 20 ms of plan. A plan is played by time, so one control step (0.01 s)
 Iterations stay at :func:`mpchgg_jax.mpc.solve`'s 4 outer × 4 inner. Fewer are faster and nearly as
 good, because the actor warm-starts every solve from its shifted last plan: 2 × 4 takes the batch-1
 actor step from 0.42 to 0.30 ms on the CPU with MPC-HGG unchanged on Square (1.000 vs 0.996) and
-Mixed, but 0.983 against 0.990 on Rect (200 × 3 episodes; benchmarks/RESULTS.md); pass
+Mixed, but 0.983 against 0.990 on Rect and, with the closed-finger actor, 0.983 against 0.995 on
+Lifted (200 × 3 episodes each; benchmarks/RESULTS.md); pass
 ``outer_iterations=2`` (``evaluate.py --outer-iterations 2``) for the faster actor."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
