@@ -10,7 +10,9 @@
 # than ~5 minutes were often taken back, so keep one long stage per call.
 #
 # Stages: mpc_latency[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
-#         reproduce:<task>[:S] (HGG planner, gpu preset, eta -4, MJX; archive copied to $OUT).
+#         reproduce:<task>[:S] (HGG planner, gpu preset, eta -4, MJX; archive copied to $OUT),
+#         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
+#           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
 # A stage past its limit is killed and the next one runs; the log says which.
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
@@ -31,6 +33,7 @@ run_stage() {  # name limit command...
   echo "=== $name rc=$? wall=$((SECONDS - t0))s" >>"$LOG"
 }
 
+n=0
 for spec in "$@"; do
   IFS=: read -r stage a b <<<"$spec"
   case $stage in
@@ -53,6 +56,12 @@ for spec in "$@"; do
       cp "/tmp/rep-$task/reproduce.tar.gz" "$OUT/reproduce-$task.tar.gz" 2>>"$LOG" || {
         # no archive (stopped early): keep the training log and metrics at least
         tar czf "$OUT/partial-$task.tar.gz" -C "/tmp/rep-$task" --exclude='*checkpoint*' . 2>>"$LOG"; } ;;
+    train)
+      IFS=: read -r _ task limit flags <<<"$spec"
+      n=$((n + 1))
+      run_stage "$spec" "${limit:-200}" python3 experiments/train.py gpu --task "$task" --algo hgg --physics mjx \
+        --no-progress --out /tmp/train-runs --run-name "t$n" ${flags//,/ }
+      cp /tmp/train-runs/t$n/metrics.jsonl "$OUT/train-$n-$task.jsonl" 2>>"$LOG" ;;
     *) echo "unknown stage $stage" >>"$LOG" ;;
   esac
 done

@@ -10,9 +10,10 @@ departures from the paper: the soft no-plan rule and Ts = 0.02 s); the flags bel
 
 All methods run on the same physical clock (2.4 s): HGG at 25 Hz (60 steps, delta actions), MPC and
 MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes from the same keys for
-every method (paired comparison) and runs them as one vmapped batch. Every tolerance N is scored
-from the same rollouts. MPC and MPC-HGG with both predictors share one compiled rollout (the choice
-is data), so a task compiles twice: HGG and the MPC family. The MPC methods run with each ``--predictor``; HGG has no predictor.
+every method (paired comparison). Every tolerance N is scored from the same rollouts. MPC and
+MPC-HGG with both predictors share one compiled rollout (the choice is data), so a task compiles
+twice: HGG and the MPC family; and every run of every method of one of these two groups is one
+vmapped batch (up to ``--max-batch`` episodes per call). The MPC methods run with each ``--predictor``; HGG has no predictor.
 ``--checkpoint`` is a policy export or a run folder holding best_policy/; ``{task}`` in it is
 replaced by the task name (':' → '-').
 """
@@ -87,10 +88,15 @@ class Args:
     """Folder for results.json, results.md and the figures."""
     figures: bool = True
     """Write the bar charts and the Fig.-7-like episode picture."""
+    max_batch: int = 2400
+    """Episodes per batched call: every run of every method of a group (HGG; the MPC family) is one
+    batch up to this size (a GPU runs 2400 about as fast as 200); lower it if memory runs short."""
 
     def __post_init__(self):
         if self.episodes < 1 or self.runs < 1:
             raise ValueError(f"episodes and runs must be >= 1, got {self.episodes}, {self.runs}")
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
         if any(n < 0 for n in self.tolerances):
             raise ValueError(f"tolerances must be >= 0, got {self.tolerances}")
         if not self.methods or not self.predictor:
@@ -157,51 +163,69 @@ def evaluate(args: Args) -> tuple[dict, dict]:
         t_task = time.perf_counter()
         figure_rec = None
         # HGG runs alone at 25 Hz; the MPC methods share one compiled runner at 100 Hz (MPCMode as data).
-        jobs = [("hgg", "true")] if "hgg" in args.methods else []
-        jobs += [(m, p) for m in ("mpc", "mpc_hgg") if m in args.methods for p in args.predictor]
-        runners = {}
-        for method, pred in jobs:
-            group = "hgg" if method == "hgg" else "mpc"
-            options = None if group == "hgg" else P.mpc_mode(method, pred)
-            t_compile = 0.0
-            if group not in runners:
-                env = P.make_eval_env(task, method, clock_s=args.clock_s, physics=args.physics)
+        # Every (method, predictor, run) of a group is one group of episodes of a batched call.
+        groups = {"hgg": [("hgg", "true")] if "hgg" in args.methods else [],
+                  "mpc": [(m, p) for m in ("mpc", "mpc_hgg") if m in args.methods for p in args.predictor]}
+        for group, jobs in groups.items():
+            if not jobs:
+                continue
+            env = P.make_eval_env(task, jobs[0][0], clock_s=args.clock_s, physics=args.physics)
+            if group == "hgg":
+                policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
+            else:
+                try:
+                    actor_config = P.default_actor_config(env.spec, env.spec.control_dt,
+                                                          actor_overrides=actor_kw, **mpc_kw)
+                except ValueError as e:
+                    raise SystemExit(f"error: {e}") from e
+                actor_settings[task] = P.actor_summary(actor_config)
+                policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
+                                           actor_config=actor_config)
+            cells = [(j, r) for j in range(len(jobs)) for r in range(args.runs)]
+            per_call = min(len(cells), max(1, args.max_batch // args.episodes))
+            run = P.make_episode_runner(env, policy, args.episodes, num_groups=per_call)
+
+            def inputs(chunk):
+                chunk = chunk + [chunk[-1]] * (per_call - len(chunk))  # pad the last call (results dropped)
+                keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(args.seed), r) for _, r in chunk])
                 if group == "hgg":
-                    policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
-                else:
-                    try:
-                        actor_config = P.default_actor_config(env.spec, env.spec.control_dt,
-                                                              actor_overrides=actor_kw, **mpc_kw)
-                    except ValueError as e:
-                        raise SystemExit(f"error: {e}") from e
-                    actor_settings[task] = P.actor_summary(actor_config)
-                    policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
-                                               actor_config=actor_config)
-                run = P.make_episode_runner(env, policy, args.episodes)
-                t0 = time.perf_counter()
-                runners[group] = (env, run.lower(jax.random.key(0), options).compile())
-                t_compile = time.perf_counter() - t0
-            env, compiled = runners[group]
-            summaries, t0 = [], time.perf_counter()
-            for r in range(args.runs):
-                rec = jax.block_until_ready(compiled(jax.random.fold_in(jax.random.key(args.seed), r), options))
-                summaries.append(E.summarise_record(rec, args.tolerances, env.spec.control_dt,
-                                                    uses_mpc=method != "hgg"))
-                if r == 0 and pred == "true" and method in ("mpc", "mpc_hgg") and \
-                        (figure_rec is None or method == "mpc_hgg"):
-                    # Keep only a few episodes for the picture.
-                    figure_rec = (env.spec, jax.tree.map(lambda x: x[: min(16, args.episodes)], rec),
-                                  f"{R.METHOD_NAMES[method]} on {task}")
+                    return keys, None
+                modes = [P.mpc_mode(*jobs[j]) for j, _ in chunk]
+                return keys, jax.tree.map(lambda *xs: jax.numpy.stack(xs), *modes)
+
+            t0 = time.perf_counter()
+            compiled = run.lower(*inputs(cells[:per_call])).compile()
+            t_compile = time.perf_counter() - t0
+            summaries = {j: [] for j in range(len(jobs))}
+            t0 = time.perf_counter()
+            for c in range(0, len(cells), per_call):
+                chunk = cells[c:c + per_call]
+                rec = jax.device_get(compiled(*inputs(chunk)))
+                for g, (j, r) in enumerate(chunk):
+                    one = jax.tree.map(lambda x, g=g: x[g], rec)
+                    method, pred = jobs[j]
+                    summaries[j].append(E.summarise_record(one, args.tolerances, env.spec.control_dt,
+                                                           uses_mpc=method != "hgg"))
+                    if r == 0 and pred == "true" and method in ("mpc", "mpc_hgg") and \
+                            (figure_rec is None or method == "mpc_hgg"):
+                        # Keep only a few episodes for the picture.
+                        figure_rec = (env.spec, jax.tree.map(lambda x: x[: min(16, args.episodes)], one),
+                                      f"{R.METHOD_NAMES[method]} on {task}")
             t_run = time.perf_counter() - t0
-            extra = {"compile_s": t_compile, "run_s": t_run, "steps": env.spec.episode_steps,
-                     "control_dt": env.spec.control_dt, "actor": actor_settings.get(task) if method != "hgg" else None}
-            entries.append(R.make_entry(task, method, pred, summaries, variant=args.variant, extra=extra))
-            m = entries[-1]["mean"]
-            print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
-                  + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
-                  + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
-                  + f"  ttg {m['time_to_goal']:.2f}s  [compile {t_compile:.1f}s, {args.runs}×{args.episodes} eps "
-                  f"{t_run:.1f}s]", flush=True)
+            calls = -(-len(cells) // per_call)
+            for j, (method, pred) in enumerate(jobs):
+                extra = {"compile_s": t_compile, "run_s": t_run * args.runs / len(cells), "group_run_s": t_run,
+                         "group_calls": calls, "episodes_per_call": per_call * args.episodes,
+                         "steps": env.spec.episode_steps, "control_dt": env.spec.control_dt,
+                         "actor": actor_settings.get(task) if method != "hgg" else None}
+                entries.append(R.make_entry(task, method, pred, summaries[j], variant=args.variant, extra=extra))
+                m = entries[-1]["mean"]
+                print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
+                      + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
+                      + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
+                      + f"  ttg {m['time_to_goal']:.2f}s", flush=True)
+            print(f"{task:28s} [{group}: compile {t_compile:.1f}s, {len(cells)} groups of {args.episodes} episodes "
+                  f"in {calls} call(s) of {per_call * args.episodes}: {t_run:.1f}s]", flush=True)
         if figure_rec is not None:
             episodes[task] = figure_rec
         timing[task] = time.perf_counter() - t_task

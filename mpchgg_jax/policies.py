@@ -345,11 +345,20 @@ def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
     return prediction.obstacles_from_observation(observation, num_obstacles)[0]
 
 
-def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int | None = None):
+def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int | None = None,
+                        num_groups: int | None = None):
     """``run(key, options=None) -> EpisodeRecord``: E episodes reset from ``key``, one jitted vmapped scan.
 
     ``options`` goes to ``policy.init`` (the :class:`MPCMode` of a :func:`make_mpc_family` policy).
     The env must be on the policy's control rate and action mode (see :func:`make_eval_env`).
+
+    With ``num_groups=G`` the runner is ``run(keys, options) -> EpisodeRecord`` with ``keys`` of shape
+    (G,) and ``options`` stacked along a leading G axis (or None): G groups of E episodes — group g
+    resets the episodes of ``run(keys[g], options[g])`` and plays them in its mode — run as **one**
+    batch of G·E episodes; every record field gets a leading (G, E). On a GPU this costs about what
+    one group costs (the evaluation batches its runs and MPC methods this way); on a CPU the same as
+    G calls. The trajectories match the separate runs' up to float rounding, which depends on the
+    batch size and which a closed loop can amplify: a seed reproduces a result at the same batching.
     """
     if getattr(env, "action_mode", policy.action_mode) != policy.action_mode:
         raise ValueError(f"method {policy.method!r} needs an env in {policy.action_mode!r} mode, "
@@ -357,15 +366,23 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     if abs(env.spec.control_dt - policy.control_dt) > 1e-9:
         raise ValueError(f"method {policy.method!r} runs at {policy.control_dt} s per step, the env at "
                          f"{env.spec.control_dt} s (build it with make_eval_env)")
+    if num_groups is not None and int(num_groups) < 1:
+        raise ValueError(f"num_groups must be >= 1, got {num_groups!r}")
+    if int(num_episodes) < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes!r}")
     steps = env.spec.episode_steps if num_steps is None else int(num_steps)
     E, O = int(num_episodes), env.spec.num_obstacles
 
     physics = getattr(env, "physics", None)
     qpos = (lambda s: None) if physics is None else jax.vmap(lambda s: physics.qpos(s.data))
 
-    def run(key: jax.Array, options=None) -> EpisodeRecord:
-        states = jax.vmap(env.reset)(jax.random.split(key, E))
-        carry = jax.vmap(lambda _: policy.init(options))(jnp.arange(E))
+    def rollout(episode_keys: jax.Array, options) -> EpisodeRecord:
+        """M episodes, one per key; ``options`` has a leading M axis (or is None)."""
+        states = jax.vmap(env.reset)(episode_keys)
+        if options is None:
+            carry = jax.vmap(lambda _: policy.init(None))(jnp.arange(episode_keys.shape[0]))
+        else:
+            carry = jax.vmap(policy.init)(options)
 
         def body(c, _):
             s, pc = c
@@ -390,7 +407,25 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
             qpos=None if qp is None else cat(qpos(states), qp))
 
-    return jax.jit(run)
+    if num_groups is None:
+        def run(key: jax.Array, options=None) -> EpisodeRecord:
+            per_episode = None if options is None else jax.tree.map(
+                lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), options)
+            return rollout(jax.random.split(key, E), per_episode)
+
+        return jax.jit(run)
+
+    G = int(num_groups)
+
+    def run_groups(keys: jax.Array, options=None) -> EpisodeRecord:
+        if keys.shape != (G,):
+            raise ValueError(f"run_groups needs {G} keys, got shape {keys.shape}")
+        episode_keys = jax.vmap(lambda k: jax.random.split(k, E))(keys).reshape(G * E)
+        per_episode = None if options is None else jax.tree.map(lambda x: jnp.repeat(x, E, axis=0), options)
+        rec = rollout(episode_keys, per_episode)
+        return jax.tree.map(lambda x: x.reshape((G, E) + x.shape[1:]), rec)
+
+    return jax.jit(run_groups)
 
 
 # Planner checkpoints ------------------------------------------------------------------------

@@ -65,6 +65,32 @@ def test_family_equals_the_single_method_policy(family, planner):
     np.testing.assert_allclose(mixed.subgoal, np.broadcast_to(mixed.goal[:, None], mixed.subgoal.shape))
 
 
+def test_grouped_runner_plays_each_group_as_its_own_run(family):
+    """num_groups: G (key, mode) groups in one batch start as each group's own run, in its mode.
+
+    Only the start is compared tightly: the batch size changes float rounding in the solver (XLA's
+    vectorised loops), and the closed loop amplifies it over the episode (seen: 1e-6 at step 1,
+    0.1–0.7 by step 20), as any chaotic rollout would."""
+    env, policy, run = family
+    keys = jnp.stack([jax.random.key(7), jax.random.key(8)])
+    modes = [P.mpc_mode("mpc", "constant_velocity"), P.mpc_mode("mpc_hgg", "true")]
+    grouped = P.make_episode_runner(env, policy, E, T, num_groups=2)
+    rec = jax.device_get(grouped(keys, jax.tree.map(lambda *x: jnp.stack(x), *modes)))
+    assert rec.action.shape == (2, E, T, 4) and rec.goal.shape == (2, E, 3)
+    for g in range(2):
+        alone = jax.device_get(run(keys[g], modes[g]))
+        np.testing.assert_array_equal(rec.goal[g], alone.goal)
+        np.testing.assert_array_equal(rec.grip[g, :, 0], alone.grip[:, 0])
+        np.testing.assert_array_equal(rec.obstacle_pos[g], alone.obstacle_pos)  # obstacle motion is open-loop
+        np.testing.assert_allclose(rec.action[g, :, 0], alone.action[:, 0], atol=1e-4)
+        np.testing.assert_allclose(rec.predicted[g, :, 0], alone.predicted[:, 0], atol=1e-5)
+        np.testing.assert_allclose(rec.subgoal[g, :, 0], alone.subgoal[:, 0], atol=1e-4)
+    np.testing.assert_array_equal(rec.rl_action[0], 0)  # group 0 is MPC alone: no planner
+    assert np.abs(rec.rl_action[1]).max() > 0
+    with pytest.raises(ValueError, match="num_groups"):
+        P.make_episode_runner(env, policy, E, T, num_groups=0)
+
+
 def test_same_clock_envs():
     for method, steps, dt, mode in (("hgg", 60, 0.04, "delta"), ("mpc", 240, 0.01, "position"),
                                     ("mpc_hgg", 240, 0.01, "position")):
