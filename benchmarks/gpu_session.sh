@@ -9,8 +9,9 @@
 # at 400 s inside the MPC-HGG evaluation; mpc_hgg_latency with MJX ran past 100 s. Calls of more
 # than ~5 minutes were often taken back, so keep one long stage per call.
 #
-# Stages: mpc_latency[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
-#         reproduce:<task>[:S] (HGG planner, gpu preset, eta -4, MJX; archive copied to $OUT),
+# Stages: mpc_latency[:S], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+#         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu preset, eta -4, MJX;
+#           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
 # A stage past its limit is killed and the next one runs; the log says which.
@@ -37,6 +38,9 @@ n=0
 for spec in "$@"; do
   IFS=: read -r stage a b <<<"$spec"
   case $stage in
+    mpc_parts)
+      run_stage "$spec" "${a:-120}" python3 benchmarks/mpc_parts.py --batches 1,256,4096,16384 \
+        --json "$OUT/mpc_parts_gpu.json" ;;
     mpc_latency)
       run_stage "$spec" "${a:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
         --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu.json" ;;
@@ -50,9 +54,9 @@ for spec in "$@"; do
         --num-cycles 1 --episode-steps 25 --repeats 2 --sequential-max 4 --parallel-compile \
         --json "$OUT/sweep_scaling_gpu.json" ;;
     reproduce)
-      task=$a
-      run_stage "$spec" "${b:-560}" python3 experiments/reproduce.py --tasks "$task" --preset gpu \
-        --physics mjx --etas -4 --out "/tmp/rep-$task"
+      IFS=: read -r _ task limit flags <<<"$spec"
+      run_stage "$spec" "${limit:-560}" python3 experiments/reproduce.py --tasks "$task" --preset gpu \
+        --physics mjx --etas ${ETAS:--4} --out "/tmp/rep-$task" --train-args="${flags//,/ }"
       cp "/tmp/rep-$task/reproduce.tar.gz" "$OUT/reproduce-$task.tar.gz" 2>>"$LOG" || {
         # no archive (stopped early): keep the training log and metrics at least
         tar czf "$OUT/partial-$task.tar.gz" -C "/tmp/rep-$task" --exclude='*checkpoint*' . 2>>"$LOG"; } ;;

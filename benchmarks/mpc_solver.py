@@ -51,7 +51,7 @@ def next_problems(sc, sol):
     return sc.replace(x0=x0, centers=c), jax.vmap(shift_inputs)(sol.inputs)
 
 
-def bench_layout(name: str, n: int, batch: int, sweep: list[tuple[int, int]], repeats: int, seed: int,
+def bench_layout(name: str, n: int, batch: int, sweep: list[tuple[int, ...]], repeats: int, seed: int,
                  warm: bool = True) -> list[dict]:
     spec = get_task(name)
     base = MPCConfig.from_task(spec)
@@ -64,8 +64,9 @@ def bench_layout(name: str, n: int, batch: int, sweep: list[tuple[int, int]], re
         sc_next, warm_u = next_problems(sc, first)
         ref_next = reference_solutions(sc_next, base)
     rows = []
-    for outer, inner in sweep:
-        cfg = base.replace(outer_iterations=outer, inner_iterations=inner)
+    for outer, inner, *ls in sweep:
+        cfg = base.replace(outer_iterations=outer, inner_iterations=inner,
+                           line_search_steps=ls[0] if ls else base.line_search_steps)
         one = jax.jit(lambda x0, g, c, h: solve(x0, g, c, h, cfg))
         many = jax.jit(jax.vmap(lambda s: solve(s.x0, s.subgoal, s.centers, s.half_sizes, cfg)))
         t = time.perf_counter()
@@ -86,6 +87,7 @@ def bench_layout(name: str, n: int, batch: int, sweep: list[tuple[int, int]], re
             s.update({f"warm_{k}": v for k, v in sw.items()})
         rows.append({
             "layout": name, "outer": outer, "inner": inner, "iterations": outer * inner,
+            "line_search_steps": cfg.line_search_steps,
             "latency_ms_median": float(np.median(lat) * 1e3), "latency_ms_p99": float(np.percentile(lat, 99) * 1e3),
             "compile_s_batch1": compile_1, "compile_s_batch": compile_b, "batch": batch,
             "throughput_solves_per_s": float(batch / np.median(bt)),
@@ -99,7 +101,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=200, help="problems per layout for quality and IPOPT")
     ap.add_argument("--batch", type=int, default=1024, help="batch size of the throughput measurement")
-    ap.add_argument("--sweep", default="2x2,3x3,4x4,6x6", help="outer x inner iteration counts")
+    ap.add_argument("--sweep", default="2x2,3x3,4x4,6x6", help="outer x inner iteration counts, "
+                    "optionally x line-search steps (4x4x5: 5 step lengths instead of the default 8)")
     ap.add_argument("--repeats", type=int, default=200, help="batch-1 calls timed")
     ap.add_argument("--layouts", default=",".join(LAYOUTS))
     ap.add_argument("--seed", type=int, default=0)
@@ -111,7 +114,7 @@ def main():
            "backend": jax.default_backend(), "cpu": platform.processor() or platform.machine(),
            "load_avg_start": os.getloadavg()}
     rows = []
-    hdr = (f"{'layout':24s} {'it':>5s} {'lat ms':>7s} {'p99':>7s} {'ipopt ms':>8s} {'ratio':>6s} "
+    hdr = (f"{'layout':24s} {'it':>7s} {'lat ms':>7s} {'p99':>7s} {'ipopt ms':>8s} {'ratio':>6s} "
            f"{'solves/s':>10s} {'gap med':>8s} {'gap p95':>8s} {'feas|ip':>7s} {'viol ok':>7s} {'diffside':>8s} "
            f"{'warm med':>8s} {'warm p95':>8s} {'wfeas|ip':>8s} {'comp s':>6s}")
     print(hdr)
@@ -119,7 +122,8 @@ def main():
         for r in bench_layout(name, args.n, args.batch, sweep, args.repeats, args.seed, warm=not args.no_warm):
             r.update(env)
             rows.append(r)
-            print(f"{r['layout']:24s} {r['outer']}x{r['inner']:<3d} {r['latency_ms_median']:7.3f} "
+            it = f"{r['outer']}x{r['inner']}x{r['line_search_steps']}"
+            print(f"{r['layout']:24s} {it:>7s} {r['latency_ms_median']:7.3f} "
                   f"{r['latency_ms_p99']:7.3f} {r['ipopt_ms_median']:8.2f} {r['speedup_vs_ipopt_batch1']:6.1f} "
                   f"{r['throughput_solves_per_s']:10.0f} {100 * r['quality_gap_median']:7.2f}% "
                   f"{100 * r['quality_gap_p95']:7.2f}% {r['quality_jax_feasible_given_ipopt_feasible']:7.3f} "

@@ -1,0 +1,110 @@
+"""Where a batched MPC solve spends its time (issue 4: the GPU's 4096-batch solve missed 2 ms).
+
+Times, at each batch size, the whole solve and the pieces one projected Gauss–Newton step is made
+of, each jitted and vmapped alone on the same random problems: the closed-form gradient and
+Hessians (``_gn_parts``), the two Cholesky solves (``_cho_solve`` on the (2, n, n) systems), and
+the batched merit of the line-search candidates (rollout + merit). ``steps × (parts)`` next to the
+whole solve says which piece to work on. Host-synchronised medians; compile time apart.
+
+    python benchmarks/mpc_parts.py [--task DynamicSquareObstacles] [--batches 1,256,4096] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpchgg_jax import get_task
+from mpchgg_jax.mpc import MPCConfig, solve
+from mpchgg_jax.mpc import solver as S
+from mpchgg_jax.mpc.scenarios import random_scenarios
+
+
+def _median_ms(fn, args, repeats: int) -> tuple[float, float]:
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e3), compile_s
+
+
+def _data(sc, config: MPCConfig):
+    """The solver's internal problem data of each scenario (as solve builds it)."""
+    axes = S._axes(config)
+
+    def one(x0, g, c, h):
+        p0, v0 = x0[:3], x0[3:]
+        keepout = h + jnp.asarray(config.margins, x0.dtype).reshape(-1, 3)
+        return S._Data(v0=v0[axes], goal=(g - p0)[axes], centers=(c - p0)[..., axes], keepout=keepout[:, axes],
+                       low=(jnp.asarray(config.workspace_low) - p0)[axes],
+                       high=(jnp.asarray(config.workspace_high) - p0)[axes],
+                       weights=jax.tree.map(lambda w: jnp.asarray(w, x0.dtype), config.weights))
+
+    return jax.vmap(one)(sc.x0, sc.subgoal, sc.centers, sc.half_sizes)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="DynamicSquareObstacles")
+    ap.add_argument("--batches", default="1,256,4096")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    spec = get_task(args.task)
+    config = MPCConfig.from_task(spec, horizon=8)
+    k = S._Consts(config, jnp.float32)
+    steps = config.outer_iterations * config.inner_iterations
+    rows = []
+    print(f"device {jax.devices()[0]}, jax {jax.__version__}, {args.task}, H={config.horizon}, "
+          f"{config.outer_iterations}x{config.inner_iterations} = {steps} Newton steps")
+    print(f"{'batch':>6} {'solve ms':>9} {'gn_parts':>9} {'cholesky':>9} {'merit':>9} {'newton step':>11} "
+          f"{'steps x step':>12}  (ms, medians)")
+    for b in [int(x) for x in args.batches.split(",")]:
+        sc = random_scenarios(jax.random.key(0), spec, config, b)
+        data = _data(sc, config)
+        d = 2 if config.planar else 3
+        u = jnp.zeros((b, config.horizon, d), jnp.float32)
+        lam = jnp.zeros((b, 4, config.horizon, d), jnp.float32)
+        rho = jnp.full((b,), config.penalty_init, jnp.float32)
+        whole = jax.jit(jax.vmap(lambda x0, g, c, h: solve(x0, g, c, h, config).inputs))
+        t_solve, c_solve = _median_ms(whole, (sc.x0, sc.subgoal, sc.centers, sc.half_sizes), args.repeats)
+
+        def pv(u, dd):
+            return S._rollout(u, dd, k)
+
+        parts = jax.jit(jax.vmap(lambda u, lam, rho, dd: S._gn_parts(u, *pv(u, dd), lam, rho, dd, config, k)))
+        t_parts, _ = _median_ms(parts, (u, lam, rho, data), args.repeats)
+        grad, hess, hd = parts(u, lam, rho, data)
+        chol = jax.jit(jax.vmap(lambda a, g, dg: S._cho_solve(a, jnp.broadcast_to(g.ravel(), dg.shape), dg)))
+        t_chol, _ = _median_ms(chol, (hess, grad, hd), args.repeats)
+        n_cand = 1 + 3 * config.line_search_steps
+        cands = jnp.zeros((b, n_cand, config.horizon, d), jnp.float32)
+        merit = jax.jit(jax.vmap(lambda c, lam, rho, dd: S._merit(c, *S._rollout(c, dd, k), lam, rho, dd, config, k)))
+        t_merit, _ = _median_ms(merit, (cands, lam, rho, data), args.repeats)
+        newton = jax.jit(jax.vmap(lambda u, lam, rho, dd: S._newton_step(u, *pv(u, dd), lam, rho, dd, config, k)[0]))
+        t_newton, _ = _median_ms(newton, (u, lam, rho, data), args.repeats)
+        row = {"batch": b, "solve_ms": t_solve, "solve_compile_s": c_solve, "gn_parts_ms": t_parts,
+               "cholesky_ms": t_chol, "merit_ms": t_merit, "newton_step_ms": t_newton,
+               "steps": steps, "steps_x_newton_ms": steps * t_newton}
+        rows.append(row)
+        print(f"{b:>6} {t_solve:>9.3f} {t_parts:>9.3f} {t_chol:>9.3f} {t_merit:>9.3f} {t_newton:>11.3f} "
+              f"{steps * t_newton:>12.3f}")
+    print("Each piece alone pays its own launch and transfer; the solve fuses them inside one loop, so "
+          "the columns are shares to compare, not a sum.")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
+                       "task": args.task, "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
