@@ -9,7 +9,7 @@
 # at 400 s inside the MPC-HGG evaluation; mpc_hgg_latency with MJX ran past 100 s. Calls of more
 # than ~5 minutes were often taken back, so keep one long stage per call.
 #
-# Stages: mpc_latency[:S], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+# Stages: mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
@@ -42,8 +42,10 @@ for spec in "$@"; do
       run_stage "$spec" "${a:-120}" python3 benchmarks/mpc_parts.py --batches 1,256,4096,16384 \
         --json "$OUT/mpc_parts_gpu.json" ;;
     mpc_latency)
-      run_stage "$spec" "${a:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
-        --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu.json" ;;
+      IFS=: read -r _ limit flags <<<"$spec"
+      n=$((n + 1))
+      run_stage "$spec" "${limit:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
+        --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu_$n.json" ${flags//,/ } ;;
     mpc_hgg_latency)
       run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx \
         --json "$OUT/mpc_hgg_latency_gpu.json" ;;
