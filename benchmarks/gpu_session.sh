@@ -47,7 +47,7 @@ for spec in "$@"; do
       run_stage "$spec" "${limit:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
         --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu_$n.json" ${flags//,/ } ;;
     mpc_hgg_latency)
-      run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx \
+      run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx --tasks DynamicSquareObstacles \
         --json "$OUT/mpc_hgg_latency_gpu.json" ;;
     matching)
       run_stage "$spec" "${a:-90}" python3 benchmarks/matching.py --json "$OUT/matching_gpu.json" ;;

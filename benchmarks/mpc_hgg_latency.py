@@ -36,11 +36,10 @@ def _planner(args, task, obs_size):
     return P.random_planner(jax.random.key(0), obs_size, hidden), f"random {hidden}"
 
 
-def _latency_batch1(env, policy, steps: int, seed: int):
-    """Host-synchronised per-call times (s) of the jitted step at batch 1, along real episodes."""
+def _latency_batch1(env, policy, steps: int, seed: int, env_step, reset):
+    """Host-synchronised per-call times (s) of the jitted step at batch 1, along real episodes
+    (``env_step`` and ``reset`` jitted once per task and shared by the variants)."""
     step = jax.jit(policy.step)
-    env_step = jax.jit(env.step)
-    reset = jax.jit(env.reset)
     key = jax.random.key(seed)
     state, carry = reset(key), policy.init()
     t = time.perf_counter()
@@ -58,11 +57,10 @@ def _latency_batch1(env, policy, steps: int, seed: int):
     return np.asarray(times), compile_s
 
 
-def _per_env_batch(env, policy, batch: int, repeats: int, seed: int):
-    """Median s per env of the vmapped step at ``batch`` (states from a few real steps)."""
+def _per_env_batch(env, policy, batch: int, repeats: int, seed: int, env_step, states):
+    """Median s per env of the vmapped step at ``batch`` (states from a few real steps; the vmapped
+    ``env_step`` and the reset ``states`` shared by the variants)."""
     step = jax.jit(jax.vmap(policy.step))
-    env_step = jax.jit(jax.vmap(env.step))
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(seed), batch))
     carry = jax.vmap(lambda _: policy.init())(jnp.arange(batch))
     t = time.perf_counter()
     jax.block_until_ready(step(carry, states))
@@ -94,24 +92,26 @@ def main(argv=None) -> list[dict]:
     meta = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
             "mujoco": mujoco.__version__, "python": platform.python_version(), "machine": platform.machine()}
     rows = []
+    print(f"device {meta['device']} ({meta['backend']}), jax {meta['jax']}, mujoco {meta['mujoco']}; "
+          f"paper: < {PAPER_CLAIM_LATENCY_MS} ms per timestep")
+    print(f"{'task':24s} {'what':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'p99/3ms':>8s} {'batch':>6s} {'µs/env':>9s}",
+          flush=True)
+
+    def emit(r):  # print and save each row as it comes (a cut-off run keeps what it measured)
+        rows.append(r)
+        b = f"{r['batch']:6d} {r['per_env_us']:9.1f}" if "per_env_us" in r else f"{'':6s} {'':9s}"
+        print(f"{r['task']:24s} {r['what']:22s} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} "
+              f"{r['p99_ms'] / PAPER_CLAIM_LATENCY_MS:8.2f} {b}", flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(rows, f, indent=1)
+
     for task in args.tasks:
         env = P.make_eval_env(task, "mpc_hgg", physics=args.physics)
         planner, planner_kind = _planner(args, task, env.observation_size)
-        variants = {
-            "mpc_hgg step": P.make_policy("mpc_hgg", env.spec, planner=planner, predictor=args.predictor),
-            "mpc-only step (ref.)": P.make_policy("mpc", env.spec, predictor=args.predictor),
-        }
-        for name, policy in variants.items():
-            lat, c1 = _latency_batch1(env, policy, args.steps, args.seed)
-            per_env, lo, hi, cb = _per_env_batch(env, policy, args.batch, args.repeats, args.seed)
-            rows.append({"task": task, "what": name, "planner": planner_kind if "hgg" in name else None,
-                         "predictor": args.predictor, "p50_ms": float(np.percentile(lat, 50) * 1e3),
-                         "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3),
-                         "calls": int(lat.size), "compile_s": c1, "batch": args.batch,
-                         "per_env_us": per_env * 1e6, "per_env_us_range": [lo * 1e6, hi * 1e6],
-                         "batch_compile_s": cb, "paper_claim_ms": PAPER_CLAIM_LATENCY_MS,
-                         "actor": P.actor_summary(policy.actor_config),
-                         "p99_over_claim": float(np.percentile(lat, 99) * 1e3) / PAPER_CLAIM_LATENCY_MS, **meta})
+        env_step, reset = jax.jit(env.step), jax.jit(env.reset)
+        batch_step = jax.jit(jax.vmap(env.step))
+        states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(args.seed), args.batch))
         fwd = jax.jit(planner)
         s = env.reset(jax.random.key(0))
         jax.block_until_ready(fwd(s.obs.observation, s.obs.desired_goal))
@@ -120,19 +120,24 @@ def main(argv=None) -> list[dict]:
             t0 = time.perf_counter()
             jax.block_until_ready(fwd(s.obs.observation, s.obs.desired_goal))
             t.append(time.perf_counter() - t0)
-        rows.append({"task": task, "what": "planner forward (ref.)", "planner": planner_kind,
-                     "p50_ms": float(np.percentile(t, 50) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3),
-                     "calls": len(t), "paper_claim_ms": PAPER_CLAIM_LATENCY_MS, **meta})
-    print(f"device {meta['device']} ({meta['backend']}), jax {meta['jax']}, mujoco {meta['mujoco']}; "
-          f"paper: < {PAPER_CLAIM_LATENCY_MS} ms per timestep")
-    print(f"{'task':24s} {'what':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'p99/3ms':>8s} {'batch':>6s} {'µs/env':>9s}")
-    for r in rows:
-        b = f"{r['batch']:6d} {r['per_env_us']:9.1f}" if "per_env_us" in r else f"{'':6s} {'':9s}"
-        print(f"{r['task']:24s} {r['what']:22s} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} "
-              f"{r['p99_ms'] / PAPER_CLAIM_LATENCY_MS:8.2f} {b}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        emit({"task": task, "what": "planner forward (ref.)", "planner": planner_kind,
+              "p50_ms": float(np.percentile(t, 50) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3),
+              "calls": len(t), "paper_claim_ms": PAPER_CLAIM_LATENCY_MS, **meta})
+        variants = {
+            "mpc_hgg step": P.make_policy("mpc_hgg", env.spec, planner=planner, predictor=args.predictor),
+            "mpc-only step (ref.)": P.make_policy("mpc", env.spec, predictor=args.predictor),
+        }
+        for name, policy in variants.items():
+            lat, c1 = _latency_batch1(env, policy, args.steps, args.seed, env_step, reset)
+            per_env, lo, hi, cb = _per_env_batch(env, policy, args.batch, args.repeats, args.seed, batch_step, states)
+            emit({"task": task, "what": name, "planner": planner_kind if "hgg" in name else None,
+                  "predictor": args.predictor, "p50_ms": float(np.percentile(lat, 50) * 1e3),
+                  "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3),
+                  "calls": int(lat.size), "compile_s": c1, "batch": args.batch,
+                  "per_env_us": per_env * 1e6, "per_env_us_range": [lo * 1e6, hi * 1e6],
+                  "batch_compile_s": cb, "paper_claim_ms": PAPER_CLAIM_LATENCY_MS,
+                  "actor": P.actor_summary(policy.actor_config),
+                  "p99_over_claim": float(np.percentile(lat, 99) * 1e3) / PAPER_CLAIM_LATENCY_MS, **meta})
     return rows
 
 
