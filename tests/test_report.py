@@ -53,6 +53,19 @@ def test_cli_writes_table_json_and_figures(cli_run):
     assert data["meta"]["device"] and data["meta"]["jax"]
     assert R.load_results(out / "results.json")["entries"][0]["task"] == TASK
     assert results["entries"][0]["mean"]["success@0"] == pytest.approx(entry["mean"]["success@0"])
+    # both runs went in one batched call of 2 × 2 episodes
+    assert entry["group_calls"] == 1 and entry["episodes_per_call"] == 4
+
+
+def test_cli_splits_runs_into_calls_of_max_batch(tmp_path):
+    """--max-batch 2 with 3 runs of 2 episodes: one run per call, three calls, three run entries."""
+    results = evaluate.main(["--methods", "mpc", "--tasks", TASK, "--episodes", "2", "--runs", "3",
+                             "--predictor", "true", "--clock-s", "0.1", "--max-batch", "2", "--no-figures",
+                             "--out", str(tmp_path)])
+    (entry,) = results["entries"]
+    assert entry["group_calls"] == 3 and entry["episodes_per_call"] == 2 and len(entry["runs"]) == 3
+    with pytest.raises(ValueError, match="max_batch"):
+        evaluate.Args(max_batch=0)
 
 
 def test_table_next_to_the_paper_and_mean_std(tmp_path):
