@@ -17,7 +17,8 @@ batch-1 actor step (planner + prediction + solve + Algorithm 2) of each group.
 
 Unknown keys, values of the wrong type and invalid settings stop the sweep before anything
 compiles; a group that raises is reported and the others go on. Output: ``--out``/results.json
-and table.md.
+and table.md. After every group the rows so far go to ``--out``/partial.json, so an interrupted
+sweep run again with the same arguments skips the groups it has (``--no-resume`` starts over).
 """
 
 from __future__ import annotations
@@ -63,7 +64,10 @@ class Args:
     vmap: bool = True
     """Vmap the array-valued keys; --no-vmap compiles every setting apart (the reference)."""
     out: Path = Path("runs/eval_sweep")
-    """Folder for results.json and table.md."""
+    """Folder for results.json and table.md (and partial.json while the sweep runs)."""
+    resume: bool = True
+    """Pick up an interrupted sweep: the groups already in ``out``/partial.json (written after every
+    group) are not run again, if that file holds this same sweep; --no-resume starts over."""
 
     def __post_init__(self):
         if self.episodes < 1 or self.runs < 1:
@@ -108,7 +112,33 @@ def run_eval_sweep(args: Args, log=print) -> dict:
 
     rows: dict[int, dict] = {}
     timing = []
+    partial = args.out / "partial.json"
+    fingerprint = {"task": args.task, "planner": planner_name, "settings": settings, "episodes": args.episodes,
+                   "runs": args.runs, "seed": args.seed, "clock_s": args.clock_s, "physics": args.physics,
+                   "tolerances": list(args.tolerances), "vmap": args.vmap,
+                   "groups": [list(g.settings) for g in groups]}
+    fingerprint = json.loads(json.dumps(fingerprint))  # as it reads back from the file
+    done: set[int] = set()
+    if args.resume and partial.is_file():
+        saved = json.loads(partial.read_text())
+        if saved.get("sweep") != fingerprint:
+            diff = sorted(k for k in fingerprint if saved.get("sweep", {}).get(k) != fingerprint[k])
+            raise SystemExit(f"error: {partial} holds another sweep (differs in {diff}): pass --no-resume to "
+                             "start over, or another --out")
+        rows = {int(k): v for k, v in saved["rows"].items()}
+        timing = saved["timing"]
+        done = {t["group"] for t in timing}
+        log(f"resuming from {partial}: group(s) {sorted(done)} done already")
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    def checkpoint():
+        tmp = partial.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"sweep": fingerprint, "rows": rows, "timing": timing}))
+        tmp.replace(partial)  # atomic: an interruption leaves the old file or the new one
+
     for gi, group in enumerate(groups):
+        if gi in done:
+            continue
         t0 = time.perf_counter()
         try:
             ev = es.make_group_eval(env, planner, group, args.episodes)
@@ -128,6 +158,7 @@ def run_eval_sweep(args: Args, log=print) -> dict:
                 rows[i] = {"setting": i, "overrides": settings[i], "group": gi, "runs": 0, "error": msg,
                            "mean": {}, "std": {}}
             timing.append({"group": gi, "static": group.static, "settings": list(group.settings), "error": msg})
+            checkpoint()
             continue
         steps = env.spec.episode_steps
         timing.append({"group": gi, "static": group.static, "settings": list(group.settings),
@@ -142,7 +173,9 @@ def run_eval_sweep(args: Args, log=print) -> dict:
         log(f"group {gi} {group.static or ''}: {len(group.settings)} settings × {args.episodes} episodes × "
             f"{steps} steps, compile {t1 - t0:.1f}s, run {(t2 - t1) / args.runs:.2f}s per run"
             + (f", step {latency['step_ms']:.2f} ms" if latency else ""))
+        checkpoint()
 
+    timing.sort(key=lambda t: t["group"])
     ordered = [rows[i] for i in range(len(settings))]
     table = es.format_table(ordered, args.tolerances)
     device = jax.devices()[0]
@@ -157,9 +190,9 @@ def run_eval_sweep(args: Args, log=print) -> dict:
         results["mujoco"] = mujoco.__version__
     except ImportError:
         pass
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
     (args.out / "table.md").write_text(table + "\n")
+    partial.unlink(missing_ok=True)
     log(table)
     return results
 

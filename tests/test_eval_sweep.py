@@ -131,3 +131,33 @@ def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
     json.loads((tmp_path / "results.json").read_text())
     table = (tmp_path / "table.md").read_text()
     assert "failed" in table and "success N=0" in table and "step ms" in table
+
+
+def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch):
+    """Interrupted in its second group, the sweep keeps the first in partial.json; run again with the
+    same arguments it runs only the second; other arguments are refused unless --no-resume."""
+    argv = ["--task", TASK, "--random-planner", "--grid", "mpc.horizon=4,8", "--episodes", "2",
+            "--clock-s", "0.1", "--latency-steps", "0", "--out", str(tmp_path)]
+    real = es.make_group_eval
+    built = []
+
+    def interrupted(env, planner, group, *a, **k):
+        built.append(group.actor.mpc.horizon)
+        if len(built) == 2:
+            raise KeyboardInterrupt
+        return real(env, planner, group, *a, **k)
+
+    monkeypatch.setattr(es, "make_group_eval", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        eval_cli.main(argv)
+    saved = json.loads((tmp_path / "partial.json").read_text())
+    assert len(saved["timing"]) == 1 and not (tmp_path / "results.json").exists()
+    with pytest.raises(SystemExit, match="another sweep"):
+        eval_cli.main(argv[:-2] + ["--episodes", "3", "--out", str(tmp_path)])
+    built.clear()
+    monkeypatch.setattr(es, "make_group_eval", lambda *a, **k: (built.append(a[2].actor.mpc.horizon), real(*a, **k))[1])
+    res = eval_cli.main(argv)
+    assert built == [8]  # only the group that had not run
+    assert [r["overrides"]["mpc.horizon"] for r in res["rows"]] == [4, 8] and all(r["runs"] == 1 for r in res["rows"])
+    assert [g["group"] for g in res["groups"]] == [0, 1]
+    assert not (tmp_path / "partial.json").exists() and (tmp_path / "results.json").is_file()
