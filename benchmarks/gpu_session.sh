@@ -3,14 +3,18 @@
 # its own time limit, writing everything small under $OUT (the device tool returns at most 8 files).
 #
 #   bash benchmarks/gpu_session.sh mpc_latency:120          # ~95 s on an H100
-#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles:560   # train 315 s + evaluate ~2 min
+#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles   # gpu-fast: train 236 s + evaluate 113 s
 #
-# Measured (H100, fourth session): mpc_latency 85 s; reproduce Square trained in 315 s and was cut off
-# at 400 s inside the MPC-HGG evaluation; mpc_hgg_latency with MJX ran past 100 s. Calls of more
-# than ~5 minutes were often taken back, so keep one long stage per call.
+# Measured (H100, fifth session): reproduce with the gpu-fast preset took 349 s (Square, 16 cycles:
+# --train-args "--num-cycles 16") and 359 s (Mixed, 20 cycles) including the wheel install's ~10 s;
+# mpc_parts 42 s. Fourth session: mpc_latency 85 s; mpc_hgg_latency with MJX ran past 100 s (it now
+# times Square only and prints each row as it comes). Starts often fail (each failed start cost
+# ~3.5 min of device time this session) and calls of more than ~6 minutes were taken back before:
+# one long stage per call, and chain the next call at once while the machine is warm (it is let go
+# after 30 s idle).
 #
 # Stages: mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
-#         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu preset, eta -4, MJX;
+#         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
@@ -57,7 +61,7 @@ for spec in "$@"; do
         --json "$OUT/sweep_scaling_gpu.json" ;;
     reproduce)
       IFS=: read -r _ task limit flags <<<"$spec"
-      run_stage "$spec" "${limit:-560}" python3 experiments/reproduce.py --tasks "$task" --preset gpu \
+      run_stage "$spec" "${limit:-430}" python3 experiments/reproduce.py --tasks "$task" --preset gpu-fast \
         --physics mjx --etas ${ETAS:--4} --out "/tmp/rep-$task" --train-args="${flags//,/ }"
       cp "/tmp/rep-$task/reproduce.tar.gz" "$OUT/reproduce-$task.tar.gz" 2>>"$LOG" || {
         # no archive (stopped early): keep the training log and metrics at least

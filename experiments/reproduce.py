@@ -42,8 +42,9 @@ class Args:
     """Tasks ('all' = the four paper tasks; 'Point:<task>' for CPU smoke runs)."""
     etas: tuple[float, ...] = (-4.0, -1.0)
     """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
-    preset: Literal["paper", "cpu", "gpu"] = "paper"
-    """train.py preset (the paper's schedule by default)."""
+    preset: Literal["paper", "cpu", "gpu", "gpu-fast"] = "paper"
+    """train.py preset (the paper's schedule by default; 'gpu-fast' is the one-GPU study's: about
+    4 min of training and 2 of evaluation per task on an H100)."""
     algo: Literal["her", "hgg"] = "hgg"
     """Planner learner: 'hgg' (DDPG + HER + HGG goal selection, the paper's planner) or plain 'her'."""
     train_args: str = ""
