@@ -199,6 +199,8 @@ def run_eval_sweep(args: Args, log=print) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv, description=__doc__)
+    from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
+    enable_compile_cache()
     from mpchgg_jax.eval_sweep import SweepSpecError  # noqa: PLC0415
     try:
         return run_eval_sweep(args)

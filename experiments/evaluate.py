@@ -241,6 +241,8 @@ def evaluate(args: Args) -> tuple[dict, dict]:
 
 def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv, description=__doc__)
+    from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
+    enable_compile_cache()
     from mpchgg_jax import report as R  # noqa: PLC0415
     results, episodes = evaluate(args)
     paths = R.write_report(args.out, results, episodes, figures=args.figures)

@@ -212,6 +212,8 @@ def run_sweep(args: Args, log=print) -> dict:
 
 def main(argv=None) -> dict:
     args = tyro.cli(Args, args=argv)
+    from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
+    enable_compile_cache()
     try:
         return run_sweep(args)
     except sw.SweepSpecError as e:

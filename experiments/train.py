@@ -130,6 +130,9 @@ def main(argv: list[str] | None = None) -> Path:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
 
+    from mpchgg_jax.compile_cache import enable as enable_compile_cache
+    enable_compile_cache()
+
     from mpchgg_jax.checkpoint import CheckpointError
     from mpchgg_jax.training import make_train, summarise, train
 

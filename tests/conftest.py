@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
+import os
+import shutil
+import tempfile
 
-import jax
-import pytest
+# The CLIs under test turn on JAX's persistent compilation cache (mpchgg_jax.compile_cache): keep
+# the suite's entries in a folder of its own (removed at exit), not in the user's ~/.cache.
+if "MPCHGG_JAX_CACHE" not in os.environ:
+    os.environ["MPCHGG_JAX_CACHE"] = tempfile.mkdtemp(prefix="mpchgg-test-xla-")
+    atexit.register(shutil.rmtree, os.environ["MPCHGG_JAX_CACHE"], True)
 
-import mpchgg_jax as M
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import mpchgg_jax as M  # noqa: E402
 
 BATCH = 8  # every compiled env test uses this batch size, so each task compiles once
 
