@@ -1,7 +1,8 @@
 """The whole study (issue 7): train the planners, evaluate HGG / MPC / MPC-HGG, write one report folder.
 
     python experiments/reproduce.py --tasks all --out runs/reproduce             # the paper study (GPU)
-    python experiments/reproduce.py --tasks DynamicSquareObstacles               # one task (≤ 10 min GPU job)
+    python experiments/reproduce.py --tasks DynamicSquareObstacles --preset gpu-fast --etas -4
+                                       # one task, one planner: ~6 min on an H100 (train 4, evaluate 2)
     python experiments/reproduce.py --tasks Point:DynamicSquareObstacles --preset cpu \\
         --train-args="--num-cycles 3 --eval-every 3" --episodes 4 --runs 1      # a CPU smoke run
 
