@@ -64,6 +64,9 @@ class Args:
     fallback: bool | None = None
     """Infeasible solve: replay the last feasible plan while it lasts (True, Algorithm 2; the default)
     or go to the no-plan rule at once (False)."""
+    fallback_check: bool | None = None
+    """Infeasible solve: check the stored plan against this step's prediction before replaying it,
+    and use the no-plan rule if it enters a keep-out (default: False, Algorithm 2)."""
     lead: float | None = None
     """'paper' command rule: target = p + lead·v, s (original 0.035)."""
     reach: float | None = None
@@ -119,7 +122,8 @@ def expand_tasks(tasks) -> list[str]:
 
 def actor_overrides(args: Args) -> tuple[dict, dict]:
     """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
-    actor = {k: getattr(args, k) for k in ("no_plan", "finger", "command", "fallback", "lead", "reach") if getattr(args, k) is not None}
+    actor = {k: getattr(args, k) for k in ("no_plan", "finger", "command", "fallback", "fallback_check", "lead", "reach")
+             if getattr(args, k) is not None}
     names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack",
              "outer_iterations": "outer_iterations", "inner_iterations": "inner_iterations"}
     mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}

@@ -126,7 +126,7 @@ def actor_summary(config: mpc.ActorConfig) -> dict:
     """The settings of an actor that the evaluation varies, as plain JSON values (for results and tables)."""
     m = config.mpc
     return {"command": config.command, "no_plan": config.no_plan, "finger": config.finger,
-            "fallback": config.fallback, "lead": config.lead,
+            "fallback": config.fallback, "fallback_check": config.fallback_check, "lead": config.lead,
             "reach": config.goal_reach,
             "horizon": m.horizon, "stage_dt": m.dt, "lookahead_s": m.horizon * m.dt,
             "iterations": f"{m.outer_iterations}x{m.inner_iterations}", "cube_radius": m.cube_radius,

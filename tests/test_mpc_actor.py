@@ -272,3 +272,32 @@ def test_mpc_only_closed_loop_square(predictor):
           f"success at end {float(jnp.mean(final)):.3f}, ever {float(jnp.mean(won)):.3f}, "
           f"feasible solves {float(jnp.mean(feas)):.3f}")
     assert free >= 0.5
+
+
+def test_checked_fallback_replays_only_a_stored_plan_that_is_still_clear():
+    """fallback_check: an infeasible solve replays the stored plan while this step's prediction
+    leaves it clear, and goes to the no-plan rule once the prediction puts an obstacle on it."""
+    cfg = ActorConfig(mpc=MPC, fallback_check=True)
+    f = jax.jit(lambda s, o, g, c, h: step_to_subgoal(s, o, g, jnp.float32(0.0), c, h, cfg))
+    plain = jax.jit(lambda s, o, g, c, h: step_to_subgoal(s, o, g, jnp.float32(0.0), c, h, ACTOR))
+    half = jnp.full((2, 3), 0.03)
+    far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    on_top = jnp.broadcast_to(jnp.array([[1.3, 0.9, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    grip, goal = np.array([1.3, 0.9, 0.427]), jnp.array([1.3, 0.85, 0.427])
+    obs = _obs(grip, [0.0, -0.3, 0.0], far[0], half, np.zeros((2, 3)))
+    _, state, info = f(init_state(cfg), obs, goal, far, half)
+    assert bool(info.feasible)
+    # Infeasible for another reason (a start far above the speed limit), obstacles still far: the
+    # stored plan is clear, so it is replayed exactly as by the unchecked actor.
+    fast = _obs(grip, [0.0, -5.0 * MPC.v_max, 0.0], far[0], half, np.zeros((2, 3)))
+    a_chk, _, i_chk = f(state, fast, goal, far, half)
+    a_pln, _, i_pln = plain(state, fast, goal, far, half)
+    assert not bool(i_chk.feasible) and bool(i_chk.fallback) and bool(i_pln.fallback)
+    np.testing.assert_allclose(a_chk, a_pln, atol=1e-6)
+    # The prediction now has an obstacle on the stored plan: the unchecked actor replays it anyway,
+    # the checked one uses the no-plan rule.
+    _, _, i_pln = plain(state, obs, goal, on_top, half)
+    a_chk, _, i_chk = f(state, obs, goal, on_top, half)
+    assert bool(i_pln.fallback) and not bool(i_chk.feasible)
+    assert bool(i_chk.decelerate) and not bool(i_chk.fallback)
+    np.testing.assert_allclose(a_chk[:2], grip[:2], atol=1e-6)  # 'decelerate': hold the grip

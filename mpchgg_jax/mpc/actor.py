@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 
 from mpchgg_jax.envs import scene, tasks
+from mpchgg_jax.mpc import problem
 from mpchgg_jax.mpc.config import MPCConfig
 from mpchgg_jax.mpc.solver import Solution, solve
 
@@ -85,6 +86,11 @@ class ActorConfig:
     fallback: bool = True
     """Infeasible solve: replay the last feasible plan while it lasts (Algorithm 2); False: go to the
     ``no_plan`` rule at once."""
+    fallback_check: bool = False
+    """Before replaying a stored plan (an infeasible solve), check the rest of it against this
+    step's obstacle prediction, and use the ``no_plan`` rule instead if it enters a keep-out by more
+    than ``mpc.violation_tol`` (False: Algorithm 2, replay without looking). Meant for predictors
+    that are wrong in ways the stored plan could not know, such as constant velocity at a reflection."""
     reach: float | None = None
     """Track the final goal itself within this distance, m; None: N·Ts·v_max (Algorithm 2 line 9)."""
     finger: Literal["planner", "closed"] = "planner"
@@ -239,6 +245,13 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
     usable = has_plan & (since < config.plan_steps)
     if not config.fallback:
         usable = usable & feasible
+    elif config.fallback_check and mpc.num_obstacles:
+        # the stored plan at the instants of this step's prediction, t + k·Ts (k = 1 … N), while it lasts
+        taus = since * config.control_dt + Ts * jnp.arange(1, mpc.horizon + 1, dtype=jnp.float32)
+        future = plan_state(start, plan_inputs, positions, velocities, taus, Ts)[0]
+        inside = problem.exact_obstacle_violation(future, centers, half_sizes, mpc)  # (N, O)
+        inside = jnp.where((taus <= mpc.horizon * Ts)[:, None], inside, 0.0)
+        usable = usable & (feasible | (jnp.max(inside) <= mpc.violation_tol))
     tau = since * config.control_dt + config.command_offset
     p, v, a = plan_state(start, plan_inputs, positions, velocities, tau, Ts)
     target = _target(p, v, a, config)
