@@ -3,10 +3,13 @@
     python experiments/evaluate.py --methods mpc --tasks DynamicSquareObstacles --episodes 50 --runs 1
     python experiments/evaluate.py --checkpoint 'runs/{task}-s0' --tasks all --out runs/eval
     python experiments/evaluate.py --tasks Point:DynamicSquareObstacles --checkpoint runs/Point-DynamicSquareObstacles-s0
-    python experiments/evaluate.py --no-plan decelerate --stage-dt 0.01 --variant paper-actor ...   # Algorithm 2 as written
+    python experiments/evaluate.py --no-plan decelerate --stage-dt 0.01 --finger planner --fallback-check False \
+        --variant paper-actor ...   # Algorithm 2 as written
 
-The MPC actor's defaults are ``mpchgg_jax.policies.ACTOR_DEFAULTS`` / ``MPC_DEFAULTS`` (two documented
-departures from the paper: the soft no-plan rule and Ts = 0.02 s); the flags below override them.
+The MPC actor's defaults are ``mpchgg_jax.policies.ACTOR_DEFAULTS`` / ``MPC_DEFAULTS`` (documented
+departures from the paper: the soft no-plan rule, closed fingers, a checked fallback and Ts = 0.02 s);
+the flags below override them (``--fallback-check False --finger planner --no-plan decelerate
+--stage-dt 0.01`` is Algorithm 2 as written).
 
 All methods run on the same physical clock (2.4 s): HGG at 25 Hz (60 steps, delta actions), MPC and
 MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes from the same keys for
@@ -66,7 +69,8 @@ class Args:
     or go to the no-plan rule at once (False)."""
     fallback_check: bool | None = None
     """Infeasible solve: check the stored plan against this step's prediction before replaying it,
-    and use the no-plan rule if it enters a keep-out (default: False, Algorithm 2)."""
+    and use the no-plan rule if it enters a keep-out. Default: mpchgg_jax.policies.ACTOR_DEFAULTS
+    (True; False is Algorithm 2)."""
     lead: float | None = None
     """'paper' command rule: target = p + lead·v, s (original 0.035)."""
     reach: float | None = None

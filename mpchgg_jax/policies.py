@@ -46,9 +46,9 @@ HGG_RATE_HZ = 25.0
 """The planner's training (and HGG evaluation) control rate."""
 MPC_RATE_HZ = 100.0
 """The MPC and MPC-HGG evaluation control rate."""
-ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed"}
+ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed", "fallback_check": True}
 """Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
-(whose defaults are Algorithm 2 and the original code). Two departures from the paper, chosen by
+(whose defaults are Algorithm 2 and the original code). Three departures from the paper, chosen by
 ablation (benchmarks/RESULTS.md):
 
 * ``no_plan='soft'`` (MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
@@ -64,7 +64,14 @@ ablation (benchmarks/RESULTS.md):
   against 0.3 cm with closed fingers; 1.5–2 cm down at the bar contacts) or is dropped (8–56 cm from
   the grip in every failed episode; ``benchmarks/diagnose.py episodes --finger planner``, 48
   episodes). No task needs the fingers to open: the cube starts in the grasp and success is the
-  cube at the goal."""
+  cube at the goal.
+* ``fallback_check=True`` (MPC-HGG, 200 × 3 episodes per task, seed 3000): an infeasible solve
+  replays the stored plan only while this step's obstacle prediction leaves it clear, else the
+  no-plan rule acts. With the true-motion predictor the success rates are unchanged on all four
+  tasks (0.998 / 0.998 / 0.993 / 1.000 on Square / Mixed / Rect / Lifted, checked or not); with the
+  constant-velocity predictor they rise from 0.977 / 0.970 / 0.953 / 0.86 to 0.998 / 0.998 / 0.988
+  / 0.995: a stored plan made with a straight-line prediction runs into a cube that has reflected
+  since (on Lifted 0.12 of 0.15 collision events per episode began on a replayed step)."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the

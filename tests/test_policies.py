@@ -117,7 +117,10 @@ def test_mpc_hgg_finite_and_fallback_rules(mpc_hgg_run):
     prev = np.concatenate([np.full((E, 1), cap), r.since_feasible[:, :-1]], axis=1)
     np.testing.assert_array_equal(r.since_feasible, np.where(r.feasible, 0, np.minimum(prev + 1, cap)))
     has_plan = np.maximum.accumulate(r.feasible, axis=1)
-    np.testing.assert_array_equal(r.fallback, ~r.feasible & has_plan & (r.since_feasible < cfg.plan_steps))
+    allowed = ~r.feasible & has_plan & (r.since_feasible < cfg.plan_steps)
+    # Algorithm 2 replays whenever a stored step is left; the default checked fallback replays a
+    # subset of those steps (the others go to the no-plan rule, which the one-rule sum above counts).
+    assert cfg.fallback_check and not (r.fallback & ~allowed).any()
     assert r.feasible.any() and r.fallback.any()
 
 
@@ -172,15 +175,17 @@ def test_soft_no_plan_rule_moves_out():
 
 
 def test_default_actor_and_the_papers_settings():
-    """The evaluation defaults depart from Algorithm 2 in three documented settings; all can be put back."""
+    """The evaluation defaults depart from Algorithm 2 in four documented settings; all can be put back."""
     spec = make_point_env("DynamicSquareObstacles").spec
     cfg = P.default_actor_config(spec)
     assert cfg.no_plan == "soft" and cfg.mpc.dt == pytest.approx(0.02) and cfg.mpc.horizon == 8
     assert cfg.finger == "closed" and P.actor_summary(cfg)["finger"] == "closed"
+    assert cfg.fallback_check and P.actor_summary(cfg)["fallback_check"] is True
     assert cfg.command == "paper" and cfg.lead == pytest.approx(0.035)
-    paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate", "finger": "planner"}, dt=0.01)
+    paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate", "finger": "planner",
+                                                          "fallback_check": False}, dt=0.01)
     assert paper.no_plan == "decelerate" and paper.mpc.dt == pytest.approx(0.01) and paper.plan_steps == 8
-    assert paper.finger == "planner"
+    assert paper.finger == "planner" and not paper.fallback_check
     assert P.actor_summary(paper)["lookahead_s"] == pytest.approx(0.08)
     with pytest.raises(ValueError, match="command"):
         P.default_actor_config(spec, actor_overrides={"command": "mocap"})
