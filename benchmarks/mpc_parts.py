@@ -38,18 +38,9 @@ def _median_ms(fn, args, repeats: int) -> tuple[float, float]:
 
 
 def _data(sc, config: MPCConfig):
-    """The solver's internal problem data of each scenario (as solve builds it)."""
-    axes = S._axes(config)
-
-    def one(x0, g, c, h):
-        p0, v0 = x0[:3], x0[3:]
-        keepout = h + jnp.asarray(config.margins, x0.dtype).reshape(-1, 3)
-        return S._Data(v0=v0[axes], goal=(g - p0)[axes], centers=(c - p0)[..., axes], keepout=keepout[:, axes],
-                       low=(jnp.asarray(config.workspace_low) - p0)[axes],
-                       high=(jnp.asarray(config.workspace_high) - p0)[axes],
-                       weights=jax.tree.map(lambda w: jnp.asarray(w, x0.dtype), config.weights))
-
-    return jax.vmap(one)(sc.x0, sc.subgoal, sc.centers, sc.half_sizes)
+    """The solver's internal problem data of each scenario, as :func:`solve` builds it."""
+    return jax.vmap(lambda x0, g, c, h: S._prepare(x0, g, c, h, config).data)(sc.x0, sc.subgoal, sc.centers,
+                                                                             sc.half_sizes)
 
 
 def main():

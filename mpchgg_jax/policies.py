@@ -414,11 +414,17 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
             qpos=None if qp is None else cat(qpos(states), qp))
 
+    def grouped(keys: jax.Array, options) -> EpisodeRecord:
+        """len(keys) groups of E episodes; ``options`` stacked along the same leading axis (or None)."""
+        g = keys.shape[0]
+        episode_keys = jax.vmap(lambda k: jax.random.split(k, E))(keys).reshape(g * E)
+        per_episode = None if options is None else jax.tree.map(lambda x: jnp.repeat(x, E, axis=0), options)
+        return jax.tree.map(lambda x: x.reshape((g, E) + x.shape[1:]), rollout(episode_keys, per_episode))
+
     if num_groups is None:
         def run(key: jax.Array, options=None) -> EpisodeRecord:
-            per_episode = None if options is None else jax.tree.map(
-                lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), options)
-            return rollout(jax.random.split(key, E), per_episode)
+            one = None if options is None else jax.tree.map(lambda x: jnp.asarray(x)[None], options)
+            return jax.tree.map(lambda x: x[0], grouped(key[None], one))
 
         return jax.jit(run)
 
@@ -427,10 +433,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     def run_groups(keys: jax.Array, options=None) -> EpisodeRecord:
         if keys.shape != (G,):
             raise ValueError(f"run_groups needs {G} keys, got shape {keys.shape}")
-        episode_keys = jax.vmap(lambda k: jax.random.split(k, E))(keys).reshape(G * E)
-        per_episode = None if options is None else jax.tree.map(lambda x: jnp.repeat(x, E, axis=0), options)
-        rec = rollout(episode_keys, per_episode)
-        return jax.tree.map(lambda x: x.reshape((G, E) + x.shape[1:]), rec)
+        return grouped(keys, options)
 
     return jax.jit(run_groups)
 

@@ -35,6 +35,7 @@ iterations themselves (the sensitivity of the finite-iteration solver, not of th
 from __future__ import annotations
 
 from functools import partial
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -362,28 +363,24 @@ def _clamp(a, data: _Data, config: MPCConfig):
     return jnp.stack(out)
 
 
-def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_sizes: jax.Array,
-          config: MPCConfig, warm_start: jax.Array | None = None,
-          weights: CostWeights | None = None) -> Solution:
-    """Solve one MPC problem (SPEC §6) from plain arrays. Never raises inside jit; vmap for a batch.
+class _Prepared(NamedTuple):
+    data: _Data
+    dtype: Any
+    p0: jax.Array
+    v0: jax.Array
+    subgoal: jax.Array
+    rel_c: jax.Array
+    half_sizes: jax.Array
+    low: jax.Array
+    high: jax.Array
+    mask: jax.Array
+    finite: jax.Array
+    weights: CostWeights
 
-    Args:
-      x0: (6,) start state [p (m), v (m/s)]; planar configs ignore v_z.
-      subgoal: (3,) the position to track, m (planar: its z is ignored).
-      obstacle_centers: (H, O, 3) predicted obstacle centres at the instants of p_1 … p_N, m.
-      half_sizes: (O, 3) obstacle half-sizes, m (used by 'rect' obstacles).
-      config: the static problem and solver settings.
-      warm_start: (H, 3) initial inputs, m/s² (e.g. :func:`shift_inputs` of the last plan);
-        default zeros. Projected onto the input box.
-      weights: cost weights as arrays (differentiable); default ``config.weights``.
 
-    Differentiable in every array argument (``config.gradient``); with 'implicit' the warm start
-    gets a zero gradient (the optimum does not depend on it).
-
-    Returns:
-      A :class:`Solution`. ``feasible`` is False (and the plan finite) for non-finite inputs,
-      a start inside an obstacle, or any plan that needs slack > ``config.slack_tol``.
-    """
+def _prepare(x0, subgoal, obstacle_centers, half_sizes, config: MPCConfig,
+             weights: CostWeights | None = None) -> _Prepared:
+    """:func:`solve`'s inputs made finite and relative to the start, and the solver's problem data."""
     H, O = config.horizon, config.num_obstacles
     axes = _axes(config)
     dtype = jnp.result_type(x0.dtype, jnp.float32) if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.float32
@@ -408,6 +405,37 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
     keepout = half_sizes + jnp.asarray(config.margins, dtype).reshape(-1, 3)
     data = _Data(v0=v0[axes], goal=(subgoal - p0)[axes], centers=rel_c[..., axes], keepout=keepout[:, axes],
                  low=low[axes], high=high[axes], weights=weights)
+    return _Prepared(data=data, dtype=dtype, p0=p0, v0=v0, subgoal=subgoal, rel_c=rel_c, half_sizes=half_sizes,
+                     low=low, high=high, mask=mask, finite=finite, weights=weights)
+
+
+def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_sizes: jax.Array,
+          config: MPCConfig, warm_start: jax.Array | None = None,
+          weights: CostWeights | None = None) -> Solution:
+    """Solve one MPC problem (SPEC §6) from plain arrays. Never raises inside jit; vmap for a batch.
+
+    Args:
+      x0: (6,) start state [p (m), v (m/s)]; planar configs ignore v_z.
+      subgoal: (3,) the position to track, m (planar: its z is ignored).
+      obstacle_centers: (H, O, 3) predicted obstacle centres at the instants of p_1 … p_N, m.
+      half_sizes: (O, 3) obstacle half-sizes, m (used by 'rect' obstacles).
+      config: the static problem and solver settings.
+      warm_start: (H, 3) initial inputs, m/s² (e.g. :func:`shift_inputs` of the last plan);
+        default zeros. Projected onto the input box.
+      weights: cost weights as arrays (differentiable); default ``config.weights``.
+
+    Differentiable in every array argument (``config.gradient``); with 'implicit' the warm start
+    gets a zero gradient (the optimum does not depend on it).
+
+    Returns:
+      A :class:`Solution`. ``feasible`` is False (and the plan finite) for non-finite inputs,
+      a start inside an obstacle, or any plan that needs slack > ``config.slack_tol``.
+    """
+    H, O = config.horizon, config.num_obstacles
+    axes = _axes(config)
+    pr = _prepare(x0, subgoal, obstacle_centers, half_sizes, config, weights)
+    data, dtype, p0, v0, subgoal, rel_c = pr.data, pr.dtype, pr.p0, pr.v0, pr.subgoal, pr.rel_c
+    half_sizes, low, high, mask, finite, weights = pr.half_sizes, pr.low, pr.high, pr.mask, pr.finite, pr.weights
 
     u0 = jnp.zeros((H, 3), dtype) if warm_start is None else jnp.asarray(warm_start, dtype) / config.a_max
     u0 = jnp.clip(jnp.where(jnp.isfinite(u0), u0, 0.0), -1.0, 1.0)[:, axes]
