@@ -2,7 +2,7 @@
 
     python benchmarks/env_throughput.py [--physics mjx|native] [--tasks Push,DynamicLiftedObstacles]
         [--batches 1,64,1024,4096,16384] [--mjx-batches ...] [--substeps 20] [--steps 20]
-        [--repeats 5] [--threads N] [--json PATH]
+        [--repeats 5] [--threads N] [--max-contacts default,-1] [--json PATH]
 
 Per task (training control rate: ``--substeps`` physics steps a control step) and batch size B:
 
@@ -18,6 +18,9 @@ Per task (training control rate: ``--substeps`` physics steps a control step) an
   (batched C MuJoCo, ``--threads`` rollout threads), ``raw nat`` its host rollouts alone (no JAX),
   ``nat/mjx`` = env nat / env mjx (target ≥ 10× on a CPU) and ``nat/ideal`` = env nat / (threads ×
   C 1thr) (target ≥ 0.8).
+
+``--max-contacts`` repeats the MJX columns for each value of ``TaskSpec.mjx_max_contacts`` given
+(``default``: the task's own cap; -1: every candidate contact, the uncapped MJX model).
 
 Compile time is reported apart (``lower().compile()``); run times are the median of repeats (the
 spread min–max in the JSON), every output blocked on. Default batches: 1, 16, 64, 256 on a CPU;
@@ -209,8 +212,15 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--budget", type=float, default=20.0, help="seconds of repeats per measurement, at most")
     p.add_argument("--threads", type=int, default=None, help="native rollout threads (default: usable cores)")
+    p.add_argument("--max-contacts", default="default",
+                   help="comma-separated TaskSpec.mjx_max_contacts values for the MJX columns: 'default' "
+                        "(the task's cap) and/or integers (-1: no cap), e.g. default,-1")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
+    try:
+        caps = [None if c == "default" else int(c) for c in args.max_contacts.split(",")]
+    except ValueError:
+        p.error(f"--max-contacts takes 'default' or integers, got {args.max_contacts!r}")
 
     cpu = jax.default_backend() == "cpu"
     batches = [int(b) for b in (args.batches or ("1,16,64,256" if cpu else "1,64,1024,4096,16384")).split(",")]
@@ -221,17 +231,18 @@ def main(argv=None):
           f"mjx {info.get('mujoco_mjx_version')}  cores {info['usable_cores']}  native threads {threads}  "
           f"load avg {os.getloadavg()[0]:.2f}")
     rows = []
-    header = (f"{'task':24s} {'B':>6s} {'env mjx':>9s} {'raw mjx':>9s} {'ovh':>6s} {'C 1thr':>8s} "
+    header = (f"{'task':24s} {'cap':>4s} {'B':>6s} {'env mjx':>9s} {'raw mjx':>9s} {'ovh':>6s} {'C 1thr':>8s} "
               f"{'env nat':>9s} {'raw nat':>9s} {'nat/mjx':>8s} {'nat/ideal':>9s}  compile s (env mjx/raw/nat)")
     print(header)
-    for task in args.tasks.split(","):
-        env_m = M.make_env(task, physics="mjx", substeps=args.substeps)
+    for task, cap in [(t, c) for t in args.tasks.split(",") for c in caps]:
+        env_m = M.make_env(task, physics="mjx", substeps=args.substeps, mjx_max_contacts=cap)
         env_n = (M.make_env(task, physics="native", substeps=args.substeps, num_threads=threads)
-                 if args.physics == "native" else None)
+                 if args.physics == "native" and cap == caps[0] else None)
         for b in batches:
             # Measured per row, next to the native timings: on a shared host the load drifts.
             c1 = _c_one_thread(env_m, args.steps, args.substeps)
             row = {"task": task, "batch": b, "substeps": args.substeps, "steps": args.steps,
+                   "mjx_max_contacts": env_m.spec.max_contacts,
                    "c_one_thread_steps_per_s": c1["steps_per_s"], "c_one_thread": c1,
                    "load_avg_1min_start": os.getloadavg()[0], **info}
             if b in mjx_batches:
@@ -260,7 +271,7 @@ def main(argv=None):
             ovh = f"{100 * row['mjx_overhead']:5.0f}%" if "mjx_overhead" in row else f"{'-':>6s}"
             ratio = f"{row['native_over_mjx']:7.1f}x" if "native_over_mjx" in row else f"{'-':>8s}"
             ideal = f"{row['native_over_ideal']:9.2f}" if "native_over_ideal" in row else f"{'-':>9s}"
-            print(f"{task:24s} {b:6d} {g('env_mjx_steps_per_s')} {g('raw_mjx_steps_per_s')} {ovh} "
+            print(f"{task:24s} {env_m.spec.max_contacts:4d} {b:6d} {g('env_mjx_steps_per_s')} {g('raw_mjx_steps_per_s')} {ovh} "
                   f"{c1['steps_per_s']:8.0f} {g('env_native_steps_per_s')} {g('raw_native_steps_per_s')} "
                   f"{ratio} {ideal}  {comp}", flush=True)
     if args.json:

@@ -14,11 +14,14 @@
 # after 30 s idle).
 #
 # Stages: mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+#         env_throughput[:S[:tasks, comma-separated]] (B = 256, the MJX contact cap against none),
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
-# A stage past its limit is killed and the next one runs; the log says which.
+# A stage past its limit is killed and the next one runs; the log says which. Several invocations in
+# one call append to the same log; TAG=<word> keeps their train files apart, e.g. to compare
+# XLA_FLAGS: MPCHGG_JAX_CACHE=off TAG=a XLA_FLAGS=... bash benchmarks/gpu_session.sh train:...
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
@@ -53,6 +56,10 @@ for spec in "$@"; do
     mpc_hgg_latency)
       run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx --tasks DynamicSquareObstacles \
         --json "$OUT/mpc_hgg_latency_gpu.json" ;;
+    env_throughput)
+      IFS=: read -r _ limit tasks <<<"$spec"
+      run_stage "$spec" "${limit:-150}" python3 benchmarks/env_throughput.py --tasks "${tasks:-DynamicRectObstacles}" \
+        --batches 256 --steps 10 --repeats 3 --max-contacts default,-1 --json "$OUT/env_throughput_gpu.json" ;;
     matching)
       run_stage "$spec" "${a:-90}" python3 benchmarks/matching.py --json "$OUT/matching_gpu.json" ;;
     sweep_scaling)
@@ -70,8 +77,8 @@ for spec in "$@"; do
       IFS=: read -r _ task limit flags <<<"$spec"
       n=$((n + 1))
       run_stage "$spec" "${limit:-200}" python3 experiments/train.py gpu --task "$task" --algo hgg --physics mjx \
-        --no-progress --out /tmp/train-runs --run-name "t$n" ${flags//,/ }
-      cp /tmp/train-runs/t$n/metrics.jsonl "$OUT/train-$n-$task.jsonl" 2>>"$LOG" ;;
+        --no-progress --out /tmp/train-runs --run-name "t${TAG:-}$n" ${flags//,/ }
+      cp /tmp/train-runs/t${TAG:-}$n/metrics.jsonl "$OUT/train-${TAG:-}$n-$task.jsonl" 2>>"$LOG" ;;
     *) echo "unknown stage $stage" >>"$LOG" ;;
   esac
 done

@@ -28,6 +28,33 @@ def test_every_task_builds_and_has_spec_sizes(name):
     assert spec.observation_size == 25 + 9 * spec.num_obstacles
     assert model.nu == 5 and model.nq == 12
     assert (model.eq_type.size == 1) == spec.use_weld
+    # A welded cube has no friction grasp: no pad–cube contact pair, the fingers rest on its faces.
+    pad_pairs = {(model.pair_geom1[i], model.pair_geom2[i]) for i in range(model.npair)} & {
+        (model.geom(p).id, model.geom("object").id) for p in ("pad_l", "pad_r")}
+    assert (len(pad_pairs) == 0) == spec.use_weld
+    assert scene.closed_finger_target(spec) == (scene.OBJECT_HALF if spec.use_weld else scene.FINGER_CLOSED)
+
+
+@pytest.mark.parametrize("name", ["DynamicRectObstacles", "DynamicSquareObstacles", "Push"])
+def test_mjx_contact_cap(name):
+    """With obstacles MJX keeps 16 contacts per contact dimension (the finger pads' condim-4 ones
+    apart); without, every candidate; mjx_max_contacts overrides, and a bad value is refused."""
+    from mujoco import mjx
+
+    def contacts(spec):
+        m = mjx.put_model(scene.build_model(spec), impl="jax")
+        return np.bincount(np.asarray(mjx.make_data(m, impl="jax")._impl.contact.dim), minlength=5)
+
+    spec = get_task(name)
+    capped, full = contacts(spec), contacts(spec.replace(mjx_max_contacts=-1))
+    if spec.num_obstacles:
+        assert spec.max_contacts == 16 and capped[3] == 16 < full[3]
+        assert capped[4] == full[4] == (0 if spec.use_weld else 8)  # 4 per pad, below the cap
+    else:
+        assert spec.max_contacts == -1 and (capped == full).all()
+    assert contacts(spec.replace(mjx_max_contacts=4))[3] == 4
+    with pytest.raises(ValueError, match="mjx_max_contacts"):
+        spec.replace(mjx_max_contacts=0)
 
 
 def test_unknown_task_lists_valid_names():
@@ -154,7 +181,7 @@ def test_held_cube_stays_within_1cm_over_50_full_speed_steps(name):
         if spec.planar:
             target[2] = g0[2]
         d.ctrl[:3] = target - g0
-        d.ctrl[3:] = scene.FINGER_CLOSED
+        d.ctrl[3:] = scene.closed_finger_target(spec)
         for _ in range(spec.substeps):
             mujoco.mj_step(m, d)
             worst = max(worst, float(np.linalg.norm(d.qpos[jo:jo + 3] - d.site("grip").xpos)))

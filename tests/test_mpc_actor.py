@@ -165,7 +165,7 @@ def test_closed_finger_rule_holds_the_grasp_whatever_the_planner_commands():
         assert float(a_closed[3]) == FINGER_CLOSED_COMMAND
         np.testing.assert_array_equal(a_closed[:3], a_planner[:3])
     env = mpchgg_jax.make_env("DynamicLiftedObstacles", physics="native")
-    np.testing.assert_allclose(env._finger_ctrl(jnp.float32(FINGER_CLOSED_COMMAND)), scene.FINGER_CLOSED)
+    np.testing.assert_allclose(env._finger_ctrl(jnp.float32(FINGER_CLOSED_COMMAND)), scene.closed_finger_target(env.spec))
     assert float(env._finger_ctrl(jnp.float32(0.3))[0]) > scene.OBJECT_HALF  # an opening past the cube's face
     with pytest.raises(ValueError, match="finger"):
         ActorConfig(mpc=MPC, finger="open")

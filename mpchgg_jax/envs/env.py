@@ -160,7 +160,7 @@ class Env:
 
     def _finger_ctrl(self, command: jax.Array) -> jax.Array:
         if self.spec.blocked_gripper:
-            return jnp.full((2,), scene.FINGER_CLOSED, jnp.float32)
+            return jnp.full((2,), scene.closed_finger_target(self.spec), jnp.float32)
         width = scene.FINGER_CLOSED + (scene.FINGER_OPEN - scene.FINGER_CLOSED) * jnp.clip(command, 0.0, 1.0)
         return jnp.stack([width, width])
 

@@ -9,7 +9,9 @@ Physics choices (why):
   (``FINGER_FORCE``). Where the object cannot be dropped (blocked-gripper held tasks) a weld holds
   it; otherwise friction does: stiff position-controlled fingers closing to 6 mm inside the cube
   (about 180 N per pad), pad friction 2, torsional friction (condim 4) and elliptic cones keep the
-  creep of the friction grasp to about 5 mm over 50 full-speed steps (tested). impratio > 1 made
+  creep of the friction grasp to about 5 mm over 50 full-speed steps (tested). A welded cube has
+  no pad–cube contacts at all (the fingers rest on its faces): the weld alone holds it, which
+  halves the cost of a constraint solve. impratio > 1 made
   the pad contacts unstable at 2 ms; a light finger (no armature) let the pads tunnel.
 - Obstacles are mocap bodies, their poses written every substep. Contacts see them as moving
   walls without a velocity, which is what a kinematic obstacle is to the cube.
@@ -17,6 +19,11 @@ Physics choices (why):
   contype = conaffinity = 0): object–table, object–floor, object–pads, object–palm and every obstacle against
   object, pads and palm. MJX's contact arrays then have a small fixed size.
 - Boxes only: MJX has no cylinder–box collision.
+- MJX carries every candidate contact through the constraint solver, touching or not; with the
+  obstacles' 4-point box manifolds that is 44–68 contacts, of which a few touch. The MJX model
+  keeps the ``TaskSpec.max_contacts`` most penetrating per contact dimension (MJX's
+  ``max_contact_points``; C MuJoCo ignores it): on the CPU the MJX step of Rect took a third of
+  the time with trajectories equal to 1e-5 m.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ FINGER_RANGE = (0.005, 0.05)  # inner-face distance from the grip point, m
 FINGER_OPEN = FINGER_RANGE[1]
 FINGER_KP = 30000.0  # N/m: a stiff position-controlled gripper
 FINGER_CLOSED = 0.025 - 0.006  # "closed" target: 6 mm inside the cube's face → ~180 N squeeze per pad
+FINGER_HOLD = OBJECT_HALF  # "closed" target with a welded cube: the pads rest on its faces
 FINGER_FORCE = 500.0  # N, force cap per pad
 FINGER_ARMATURE = 0.5  # kg, reflected inertia of the finger drive (keeps the pad contact stable at 2 ms)
 HAND_KP = 6000.0  # N/m
@@ -54,6 +62,11 @@ TABLE_FRICTION = 0.5
 OBJECT_FRICTION = 1.0
 
 
+def closed_finger_target(spec: T.TaskSpec) -> float:
+    """The fingers' "closed" position target: on a welded cube's faces, else squeezing it."""
+    return FINGER_HOLD if spec.use_weld else FINGER_CLOSED
+
+
 def _fmt(v) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.atleast_1d(v))
 
@@ -69,7 +82,11 @@ def build_mjcf(spec: T.TaskSpec) -> str:
         f'      <geom name="{ob.name}" type="box" size="{_fmt(ob.half_size)}" rgba="0.8 0.2 0.2 0.8"/>\n'
         f'    </body>' for ob in spec.obstacles)
     pad_pairs = []
-    for other in ("object",):
+    # A welded cube needs no friction grasp: without the pad–cube pairs the constraint solver sees
+    # the weld alone (plus obstacle contacts), converges in about one iteration instead of
+    # several, and an MJX step costs about half (measured, CPU). The fingers then rest on the
+    # cube's faces (FINGER_HOLD) instead of squeezing it.
+    for other in () if spec.use_weld else ("object",):
         for pad in ("pad_l", "pad_r"):
             stiff = f' solref="{SOLREF_GRIP}" solimp="{SOLIMP_GRIP}"' if spec.held else ""
             pad_pairs.append(f'    <pair geom1="{pad}" geom2="{other}" condim="4"{stiff} '
@@ -80,6 +97,9 @@ def build_mjcf(spec: T.TaskSpec) -> str:
     for ob in spec.obstacles:
         for other in ("object", "pad_l", "pad_r", "palm"):
             pairs.append(f'    <pair geom1="{ob.name}" geom2="{other}" condim="3"/>')
+    cap = spec.max_contacts
+    custom = (f'  <custom>\n    <numeric name="max_contact_points" data="{cap}"/>\n  </custom>'
+              if cap > 0 else "")
     weld = (f'  <equality>\n    <weld name="grasp" body1="hand" body2="object" '
             f'relpose="{_fmt(o - g)} 1 0 0 0" solref="0.01 1"/>\n  </equality>') if spec.use_weld else ""
     return f"""<mujoco model="{spec.name}">
@@ -136,6 +156,7 @@ def build_mjcf(spec: T.TaskSpec) -> str:
 {chr(10).join(pairs)}
   </contact>
 {weld}
+{custom}
 </mujoco>
 """
 

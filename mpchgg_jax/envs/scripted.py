@@ -98,7 +98,7 @@ def bar_crossing_contacts(spec: TaskSpec) -> tuple[int, float]:
         target = np.clip(np.clip(want, spec.workspace_low, spec.workspace_high),
                          grip - spec.max_lead, grip + spec.max_lead)
         d.ctrl[:3] = target - g0
-        d.ctrl[3:] = scene.FINGER_CLOSED
+        d.ctrl[3:] = scene.closed_finger_target(spec)
         hit = False
         for _ in range(spec.substeps):
             mujoco.mj_step(m, d)

@@ -125,6 +125,15 @@ class TaskSpec:
     """Delta mode: commanded target += action_scale · a[:3], m."""
     max_lead: float = 0.10
     """Delta mode: the commanded target stays within this of the hand (per axis), m."""
+    mjx_max_contacts: int | None = None
+    """MJX only: per contact dimension, keep this many of the most penetrating contacts in each
+    physics step (MJX's ``max_contact_points``); -1 keeps every candidate. MJX computes each
+    contact pair's full manifold (4 points for two boxes) and carries all of them through the
+    constraint solver, touching or not, though few ever touch. Default (None): 16 with obstacles,
+    all without. In random full-speed driving into the moving obstacles (C MuJoCo, 40 episodes
+    per task) at most 17 / 16 / 17 / 19 of the condim-3 contacts (all but the finger pads')
+    touched at once on Square / Mixed / Rect / Lifted, 16 at the 99.9th percentile: the cap drops
+    a contact only in the heaviest collisions, and then the shallowest. C MuJoCo ignores it."""
     # MPC defaults (SPEC §6).
     mpc_w_pos: float = 10.0
     """MPC weight on ‖p − sub-goal‖²."""
@@ -155,6 +164,8 @@ class TaskSpec:
                              f"object_start_range={self.object_start_range}")
         if any(lo > hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
             raise ValueError(f"workspace_low {self.workspace_low} exceeds workspace_high {self.workspace_high}")
+        if self.mjx_max_contacts is not None and not (self.mjx_max_contacts == -1 or self.mjx_max_contacts >= 1):
+            raise ValueError(f"mjx_max_contacts must be -1 (all) or >= 1, got {self.mjx_max_contacts!r}")
         if self.weld and self.object_start != "held":
             raise ValueError("weld=True needs object_start='held'")
         names = [o.name for o in self.obstacles]
@@ -179,6 +190,13 @@ class TaskSpec:
     @property
     def use_weld(self) -> bool:
         return (self.held and self.blocked_gripper) if self.weld is None else bool(self.weld)
+
+    @property
+    def max_contacts(self) -> int:
+        """The MJX contact cap in effect (see ``mjx_max_contacts``; -1: none)."""
+        if self.mjx_max_contacts is not None:
+            return self.mjx_max_contacts
+        return 16 if self.obstacles else -1
 
     @property
     def num_obstacles(self) -> int:
