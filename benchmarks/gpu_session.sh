@@ -14,7 +14,7 @@
 # after 30 s idle).
 #
 # Stages: mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
-#         env_throughput[:S[:tasks, comma-separated]] (B = 256, the MJX contact cap against none),
+#         env_throughput[:S[:tasks[:caps]]] (B = 256; caps default,-1: the MJX contact cap against none),
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
@@ -57,9 +57,11 @@ for spec in "$@"; do
       run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx --tasks DynamicSquareObstacles \
         --json "$OUT/mpc_hgg_latency_gpu.json" ;;
     env_throughput)
-      IFS=: read -r _ limit tasks <<<"$spec"
+      IFS=: read -r _ limit tasks caps <<<"$spec"
+      n=$((n + 1))
       run_stage "$spec" "${limit:-150}" python3 benchmarks/env_throughput.py --tasks "${tasks:-DynamicRectObstacles}" \
-        --batches 256 --steps 10 --repeats 3 --max-contacts default,-1 --json "$OUT/env_throughput_gpu.json" ;;
+        --batches 256 --steps 10 --repeats 3 --max-contacts "${caps:-default,-1}" \
+        --json "$OUT/env_throughput_gpu_${TAG:-}$n.json" ;;
     matching)
       run_stage "$spec" "${a:-90}" python3 benchmarks/matching.py --json "$OUT/matching_gpu.json" ;;
     sweep_scaling)

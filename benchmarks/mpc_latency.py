@@ -13,6 +13,7 @@ On a machine without CasADi (the GPU box) pass ``--no-ipopt``: the rows then car
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -131,21 +132,29 @@ def main():
     goal = jnp.asarray(spec.goal_center)
     rl = jnp.array([0.0, -1.0, 0.0, 0.0])
 
-    @jax.jit
-    def actor_step(state, obs, t):
-        centers = prediction.true_motion(params, t, actor.mpc)
-        return step(state, obs, goal, rl, centers, params.half_size, actor)
+    # The default actor checks a stored plan before replaying it (fallback_check); the same step
+    # without the check (Algorithm 2's replay) is timed beside it, so the check's cost is the gap.
+    variants = [("actor_step", actor)]
+    if actor.fallback_check:
+        variants.append(("actor_step_unchecked", dataclasses.replace(actor, fallback_check=False)))
+    for what, cfg in variants:
+        @jax.jit
+        def actor_step(state, obs, t, cfg=cfg):
+            centers = prediction.true_motion(params, t, cfg.mpc)
+            return step(state, obs, goal, rl, centers, params.half_size, cfg)
 
-    st = init_state(actor)
-    t0 = jnp.float32(0.5)
-    comp = _compile_s(actor_step, (st, obs, t0))
-    row = {"what": "actor_step", "batch": 1, "compile_s": comp,
-           **_stats(_timed(actor_step, (st, obs, t0), args.repeats * 10)),
-           "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS, "actor": actor_summary(actor)}
-    row["ratio_vs_paper"] = PAPER_STEP_MS / row["ms_median"]
-    if ipopt_ms:
-        row.update(ipopt_ms_median=ipopt_ms, speedup_vs_ipopt=ipopt_ms / row["ms_median"])
-    rows.append(row)
+        st = init_state(cfg)
+        t0 = jnp.float32(0.5)
+        comp = _compile_s(actor_step, (st, obs, t0))
+        # A state holding a plan, as after a feasible step: the fallback path has something to check.
+        st = actor_step(st, obs, t0)[1]
+        row = {"what": what, "batch": 1, "compile_s": comp,
+               **_stats(_timed(actor_step, (st, obs, t0), args.repeats * 10)),
+               "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS, "actor": actor_summary(cfg)}
+        row["ratio_vs_paper"] = PAPER_STEP_MS / row["ms_median"]
+        if ipopt_ms:
+            row.update(ipopt_ms_median=ipopt_ms, speedup_vs_ipopt=ipopt_ms / row["ms_median"])
+        rows.append(row)
 
     # (c, d) throughput vs batch size; forward and forward + backward of Σ(cost + a_0,x / a_max)
     # with respect to the sub-goals, the obstacle centres and the cost weights.
@@ -184,7 +193,7 @@ def main():
         ref_s = ""
         if r["what"] == "solve" and "speedup_vs_ipopt" in r:
             ref_s = f"IPOPT {r['ipopt_ms_median']:.3f} ms/solve: {r['speedup_vs_ipopt']:.1f}x faster"
-        elif r["what"] == "actor_step":
+        elif r["what"].startswith("actor_step"):
             ref_s = (f"paper < {PAPER_STEP_MS} ms: {r['ratio_vs_paper']:.1f}x under; target {TARGET_STEP_MS} ms "
                      f"(actor {r['actor']['iterations']} iterations, Ts {r['actor']['stage_dt']} s)")
             if "speedup_vs_ipopt" in r:
