@@ -10,8 +10,8 @@ Physics choices (why):
   it; otherwise friction does: stiff position-controlled fingers closing to 6 mm inside the cube
   (about 180 N per pad), pad friction 2, torsional friction (condim 4) and elliptic cones keep the
   creep of the friction grasp to about 5 mm over 50 full-speed steps (tested). A welded cube has
-  no pad–cube contacts at all (the fingers rest on its faces): the weld alone holds it, which
-  halves the cost of a constraint solve. impratio > 1 made
+  no pad–cube contacts at all (the fingers rest on its faces): the weld alone holds it, and an
+  MJX step of Square took 44 % less time on the CPU (before the contact cap below). impratio > 1 made
   the pad contacts unstable at 2 ms; a light finger (no armature) let the pads tunnel.
 - Obstacles are mocap bodies, their poses written every substep. Contacts see them as moving
   walls without a velocity, which is what a kinematic obstacle is to the cube.
@@ -83,9 +83,8 @@ def build_mjcf(spec: T.TaskSpec) -> str:
         f'    </body>' for ob in spec.obstacles)
     pad_pairs = []
     # A welded cube needs no friction grasp: without the pad–cube pairs the constraint solver sees
-    # the weld alone (plus obstacle contacts), converges in about one iteration instead of
-    # several, and an MJX step costs about half (measured, CPU). The fingers then rest on the
-    # cube's faces (FINGER_HOLD) instead of squeezing it.
+    # the weld alone (plus obstacle contacts) instead of two stiff sticking contacts. The fingers
+    # then rest on the cube's faces (FINGER_HOLD) instead of squeezing it.
     for other in () if spec.use_weld else ("object",):
         for pad in ("pad_l", "pad_r"):
             stiff = f' solref="{SOLREF_GRIP}" solimp="{SOLIMP_GRIP}"' if spec.held else ""
