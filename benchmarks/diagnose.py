@@ -4,6 +4,7 @@
     python benchmarks/diagnose.py episodes --task DynamicLiftedObstacles \\
         --checkpoint runs/hgg-cpu/lifted-hgg-eta-1 --episodes 48 --seed 5     # MPC-HGG failures, collisions
     python benchmarks/diagnose.py flag-misses --task DynamicMixedObstacles --n 300
+    python benchmarks/diagnose.py contacts [--mjx-check]   # touching contacts against the MJX cap
 
 ``crossing``: carry Lifted's held cube over the bar at the top of the workspace for each z limit
 (moving obstacles parked away, C MuJoCo): control steps with a bar contact.
@@ -15,6 +16,11 @@ the cube got from the grip (``--finger planner`` passes that command on, the pap
 evaluation's default 'closed' holds the grasp).
 ``flag-misses``: random MPC problems where IPOPT is feasible and the JAX solve's flag is not: max
 slack, exact violation, side and cost gap, per iteration count.
+``contacts``: random full-speed driving into the moving obstacles (C MuJoCo, a new random target
+every 10 control steps; Rect and Lifted open the fingers in 10 % of the steps): per substep, how many
+condim-3 contacts (all but the finger pads') touch at once, against ``TaskSpec.max_contacts``.
+``--mjx-check``: the same random-action MJX rollout of ``--check-task`` with the cap and without,
+and the largest difference of their observations.
 """
 
 from __future__ import annotations
@@ -91,6 +97,67 @@ def flag_misses(args):
                   f"same side {bool(st['same_side'][k])}")
 
 
+def contacts(args):
+    import jax.numpy as jnp
+    import mujoco
+
+    from mpchgg_jax.envs import scene
+    from mpchgg_jax.envs.obstacles import obstacle_state, sample_obstacle_params
+    from mpchgg_jax.envs.tasks import get_task
+    where = jax.jit(lambda p, t: obstacle_state(p, t)[0])
+    for name in args.tasks if args.episodes > 0 else ():
+        spec = get_task(name)
+        m = scene.build_model(spec)
+        d = mujoco.MjData(m)
+        rng = np.random.default_rng(args.seed)
+        mocap = [m.body(o.name).mocapid[0] for o in spec.obstacles]
+        jo = m.joint("object").qposadr[0]
+        closed = scene.closed_finger_target(spec)
+        counts = []
+        for ep in range(args.episodes):
+            mujoco.mj_resetData(m, d)
+            d.qpos[3:5] = scene.OBJECT_HALF
+            d.qpos[jo:jo + 3], d.qpos[jo + 3] = spec.object_start_position, 1.0
+            params = sample_obstacle_params(jax.random.PRNGKey(ep), spec)
+            mujoco.mj_forward(m, d)
+            g0 = np.asarray(spec.gripper_start)
+            for t in range(spec.episode_steps):
+                grip = d.site("grip").xpos.copy()
+                if t % 10 == 0:
+                    want = rng.uniform(spec.workspace_low, spec.workspace_high)
+                d.ctrl[:3] = np.clip(want, grip - spec.max_lead, grip + spec.max_lead) - g0
+                d.ctrl[3:] = closed if (spec.blocked_gripper or rng.random() < 0.9) else scene.FINGER_OPEN
+                for _ in range(spec.substeps):
+                    pos = np.asarray(where(params, jnp.float32(d.time)))
+                    for i, mid in enumerate(mocap):
+                        d.mocap_pos[mid] = pos[i]
+                    mujoco.mj_step(m, d)
+                    counts.append(sum(1 for c in d.contact[:d.ncon] if c.dim == 3))
+        c = np.asarray(counts)
+        print(f"{name}: touching condim-3 contacts per substep: max {c.max()}, 99.9th percentile "
+              f"{np.percentile(c, 99.9):.0f}, mean {c.mean():.2f}; above the MJX cap "
+              f"({spec.max_contacts}) in {np.mean(c > spec.max_contacts):.4%} of {c.size} substeps", flush=True)
+    if args.mjx_check:
+        import mpchgg_jax as M
+        obs = {}
+        for cap in (None, -1):
+            env = M.make_env(args.check_task, physics="mjx", mjx_max_contacts=cap)
+
+            def roll(key, env=env):
+                def body(s, k):
+                    a = jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0).at[3].set(-1.0)
+                    s = env.step(s, a)
+                    return s, (s.obs.observation, s.info.collision)
+                return jax.lax.scan(body, env.reset(key), jax.random.split(key, args.check_steps))[1]
+            obs[cap] = jax.tree.map(np.asarray, jax.jit(jax.vmap(roll))(
+                jax.random.split(jax.random.PRNGKey(0), args.check_envs)))
+        diff = np.abs(obs[None][0] - obs[-1][0])
+        print(f"{args.check_task}, MJX, {args.check_envs} envs x {args.check_steps} control steps of random actions "
+              f"(fingers closed): collision steps {obs[None][1].mean():.3f} capped / {obs[-1][1].mean():.3f} "
+              f"uncapped, largest difference of grip and object positions {diff[..., :6].max():.2e} m, of any "
+              f"observation entry {diff.max():.2e}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -110,8 +177,17 @@ def main():
     f.add_argument("--n", type=int, default=300)
     f.add_argument("--seed", type=int, default=7)
     f.add_argument("--iterations", nargs="+", default=["4x4", "6x4"])
+    k = sub.add_parser("contacts")
+    k.add_argument("--tasks", nargs="+", default=["DynamicSquareObstacles", "DynamicMixedObstacles",
+                                                   "DynamicRectObstacles", "DynamicLiftedObstacles"])
+    k.add_argument("--episodes", type=int, default=40)
+    k.add_argument("--seed", type=int, default=1)
+    k.add_argument("--mjx-check", action="store_true")
+    k.add_argument("--check-task", default="DynamicRectObstacles")
+    k.add_argument("--check-envs", type=int, default=16)
+    k.add_argument("--check-steps", type=int, default=25)
     args = ap.parse_args()
-    {"crossing": crossing, "episodes": episodes, "flag-misses": flag_misses}[args.what](args)
+    {"crossing": crossing, "episodes": episodes, "flag-misses": flag_misses, "contacts": contacts}[args.what](args)
 
 
 if __name__ == "__main__":

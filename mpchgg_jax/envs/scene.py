@@ -10,8 +10,9 @@ Physics choices (why):
   it; otherwise friction does: stiff position-controlled fingers closing to 6 mm inside the cube
   (about 180 N per pad), pad friction 2, torsional friction (condim 4) and elliptic cones keep the
   creep of the friction grasp to about 5 mm over 50 full-speed steps (tested). A welded cube has
-  no pad–cube contacts at all (the fingers rest on its faces): the weld alone holds it, and an
-  MJX step of Square took 44 % less time on the CPU (before the contact cap below). impratio > 1 made
+  no pad–cube contacts at all (the fingers rest on its faces): the weld alone holds it, and the
+  solver no longer iterates on two stiff sticking contacts (with the cap below, Square's MJX env
+  ran 4× faster on the CPU: benchmarks/RESULTS.md). impratio > 1 made
   the pad contacts unstable at 2 ms; a light finger (no armature) let the pads tunnel.
 - Obstacles are mocap bodies, their poses written every substep. Contacts see them as moving
   walls without a velocity, which is what a kinematic obstacle is to the cube.
@@ -22,8 +23,8 @@ Physics choices (why):
 - MJX carries every candidate contact through the constraint solver, touching or not; with the
   obstacles' 4-point box manifolds that is 44–68 contacts, of which a few touch. The MJX model
   keeps the ``TaskSpec.max_contacts`` most penetrating per contact dimension (MJX's
-  ``max_contact_points``; C MuJoCo ignores it): on the CPU the MJX step of Rect took a third of
-  the time with trajectories equal to 1e-5 m.
+  ``max_contact_points``; C MuJoCo ignores it). How often it binds, and a capped rollout against an
+  uncapped one: ``python benchmarks/diagnose.py contacts --mjx-check``.
 """
 
 from __future__ import annotations

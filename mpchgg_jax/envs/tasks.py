@@ -133,7 +133,8 @@ class TaskSpec:
     all without. In random full-speed driving into the moving obstacles (C MuJoCo, 40 episodes
     per task) at most 17 / 16 / 17 / 19 of the condim-3 contacts (all but the finger pads')
     touched at once on Square / Mixed / Rect / Lifted, 16 at the 99.9th percentile: the cap drops
-    a contact only in the heaviest collisions, and then the shallowest. C MuJoCo ignores it."""
+    a contact only in the heaviest collisions, and then the shallowest (``benchmarks/diagnose.py
+    contacts``). C MuJoCo ignores it."""
     # MPC defaults (SPEC §6).
     mpc_w_pos: float = 10.0
     """MPC weight on ‖p − sub-goal‖²."""
