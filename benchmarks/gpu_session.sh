@@ -13,7 +13,8 @@
 # one long stage per call, and chain the next call at once while the machine is warm (it is let go
 # after 30 s idle).
 #
-# Stages: mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+# Stages: pallas_check[:S] (run it first: the MPC's GPU linear solver, with a fallback for later stages),
+#         mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S[:flags]], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
 #         env_throughput[:S[:tasks[:caps]]] (B = 256; caps default,-1: the MJX contact cap against none),
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
@@ -46,8 +47,25 @@ for spec in "$@"; do
   IFS=: read -r stage a b <<<"$spec"
   case $stage in
     mpc_parts)
-      run_stage "$spec" "${a:-120}" python3 benchmarks/mpc_parts.py --batches 1,256,4096,16384 \
-        --json "$OUT/mpc_parts_gpu.json" ;;
+      IFS=: read -r _ limit flags <<<"$spec"
+      run_stage "$spec" "${limit:-120}" python3 benchmarks/mpc_parts.py --batches 1,256,4096,16384 \
+        --linear-solvers library,pallas --json "$OUT/mpc_parts_gpu.json" ${flags//,/ } ;;
+    pallas_check)
+      # The Pallas Newton-system kernel against the library route; if it fails here, every later
+      # stage in this call uses the library route ('auto' reads MPCHGG_JAX_LINEAR_SOLVER).
+      run_stage "$spec" "${a:-120}" python3 -c "
+import jax, jax.numpy as jnp, numpy as np
+from mpchgg_jax.mpc.linsolve import spd_solve
+r = np.random.default_rng(0)
+for n in (16, 24):
+    m = r.normal(size=(4096, 2, n, n)); a = jnp.asarray(m @ m.transpose(0, 1, 3, 2) + n * np.eye(n), jnp.float32)
+    b = jnp.asarray(r.normal(size=(4096, 2, n)), jnp.float32)
+    x1, x2 = spd_solve(a, b, 'library'), spd_solve(a, b, 'pallas')
+    err = float(jnp.max(jnp.abs(x1 - x2)) / jnp.max(jnp.abs(x1)))
+    print('pallas_check n', n, 'max rel diff', err); assert err < 1e-4
+print('PALLAS_OK')"
+      grep -q PALLAS_OK "$LOG" || { echo "pallas_check failed: the library route for the rest" >>"$LOG";
+        export MPCHGG_JAX_LINEAR_SOLVER=library; } ;;
     mpc_latency)
       IFS=: read -r _ limit flags <<<"$spec"
       n=$((n + 1))

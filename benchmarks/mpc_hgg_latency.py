@@ -27,6 +27,7 @@ import numpy as np
 from mpchgg_jax import policies as P
 from mpchgg_jax.envs.tasks import PAPER_TASKS
 from mpchgg_jax.report import PAPER_CLAIM_LATENCY_MS
+from mpchgg_jax.runtime import pin_to_cpu_core
 
 
 def _planner(args, task, obs_size):
@@ -87,13 +88,22 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--hidden", default="256,256,256", help="random planner widths (the paper's size)")
     ap.add_argument("--physics", default="auto", choices=("auto", "mjx", "native"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cpu-core", type=int, default=None,
+                    help="pin the process to this CPU core before JAX starts (batch-1 latency without cross-core wake-ups; see mpchgg_jax.runtime)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.cpu_core is not None:
+        try:
+            pin_to_cpu_core(args.cpu_core)
+        except (ValueError, NotImplementedError) as e:
+            ap.error(str(e))
     meta = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
-            "mujoco": mujoco.__version__, "python": platform.python_version(), "machine": platform.machine()}
+            "mujoco": mujoco.__version__, "python": platform.python_version(), "machine": platform.machine(),
+            "cpu_core": args.cpu_core}
     rows = []
     print(f"device {meta['device']} ({meta['backend']}), jax {meta['jax']}, mujoco {meta['mujoco']}; "
-          f"paper: < {PAPER_CLAIM_LATENCY_MS} ms per timestep")
+          f"paper: < {PAPER_CLAIM_LATENCY_MS} ms per timestep; "
+          f"{'pinned to core %d' % args.cpu_core if args.cpu_core is not None else 'not pinned'}")
     print(f"{'task':24s} {'what':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'p99/3ms':>8s} {'batch':>6s} {'µs/env':>9s}",
           flush=True)
 

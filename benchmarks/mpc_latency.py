@@ -28,6 +28,7 @@ from mpchgg_jax.envs.obstacles import sample_obstacle_params
 from mpchgg_jax.mpc import MPCConfig, init_state, prediction, solve, step
 from mpchgg_jax.policies import actor_summary, default_actor_config
 from mpchgg_jax.mpc.scenarios import random_scenarios
+from mpchgg_jax.runtime import pin_to_cpu_core
 
 PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
 TARGET_STEP_MS = 0.3  # issue 4: actor step at batch 1 on the CPU
@@ -69,7 +70,9 @@ def _env(args, mpc: MPCConfig) -> dict:
     return {"jax": jax.__version__, "mujoco": mj, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
             "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "task": args.task,
             "horizon": mpc.horizon, "outer": mpc.outer_iterations, "inner": mpc.inner_iterations,
-            "line_search_steps": mpc.line_search_steps, "gradient": mpc.gradient, "unroll": mpc.unroll}
+            "line_search_steps": mpc.line_search_steps, "gradient": mpc.gradient, "unroll": mpc.unroll,
+            "linear_solver": mpc.linear_solver,
+            "cpu_core": args.cpu_core}
 
 
 def main():
@@ -80,14 +83,23 @@ def main():
     ap.add_argument("--inner", type=int, default=None, help="inner iterations")
     ap.add_argument("--line-search", type=int, default=None, help="line-search steps")
     ap.add_argument("--horizon", type=int, default=8)
+    ap.add_argument("--linear-solver", default="auto", choices=("auto", "library", "pallas"),
+                    help="MPCConfig.linear_solver (auto: the Pallas kernel on a GPU, LAPACK on the CPU)")
     ap.add_argument("--repeats", type=int, default=20, help="batch-1 JAX calls per problem")
     ap.add_argument("--ipopt", type=int, default=50, help="problems timed at batch 1 (IPOPT and JAX)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
+    ap.add_argument("--cpu-core", type=int, default=None,
+                    help="pin the process to this CPU core before JAX starts (batch-1 latency without cross-core wake-ups; see mpchgg_jax.runtime)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.cpu_core is not None:
+        try:
+            pin_to_cpu_core(args.cpu_core)
+        except (ValueError, NotImplementedError) as e:
+            ap.error(str(e))
 
     spec = get_task(args.task)
-    kw = {"horizon": args.horizon}
+    kw = {"horizon": args.horizon, "linear_solver": args.linear_solver}
     for name, val in (("outer_iterations", args.outer), ("inner_iterations", args.inner),
                       ("line_search_steps", args.line_search)):
         if val:
@@ -186,7 +198,8 @@ def main():
         r.update(env)
     print(f"device {env['device']} ({env['backend']}), jax {env['jax']}, {args.task}, H={mpc.horizon}, "
           f"{mpc.outer_iterations}x{mpc.inner_iterations} iterations, gradient={mpc.gradient}, "
-          f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}")
+          f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}, "
+          f"{'pinned to core %d' % args.cpu_core if args.cpu_core is not None else 'not pinned'}")
     print(f"{'what':17s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'cpu ms':>8s} {'solves/s':>10s} "
           f"{'compile s':>9s}  reference")
     for r in rows:

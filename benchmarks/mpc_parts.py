@@ -3,7 +3,8 @@
 Times, at each batch size, the whole solve and the pieces one projected Gauss–Newton step is made
 of, each jitted and vmapped alone on the same random problems: the closed-form gradient and
 Hessians (``_gn_parts``), the two Cholesky solves (``_cho_solve`` on the (2, n, n) systems), and
-the batched merit of the line-search candidates (rollout + merit). ``steps × (parts)`` next to the
+the batched merit of the line-search candidates (rollout + merit), for each linear solver asked for
+(``--linear-solvers library,pallas``: the solver library's Cholesky against the Pallas kernel). ``steps × (parts)`` next to the
 whole solve says which piece to work on. Host-synchronised medians; compile time apart.
 
     python benchmarks/mpc_parts.py [--task DynamicSquareObstacles] [--batches 1,256,4096] [--json PATH]
@@ -48,18 +49,22 @@ def main():
     ap.add_argument("--task", default="DynamicSquareObstacles")
     ap.add_argument("--batches", default="1,256,4096")
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--linear-solvers", default="auto",
+                    help="comma-separated MPCConfig.linear_solver values to time, e.g. library,pallas")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     spec = get_task(args.task)
-    config = MPCConfig.from_task(spec, horizon=8)
-    k = S._Consts(config, jnp.float32)
-    steps = config.outer_iterations * config.inner_iterations
+    solvers = args.linear_solvers.split(",")
+    base = MPCConfig.from_task(spec, horizon=8)
+    k = S._Consts(base, jnp.float32)
+    steps = base.outer_iterations * base.inner_iterations
     rows = []
-    print(f"device {jax.devices()[0]}, jax {jax.__version__}, {args.task}, H={config.horizon}, "
-          f"{config.outer_iterations}x{config.inner_iterations} = {steps} Newton steps")
-    print(f"{'batch':>6} {'solve ms':>9} {'gn_parts':>9} {'cholesky':>9} {'merit':>9} {'newton step':>11} "
+    print(f"device {jax.devices()[0]}, jax {jax.__version__}, {args.task}, H={base.horizon}, "
+          f"{base.outer_iterations}x{base.inner_iterations} = {steps} Newton steps")
+    print(f"{'linear solver':>13} {'batch':>6} {'solve ms':>9} {'gn_parts':>9} {'cholesky':>9} {'merit':>9} {'newton step':>11} "
           f"{'steps x step':>12}  (ms, medians)")
-    for b in [int(x) for x in args.batches.split(",")]:
+    for solver_name, b in [(m, int(x)) for m in solvers for x in args.batches.split(",")]:
+        config = base.replace(linear_solver=solver_name)
         sc = random_scenarios(jax.random.key(0), spec, config, b)
         data = _data(sc, config)
         d = 2 if config.planar else 3
@@ -75,7 +80,8 @@ def main():
         parts = jax.jit(jax.vmap(lambda u, lam, rho, dd: S._gn_parts(u, *pv(u, dd), lam, rho, dd, config, k)))
         t_parts, _ = _median_ms(parts, (u, lam, rho, data), args.repeats)
         grad, hess, hd = parts(u, lam, rho, data)
-        chol = jax.jit(jax.vmap(lambda a, g, dg: S._cho_solve(a, jnp.broadcast_to(g.ravel(), dg.shape), dg)))
+        chol = jax.jit(jax.vmap(lambda a, g, dg: S._cho_solve(a, jnp.broadcast_to(g.ravel(), dg.shape), dg,
+                                                                 config.linear_solver)))
         t_chol, _ = _median_ms(chol, (hess, grad, hd), args.repeats)
         n_cand = 1 + 3 * config.line_search_steps
         cands = jnp.zeros((b, n_cand, config.horizon, d), jnp.float32)
@@ -83,11 +89,11 @@ def main():
         t_merit, _ = _median_ms(merit, (cands, lam, rho, data), args.repeats)
         newton = jax.jit(jax.vmap(lambda u, lam, rho, dd: S._newton_step(u, *pv(u, dd), lam, rho, dd, config, k)[0]))
         t_newton, _ = _median_ms(newton, (u, lam, rho, data), args.repeats)
-        row = {"batch": b, "solve_ms": t_solve, "solve_compile_s": c_solve, "gn_parts_ms": t_parts,
+        row = {"linear_solver": solver_name, "batch": b, "solve_ms": t_solve, "solve_compile_s": c_solve, "gn_parts_ms": t_parts,
                "cholesky_ms": t_chol, "merit_ms": t_merit, "newton_step_ms": t_newton,
                "steps": steps, "steps_x_newton_ms": steps * t_newton}
         rows.append(row)
-        print(f"{b:>6} {t_solve:>9.3f} {t_parts:>9.3f} {t_chol:>9.3f} {t_merit:>9.3f} {t_newton:>11.3f} "
+        print(f"{solver_name:>13} {b:>6} {t_solve:>9.3f} {t_parts:>9.3f} {t_chol:>9.3f} {t_merit:>9.3f} {t_newton:>11.3f} "
               f"{steps * t_newton:>12.3f}")
     print("Each piece alone pays its own launch and transfer; the solve fuses them inside one loop, so "
           "the columns are shares to compare, not a sum.")

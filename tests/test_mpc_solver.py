@@ -31,7 +31,7 @@ def single_solver(config: MPCConfig):
 @pytest.mark.parametrize("field,value", [("horizon", 0), ("horizon", -3), ("dt", 0.0), ("dt", -0.01),
                                          ("a_max", -1.0), ("w_pos", -1.0), ("w_slack", 0.0),
                                          ("outer_iterations", 0), ("alpha", float("nan")),
-                                         ("gradient", "adjoint")])
+                                         ("gradient", "adjoint"), ("linear_solver", "lu")])
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=str(value) if value == value else "nan"):
         MPCConfig(**{field: value})

@@ -100,6 +100,11 @@ class MPCConfig:
     """Unroll the fixed-count iteration loops into straight-line code (compiles more slowly; on the
     CPU measured no faster at batch 1 beyond ~2 iterations, since every unrolled step gets its own
     kernels)."""
+    linear_solver: Literal["auto", "library", "pallas"] = "auto"
+    """How each Newton system is solved (:mod:`mpchgg_jax.mpc.linsolve`): 'library' (the solver
+    library's Cholesky and triangular solves: LAPACK on the CPU), 'pallas' (one written-out Cholesky
+    kernel for the whole batch; the GPU's fast route, interpreted and slow elsewhere), 'auto'
+    (Pallas on a GPU, the library otherwise)."""
     gradient: Literal["implicit", "unrolled"] = "implicit"
     """How reverse mode differentiates the solve: 'implicit' (implicit function theorem at the
     returned plan: one linear solve, the sensitivity of the optimum) or 'unrolled' (through every
@@ -125,6 +130,8 @@ class MPCConfig:
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{f} must be an integer >= 1, got {v!r}")
+        if self.linear_solver not in ("auto", "library", "pallas"):
+            raise ValueError(f"linear_solver must be 'auto', 'library' or 'pallas', got {self.linear_solver!r}")
         if self.gradient not in ("implicit", "unrolled"):
             raise ValueError(f"gradient must be 'implicit' or 'unrolled', got {self.gradient!r}")
         shapes = tuple(self.shapes)

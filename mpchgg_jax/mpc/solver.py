@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mpchgg_jax.mpc import model, problem
+from mpchgg_jax.mpc import linsolve, model, problem
 from mpchgg_jax.mpc.config import CostWeights, MPCConfig
 
 _FAR = 1.0e3
@@ -186,14 +186,10 @@ def _merit_u(u, lam, rho, data, config, k):
     return _merit(u, p, v, lam, rho, data, config, k)
 
 
-def _cho_solve(a, b, diag):
+def _cho_solve(a, b, diag, method):
     """Solve SPD a x = b for a stack (…, n, n) with known diagonal, Jacobi-scaled first."""
     s = jax.lax.rsqrt(diag)
-    a_s = a * s[..., :, None] * s[..., None, :]
-    c = jax.lax.linalg.cholesky(a_s, symmetrize_input=False)
-    y = jax.lax.linalg.triangular_solve(c, (s * b)[..., :, None], left_side=True, lower=True)
-    x = jax.lax.linalg.triangular_solve(c, y, left_side=True, lower=True, transpose_a=True)
-    return s * x[..., 0]
+    return s * linsolve.spd_solve(a * s[..., :, None] * s[..., None, :], s * b, method)
 
 
 def _gn_parts(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
@@ -261,7 +257,8 @@ def _newton_step(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
     eye = np.eye(n)
     red_diag = (1.0 - free) + free * ((1.0 + config.damping) * hd + 1e-9)  # (2, n)
     reduced = hess * (free[:, None] * free[None, :]) * (1.0 - eye) + red_diag[:, :, None] * eye
-    step = -_cho_solve(reduced, jnp.broadcast_to(free * g, (2, n)), red_diag) - (1.0 - free) * g / diag
+    step = (-_cho_solve(reduced, jnp.broadcast_to(free * g, (2, n)), red_diag, config.linear_solver)
+            - (1.0 - free) * g / diag)
     step = jnp.where(jnp.isfinite(step), step, -g / diag)
     dirs = jnp.concatenate([step, (-g / hd[1])[None]])  # (3, n)
     lengths = np.asarray([2.0 ** -i for i in range(config.line_search_steps)])

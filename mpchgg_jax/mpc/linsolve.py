@@ -1,0 +1,159 @@
+"""Small symmetric positive-definite solves for the Newton systems of the MPC solver.
+
+The solver's Newton systems are tiny (n = 16 planar, 24 in 3-D) and batched. The library route —
+``lax.linalg.cholesky`` then two triangular solves — is one solver-library call each: cheap on the
+CPU (LAPACK), but on the GPU the batched Cholesky call alone costs ~0.2 ms whatever the batch up to
+4,096, and the solve makes 16 of them (``benchmarks/RESULTS.md``, "Where the GPU's batched MPC solve
+spends its time").
+
+``spd_solve(..., method="pallas")`` does the whole solve in one Pallas kernel instead: the matrices
+are laid out entry-major (``(n·n, m)``, one column per system), each lane of a block of 128 systems
+runs a Cholesky written out for the fixed n in registers, then both substitutions. No pivoting is
+needed (SPD); a matrix that is not positive definite gives NaN, as the library route does.
+
+Differentiable (reverse mode: ``x = A⁻¹b`` gives ``b̄ = A⁻¹x̄``, ``Ā = −b̄ xᵀ``, through the same
+kernel) and batched by ``vmap`` without Pallas' per-element grid: a vmapped call is one call on the
+stacked systems. ``interpret=True`` runs the kernel on any backend (the CPU tests use it).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from functools import partial
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+Method = Literal["auto", "library", "pallas"]
+_BLOCK = 128  # systems per Pallas program (one per lane of four warps)
+ENV_VAR = "MPCHGG_JAX_LINEAR_SOLVER"
+
+
+def resolve_method(method: Method) -> Literal["library", "pallas"]:
+    """'auto' → 'pallas' on a GPU (the default backend at trace time), else 'library'. The
+    environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library' or 'pallas'), where set, decides
+    what 'auto' means: the way out on a GPU whose Pallas/Triton cannot compile the kernel."""
+    if method not in ("auto", "library", "pallas"):
+        raise ValueError(f"linear solver must be 'auto', 'library' or 'pallas', got {method!r}")
+    if method == "auto":
+        forced = os.environ.get(ENV_VAR, "")
+        if forced:
+            if forced not in ("library", "pallas"):
+                raise ValueError(f"{ENV_VAR} must be 'library' or 'pallas', got {forced!r}")
+            return forced
+        return "pallas" if jax.default_backend() == "gpu" else "library"
+    return method
+
+
+def spd_solve(a: jax.Array, b: jax.Array, method: Method = "auto", interpret: bool | None = None) -> jax.Array:
+    """Solve ``a x = b`` for a stack of SPD matrices ``a (…, n, n)`` and right-hand sides ``b (…, n)``.
+
+    Only the lower triangle of ``a`` is read. Returns ``x (…, n)``; NaN where ``a`` is not positive
+    definite. ``interpret`` (Pallas route only) defaults to True off the GPU, where Pallas has no
+    compiler for this kernel: correct but slow, for tests.
+    """
+    if a.ndim < 2 or a.shape[-1] != a.shape[-2] or b.shape != a.shape[:-1]:
+        raise ValueError(f"need a (..., n, n) and b (..., n) with the same leading shape, got {a.shape} and {b.shape}")
+    if resolve_method(method) == "library":
+        c = jax.lax.linalg.cholesky(a, symmetrize_input=False)
+        y = jax.lax.linalg.triangular_solve(c, b[..., None], left_side=True, lower=True)
+        return jax.lax.linalg.triangular_solve(c, y, left_side=True, lower=True, transpose_a=True)[..., 0]
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    return _solver(bool(interpret))(a, b)
+
+
+# --- the Pallas route -------------------------------------------------------------------------
+
+def _kernel(a_ref, b_ref, x_ref, *, n: int):
+    """Each lane: Cholesky of its n×n matrix (entries in rows i·n + j), then L y = b, Lᵀ x = y."""
+    L = {}
+    inv = [None] * n
+    for j in range(n):
+        s = a_ref[j * n + j, :]
+        for k in range(j):
+            s = s - L[j, k] * L[j, k]
+        d = jnp.sqrt(s)
+        inv[j] = 1.0 / d
+        for i in range(j + 1, n):
+            t = a_ref[i * n + j, :]
+            for k in range(j):
+                t = t - L[i, k] * L[j, k]
+            L[i, j] = t * inv[j]
+    y = []
+    for i in range(n):
+        s = b_ref[i, :]
+        for k in range(i):
+            s = s - L[i, k] * y[k]
+        y.append(s * inv[i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k, i] * x[k]
+        x[i] = s * inv[i]
+        x_ref[i, :] = x[i]
+
+
+def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
+    """a2 (m, n, n), b2 (m, n) → x (m, n) through the kernel."""
+    from jax.experimental import pallas as pl
+
+    m, n = b2.shape
+    mp = -(-m // _BLOCK) * _BLOCK
+    rows = 1 << (n * n - 1).bit_length()  # Triton blocks want power-of-two sizes
+    eye = jnp.eye(n, dtype=a2.dtype).reshape(n * n, 1)
+    at = a2.reshape(m, n * n).T  # (n·n, m): one column per system
+    at = jnp.concatenate([at, jnp.broadcast_to(eye, (n * n, mp - m))], axis=1)  # padding: identities
+    at = jnp.pad(at, ((0, rows - n * n), (0, 0)))
+    bt = jnp.pad(b2.T, ((0, 0), (0, mp - m)))
+    xt = pl.pallas_call(
+        partial(_kernel, n=n),
+        out_shape=jax.ShapeDtypeStruct((n, mp), a2.dtype),
+        grid=(mp // _BLOCK,),
+        in_specs=[pl.BlockSpec((rows, _BLOCK), lambda i: (0, i)), pl.BlockSpec((n, _BLOCK), lambda i: (0, i))],
+        out_specs=pl.BlockSpec((n, _BLOCK), lambda i: (0, i)),
+        interpret=interpret,
+        name="spd_solve",
+    )(at, bt)
+    return xt[:, :m].T
+
+
+@functools.lru_cache(maxsize=None)
+def _solver(interpret: bool):
+    """The differentiable, vmappable Pallas solve (one per ``interpret`` setting)."""
+
+    @jax.custom_batching.custom_vmap
+    def batched(a, b):
+        shape = b.shape
+        return _pallas_call(a.reshape((-1,) + a.shape[-2:]), b.reshape(-1, shape[-1]), interpret).reshape(shape)
+
+    @batched.def_vmap
+    def batched_vmap(axis_size, in_batched, a, b):
+        # vmap stacks the systems and makes one call, instead of Pallas' grid axis per element.
+        a_b, b_b = in_batched
+        a = a if a_b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+        b = b if b_b else jnp.broadcast_to(b, (axis_size,) + b.shape)
+        return batched(a, b), True
+
+    @jax.custom_vjp
+    def solve(a, b):
+        return batched(a, b)
+
+    def fwd(a, b):
+        x = batched(a, b)
+        return x, (a, x)
+
+    def bwd(res, x_bar):
+        a, x = res
+        b_bar = solve(a, x_bar)  # a stands for the symmetric matrix of its lower triangle
+        # x depends on the lower triangle only: the gradient of the symmetric completion, folded
+        # there (its symmetric part, all a symmetric perturbation sees, is the library route's).
+        m = -b_bar[..., :, None] * x[..., None, :]
+        m2 = m + jnp.swapaxes(m, -1, -2)
+        return jnp.tril(m2) - 0.5 * jnp.eye(a.shape[-1], dtype=a.dtype) * m2, b_bar
+
+    solve.defvjp(fwd, bwd)
+    return solve
