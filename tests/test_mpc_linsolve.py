@@ -117,3 +117,14 @@ def test_mpc_solve_through_pallas_matches_library():
     assert np.median(rel) < 1e-3, rel
     assert np.all(np.isfinite(np.asarray(out["pallas"].inputs)))
     assert np.sum(np.asarray(out["pallas"].feasible) != np.asarray(out["library"].feasible)) <= 2
+
+
+def test_vmap_makes_one_kernel_call_on_the_stacked_systems():
+    """vmap must stack the systems into one Pallas call (its own batching rule would instead add a
+    grid axis per vmapped element, each padded to a block of 128 systems)."""
+    a, b = _spd(np.random.default_rng(2), (300, 2), 4)
+    f = jax.vmap(jax.vmap(lambda a, b: spd_solve(a, b, "pallas")))
+    text = str(jax.make_jaxpr(f)(a, b))
+    assert text.count("pallas_call") == 1, text
+    # 600 systems → 5 blocks of 128 lanes in one grid
+    assert "grid=(5,)" in text, text

@@ -103,22 +103,23 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
 
     m, n = b2.shape
     mp = -(-m // _BLOCK) * _BLOCK
-    rows = 1 << (n * n - 1).bit_length()  # Triton blocks want power-of-two sizes
+    pow2 = lambda k: 1 << (k - 1).bit_length()  # noqa: E731  (Triton blocks want power-of-two sizes)
+    rows, rows_b = pow2(n * n), pow2(n)
     eye = jnp.eye(n, dtype=a2.dtype).reshape(n * n, 1)
     at = a2.reshape(m, n * n).T  # (n·n, m): one column per system
     at = jnp.concatenate([at, jnp.broadcast_to(eye, (n * n, mp - m))], axis=1)  # padding: identities
     at = jnp.pad(at, ((0, rows - n * n), (0, 0)))
-    bt = jnp.pad(b2.T, ((0, 0), (0, mp - m)))
+    bt = jnp.pad(b2.T, ((0, rows_b - n), (0, mp - m)))
     xt = pl.pallas_call(
         partial(_kernel, n=n),
-        out_shape=jax.ShapeDtypeStruct((n, mp), a2.dtype),
+        out_shape=jax.ShapeDtypeStruct((rows_b, mp), a2.dtype),
         grid=(mp // _BLOCK,),
-        in_specs=[pl.BlockSpec((rows, _BLOCK), lambda i: (0, i)), pl.BlockSpec((n, _BLOCK), lambda i: (0, i))],
-        out_specs=pl.BlockSpec((n, _BLOCK), lambda i: (0, i)),
+        in_specs=[pl.BlockSpec((rows, _BLOCK), lambda i: (0, i)), pl.BlockSpec((rows_b, _BLOCK), lambda i: (0, i))],
+        out_specs=pl.BlockSpec((rows_b, _BLOCK), lambda i: (0, i)),
         interpret=interpret,
         name="spd_solve",
     )(at, bt)
-    return xt[:, :m].T
+    return xt[:n, :m].T
 
 
 @functools.lru_cache(maxsize=None)
