@@ -23,7 +23,6 @@ returns an :class:`EpisodeRecord` (per-step flags, paths, sub-goals, plans, pred
 
 from __future__ import annotations
 
-import functools
 import json
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -90,6 +89,35 @@ Planner = Callable[[jax.Array, jax.Array], jax.Array]
 
 
 @struct.dataclass
+class ParametricPlanner:
+    """A planner whose weights are data: ``planner(obs, goal) = apply(params, obs, goal)``.
+
+    :func:`load_planner` and :func:`random_planner` return one. The policies and
+    :func:`make_episode_runner` then pass ``params`` into the compiled program as an argument
+    instead of baking the weights in as constants. The program is then the same for every
+    checkpoint of one architecture: one compile serves them all, and JAX's persistent cache hits
+    across planners and runs. A plain callable still works; its weights stay constants.
+    """
+
+    params: Any
+    apply: Callable[[Any, jax.Array, jax.Array], jax.Array] = struct.field(pytree_node=False)
+
+    def __call__(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        return self.apply(self.params, obs, goal)
+
+
+def _planner_params(planner) -> Any:
+    return planner.params if isinstance(planner, ParametricPlanner) else None
+
+
+def _act(planner, params, obs, goal):
+    """The planner's action with ``params`` (the runner's argument) where it takes them."""
+    if params is None or not isinstance(planner, ParametricPlanner):
+        return planner(obs, goal)
+    return planner.apply(params, obs, goal)
+
+
+@struct.dataclass
 class PolicyInfo:
     """What one policy step did (MPC fields are neutral for ``hgg``)."""
 
@@ -105,7 +133,8 @@ class PolicyInfo:
 
 
 class Policy(NamedTuple):
-    """An evaluated method: ``init() -> carry``, ``step(carry, env_state) -> (action, carry, info)``."""
+    """An evaluated method: ``init() -> carry``, ``step(carry, env_state[, params]) -> (action, carry,
+    info)``. ``params`` are the planner's weights (:class:`ParametricPlanner`; None: its own)."""
 
     method: str
     predictor: str
@@ -114,7 +143,8 @@ class Policy(NamedTuple):
     horizon: int  # H of the MPC (for the record shapes)
     actor_config: mpc.ActorConfig | None
     init: Callable[..., Any]  # init(options=None) -> carry of one env
-    step: Callable[[Any, Any], tuple[jax.Array, Any, PolicyInfo]]
+    step: Callable[..., tuple[jax.Array, Any, PolicyInfo]]
+    params: Any = None  # the planner's weights, passed to step by make_episode_runner (None: none)
 
 
 def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, *,
@@ -193,9 +223,9 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         def init(options=None):
             return jnp.zeros((), jnp.int32)
 
-        def step(carry, env_state):
+        def step(carry, env_state, params=None):
             obs, goal = env_state.obs.observation, env_state.obs.desired_goal
-            a = jnp.clip(planner(obs, goal), -1.0, 1.0).astype(jnp.float32)
+            a = jnp.clip(_act(planner, params, obs, goal), -1.0, 1.0).astype(jnp.float32)
             true = jnp.ones((), bool)
             info = PolicyInfo(rl_action=a, subgoal=obs[0:3] + spec.action_scale * a[:3], feasible=true,
                               fallback=~true, decelerate=~true, since_feasible=jnp.zeros((), jnp.int32),
@@ -204,19 +234,19 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
             return a, carry + 1, info
 
         return Policy(method=method, predictor=predictor, action_mode="delta", control_dt=float(control_dt),
-                      horizon=H, actor_config=None, init=init, step=step)
+                      horizon=H, actor_config=None, init=init, step=step, params=_planner_params(planner))
 
     def init(options=None):
         return mpc.init_state(actor_config)
 
-    def step(carry: mpc.ActorState, env_state):
+    def step(carry: mpc.ActorState, env_state, params=None):
         obs, goal = env_state.obs.observation, env_state.obs.desired_goal
         centers, half = predict_obstacles(env_state, actor_config.mpc, predictor)
         if method == "mpc":
             rl = jnp.zeros((4,), jnp.float32)
             action, carry, ai = mpc.mpc_only_step(carry, obs, goal, centers, half, actor_config)
         else:
-            rl = jnp.clip(planner(obs, goal), -1.0, 1.0).astype(jnp.float32)
+            rl = jnp.clip(_act(planner, params, obs, goal), -1.0, 1.0).astype(jnp.float32)
             action, carry, ai = mpc.step(carry, obs, goal, rl, centers, half, actor_config)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=carry.since_feasible,
@@ -224,7 +254,8 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
         return action, carry, info
 
     return Policy(method=method, predictor=predictor, action_mode="position", control_dt=float(control_dt),
-                  horizon=H, actor_config=actor_config, init=init, step=step)
+                  horizon=H, actor_config=actor_config, init=init, step=step,
+                  params=_planner_params(planner) if method == "mpc_hgg" else None)
 
 
 @struct.dataclass
@@ -264,7 +295,7 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
         mode = mpc_mode("mpc_hgg" if planner is not None else "mpc", "true") if mode is None else mode
         return FamilyCarry(actor=mpc.init_state(actor_config), mode=mode)
 
-    def step(carry: FamilyCarry, env_state):
+    def step(carry: FamilyCarry, env_state, params=None):
         obs, goal = env_state.obs.observation, env_state.obs.desired_goal
         mode = carry.mode
         c_true, h_true = predict_obstacles(env_state, actor_config.mpc, "true")
@@ -275,7 +306,8 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
             rl = jnp.zeros((4,), jnp.float32)
             use = jnp.zeros((), bool)
         else:
-            rl = jnp.where(mode.use_planner, jnp.clip(planner(obs, goal), -1.0, 1.0), 0.0).astype(jnp.float32)
+            rl = jnp.where(mode.use_planner, jnp.clip(_act(planner, params, obs, goal), -1.0, 1.0),
+                           0.0).astype(jnp.float32)
             use = mode.use_planner
         sub = jnp.where(use, subgoal_from_action(obs[0:3], goal, rl, actor_config), goal)
         finger = jnp.where(use, rl[3], 0.0).astype(jnp.float32)
@@ -286,7 +318,7 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
         return action, FamilyCarry(actor=actor, mode=mode), info
 
     return Policy(method="mpc_family", predictor="mode", action_mode="position", control_dt=float(control_dt),
-                  horizon=H, actor_config=actor_config, init=init, step=step)
+                  horizon=H, actor_config=actor_config, init=init, step=step, params=_planner_params(planner))
 
 
 # Environments on the same clock -------------------------------------------------------------
@@ -383,7 +415,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     physics = getattr(env, "physics", None)
     qpos = (lambda s: None) if physics is None else jax.vmap(lambda s: physics.qpos(s.data))
 
-    def rollout(episode_keys: jax.Array, options) -> EpisodeRecord:
+    def rollout(episode_keys: jax.Array, options, params) -> EpisodeRecord:
         """M episodes, one per key; ``options`` has a leading M axis (or is None)."""
         states = jax.vmap(env.reset)(episode_keys)
         if options is None:
@@ -393,7 +425,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
 
         def body(c, _):
             s, pc = c
-            action, pc, info = jax.vmap(policy.step)(pc, s)
+            action, pc, info = jax.vmap(lambda c, e: policy.step(c, e, params))(pc, s)
             s = jax.vmap(env.step)(s, action)
             rec = (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
                    s.obs.observation[:, 0:3], s.obs.achieved_goal,
@@ -414,28 +446,63 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
             qpos=None if qp is None else cat(qpos(states), qp))
 
-    def grouped(keys: jax.Array, options) -> EpisodeRecord:
+    def grouped(keys: jax.Array, options, params) -> EpisodeRecord:
         """len(keys) groups of E episodes; ``options`` stacked along the same leading axis (or None)."""
         g = keys.shape[0]
         episode_keys = jax.vmap(lambda k: jax.random.split(k, E))(keys).reshape(g * E)
         per_episode = None if options is None else jax.tree.map(lambda x: jnp.repeat(x, E, axis=0), options)
-        return jax.tree.map(lambda x: x.reshape((g, E) + x.shape[1:]), rollout(episode_keys, per_episode))
+        return jax.tree.map(lambda x: x.reshape((g, E) + x.shape[1:]), rollout(episode_keys, per_episode, params))
 
     if num_groups is None:
-        def run(key: jax.Array, options=None) -> EpisodeRecord:
+        def run(key: jax.Array, options=None, params=None) -> EpisodeRecord:
             one = None if options is None else jax.tree.map(lambda x: jnp.asarray(x)[None], options)
-            return jax.tree.map(lambda x: x[0], grouped(key[None], one))
+            return jax.tree.map(lambda x: x[0], grouped(key[None], one, params))
 
-        return jax.jit(run)
+        return EpisodeRunner(jax.jit(run), policy.params)
 
     G = int(num_groups)
 
-    def run_groups(keys: jax.Array, options=None) -> EpisodeRecord:
+    def run_groups(keys: jax.Array, options=None, params=None) -> EpisodeRecord:
         if keys.shape != (G,):
             raise ValueError(f"run_groups needs {G} keys, got shape {keys.shape}")
-        return grouped(keys, options)
+        return grouped(keys, options, params)
 
-    return jax.jit(run_groups)
+    return EpisodeRunner(jax.jit(run_groups), policy.params)
+
+
+class EpisodeRunner:
+    """What :func:`make_episode_runner` returns: ``run(key_or_keys, options=None) -> EpisodeRecord``.
+
+    The planner's weights (``policy.params``) go into the jitted program as an argument: the program
+    does not depend on which checkpoint is evaluated. ``params=`` on a call evaluates other weights
+    of the same architecture without recompiling. ``lower(...).compile()`` compiles ahead of time
+    like ``jax.jit``'s, and the compiled callable takes the same arguments.
+    """
+
+    def __init__(self, fn, params):
+        self._fn, self.params = fn, params
+
+    def __call__(self, keys: jax.Array, options=None, params=None) -> EpisodeRecord:
+        return self._fn(keys, options, self.params if params is None else params)
+
+    def lower(self, keys: jax.Array, options=None, params=None) -> "_LoweredRunner":
+        return _LoweredRunner(self._fn.lower(keys, options, self.params if params is None else params), self.params)
+
+
+class _LoweredRunner:
+    def __init__(self, lowered, params):
+        self._lowered, self._params = lowered, params
+
+    def as_text(self) -> str:
+        return self._lowered.as_text()
+
+    def compile(self) -> Callable[..., EpisodeRecord]:
+        compiled, default = self._lowered.compile(), self._params
+
+        def run(keys, options=None, params=None):
+            return compiled(keys, options, default if params is None else params)
+
+        return run
 
 
 # Planner checkpoints ------------------------------------------------------------------------
@@ -481,19 +548,19 @@ def load_planner(path: str | Path, task: str, observation_size: int):
         raise ValueError(f"checkpoint {directory} takes observations of size {info.get('observation_size')} "
                          f"(task {trained!r}), but {task!r} gives size {observation_size}")
     loaded = ckpt.load_policy(directory)
-    planner = functools.partial(loaded.ddpg.policy_action, loaded.policy)
-    return planner, loaded
+    return ParametricPlanner(params=loaded.policy, apply=loaded.ddpg.policy_action), loaded
 
 
-def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...] = (64, 64)) -> Planner:
+def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...] = (64, 64)) -> ParametricPlanner:
     """A randomly initialised planner (zero-mean normalisers), for tests and latency benchmarks."""
     from mpchgg_jax.agents.ddpg import make_ddpg  # noqa: PLC0415
     from mpchgg_jax.configs import DDPGConfig  # noqa: PLC0415
     ddpg = make_ddpg(DDPGConfig(hidden=tuple(hidden)), observation_size, 3, 4)
-    return functools.partial(ddpg.policy_action, ddpg.init(key).policy)
+    return ParametricPlanner(params=ddpg.init(key).policy, apply=ddpg.policy_action)
 
 
 __all__ = ["METHODS", "PREDICTORS", "Policy", "PolicyInfo", "EpisodeRecord", "MPCMode", "make_policy",
+           "ParametricPlanner", "EpisodeRunner",
            "make_mpc_family", "mpc_mode", "NO_PLAN_RULES", "make_eval_env",
            "make_episode_runner", "method_env_overrides", "load_planner", "random_planner", "default_actor_config",
            "predict_obstacles", "resolve_policy_dir", "checkpoint_task", "actor_summary", "ACTOR_DEFAULTS",

@@ -240,3 +240,27 @@ def test_mpc_hgg_on_the_native_env():
     r = jax.device_get(P.make_episode_runner(env, policy, 2, 40)(jax.random.key(0)))
     assert np.all(np.isfinite(r.action)) and not r.nonfinite.any()
     np.testing.assert_array_equal(r.feasible.astype(int) + r.fallback + r.decelerate, 1)
+
+
+def test_planner_weights_are_an_argument_of_the_runner(planner):
+    """A loaded planner's weights are data: runners for two checkpoints of one architecture lower to
+    the same program (so one compile, or the persistent cache, serves both), a runner evaluates other
+    weights through ``params=`` without recompiling, and the result is the planner's own."""
+    assert isinstance(planner, P.ParametricPlanner)
+    env = P.make_eval_env(TASK, "hgg")
+    other = P.ParametricPlanner(params=jax.tree.map(lambda x: x * 0.5 + 0.01, planner.params), apply=planner.apply)
+    run_a = P.make_episode_runner(env, P.make_policy("hgg", env.spec, planner=planner), E, 20)
+    run_b = P.make_episode_runner(env, P.make_policy("hgg", env.spec, planner=other), E, 20)
+    key = jax.random.key(11)
+    assert run_a.lower(key).as_text() == run_b.lower(key).as_text()
+    rec_b = jax.device_get(run_b(key))
+    rec_ab = jax.device_get(run_a(key, params=other.params))
+    np.testing.assert_allclose(rec_ab.action, rec_b.action, atol=1e-6)
+    assert run_a._fn._cache_size() == 1  # the second weights reused the first compile
+    # the same numbers as the planner called directly (its weights closed over as constants)
+    const = P.make_episode_runner(env, P.make_policy("hgg", env.spec, planner=lambda o, g: other(o, g)), E, 20)
+    np.testing.assert_allclose(jax.device_get(const(key)).action, rec_b.action, atol=1e-5)
+    assert not np.allclose(jax.device_get(run_a(key)).action, rec_b.action)  # and the weights matter
+    # the AOT path (as evaluate.py uses it) takes the same arguments
+    compiled = run_a.lower(key).compile()
+    np.testing.assert_allclose(jax.device_get(compiled(key, None, other.params)).action, rec_b.action, atol=1e-6)
