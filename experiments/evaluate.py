@@ -153,13 +153,71 @@ def _planners(args: Args, tasks: list[str]) -> dict:
     return planners
 
 
+def _groups(args: Args, task: str, planners: dict, actor_kw: dict, mpc_kw: dict):
+    """Yield one task's compile groups: (group, jobs, env, runner, per_call, cells, inputs, actor summary).
+
+    HGG runs alone at 25 Hz; the MPC methods share one compiled runner at 100 Hz (MPCMode as data).
+    Every (method, predictor, run) of a group is one group of episodes of a batched call.
+    """
+    import jax  # noqa: PLC0415
+
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+
+    groups = {"hgg": [("hgg", "true")] if "hgg" in args.methods else [],
+              "mpc": [(m, p) for m in ("mpc", "mpc_hgg") if m in args.methods for p in args.predictor]}
+    for group, jobs in groups.items():
+        if not jobs:
+            continue
+        env = P.make_eval_env(task, jobs[0][0], clock_s=args.clock_s, physics=args.physics)
+        summary = None
+        if group == "hgg":
+            policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
+        else:
+            try:
+                actor_config = P.default_actor_config(env.spec, env.spec.control_dt,
+                                                      actor_overrides=actor_kw, **mpc_kw)
+            except ValueError as e:
+                raise SystemExit(f"error: {e}") from e
+            summary = P.actor_summary(actor_config)
+            policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
+                                       actor_config=actor_config)
+        cells = [(j, r) for j in range(len(jobs)) for r in range(args.runs)]
+        per_call = min(len(cells), max(1, args.max_batch // args.episodes))
+        run = P.make_episode_runner(env, policy, args.episodes, num_groups=per_call)
+
+        def inputs(chunk, group=group, jobs=jobs, per_call=per_call):
+            chunk = chunk + [chunk[-1]] * (per_call - len(chunk))  # pad the last call (results dropped)
+            keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(args.seed), r) for _, r in chunk])
+            if group == "hgg":
+                return keys, None
+            modes = [P.mpc_mode(*jobs[j]) for j, _ in chunk]
+            return keys, jax.tree.map(lambda *xs: jax.numpy.stack(xs), *modes)
+
+        yield group, jobs, env, run, per_call, cells, inputs, summary
+
+
+def precompile(args: Args, planners: dict) -> dict[str, float]:
+    """Compile every group :func:`evaluate` will run, with these planners (e.g. untrained ones of the
+    checkpoints' architecture), and drop the results: with JAX's persistent cache on, the evaluation
+    of the real checkpoints then loads the programs instead of compiling them, since the planner's
+    weights are an argument, not part of the program. ``reproduce.py`` runs this during training.
+    Returns seconds per 'task/group'."""
+    actor_kw, mpc_kw = actor_overrides(args)
+    out = {}
+    for task in expand_tasks(args.tasks):
+        for group, _, _, run, per_call, cells, inputs, _ in _groups(args, task, planners, actor_kw, mpc_kw):
+            t0 = time.perf_counter()
+            run.lower(*inputs(cells[:per_call])).compile()
+            out[f"{task}/{group}"] = time.perf_counter() - t0
+    return out
+
+
 def evaluate(args: Args) -> tuple[dict, dict]:
     """Run the protocol; returns (results, episodes for the figures)."""
     import jax  # noqa: PLC0415
     import mujoco  # noqa: PLC0415
 
     from mpchgg_jax import evaluation as E  # noqa: PLC0415
-    from mpchgg_jax import policies as P  # noqa: PLC0415
     from mpchgg_jax import report as R  # noqa: PLC0415
 
     tasks = expand_tasks(args.tasks)
@@ -170,37 +228,10 @@ def evaluate(args: Args) -> tuple[dict, dict]:
     for task in tasks:
         t_task = time.perf_counter()
         figure_rec = None
-        # HGG runs alone at 25 Hz; the MPC methods share one compiled runner at 100 Hz (MPCMode as data).
-        # Every (method, predictor, run) of a group is one group of episodes of a batched call.
-        groups = {"hgg": [("hgg", "true")] if "hgg" in args.methods else [],
-                  "mpc": [(m, p) for m in ("mpc", "mpc_hgg") if m in args.methods for p in args.predictor]}
-        for group, jobs in groups.items():
-            if not jobs:
-                continue
-            env = P.make_eval_env(task, jobs[0][0], clock_s=args.clock_s, physics=args.physics)
-            if group == "hgg":
-                policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
-            else:
-                try:
-                    actor_config = P.default_actor_config(env.spec, env.spec.control_dt,
-                                                          actor_overrides=actor_kw, **mpc_kw)
-                except ValueError as e:
-                    raise SystemExit(f"error: {e}") from e
-                actor_settings[task] = P.actor_summary(actor_config)
-                policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
-                                           actor_config=actor_config)
-            cells = [(j, r) for j in range(len(jobs)) for r in range(args.runs)]
-            per_call = min(len(cells), max(1, args.max_batch // args.episodes))
-            run = P.make_episode_runner(env, policy, args.episodes, num_groups=per_call)
-
-            def inputs(chunk):
-                chunk = chunk + [chunk[-1]] * (per_call - len(chunk))  # pad the last call (results dropped)
-                keys = jax.numpy.stack([jax.random.fold_in(jax.random.key(args.seed), r) for _, r in chunk])
-                if group == "hgg":
-                    return keys, None
-                modes = [P.mpc_mode(*jobs[j]) for j, _ in chunk]
-                return keys, jax.tree.map(lambda *xs: jax.numpy.stack(xs), *modes)
-
+        for group, jobs, env, run, per_call, cells, inputs, summary in _groups(args, task, planners, actor_kw,
+                                                                                mpc_kw):
+            if summary is not None:
+                actor_settings[task] = summary
             t0 = time.perf_counter()
             compiled = run.lower(*inputs(cells[:per_call])).compile()
             t_compile = time.perf_counter() - t0

@@ -24,6 +24,7 @@ import json
 import shlex
 import sys
 import tarfile
+import threading
 import time
 from pathlib import Path
 from typing import Literal
@@ -70,23 +71,35 @@ class Args:
     """Study folder (train/, eval/, report/, reproduce.tar.gz)."""
     archive: bool = True
     """Pack report/, eval/ and the planners' policy exports into one archive."""
+    precompile: Literal["auto", "on", "off"] = "auto"
+    """Compile each planner's evaluation programs in a background thread while it trains, with an
+    untrained planner of the same architecture. The planner's weights are an argument of those
+    programs, so the evaluation then loads them from JAX's persistent compile cache instead of
+    compiling them (nothing happens with MPCHGG_JAX_CACHE=off). 'auto': on where training runs on
+    an accelerator, whose host cores are then idle; off on a CPU, where the compile competes with the
+    training for the same cores (measured on 2 cores: 66 s against 58 s for a small study)."""
 
 
 def _eta_tag(eta: float) -> str:
     return f"eta{eta:g}"
 
 
+def _train_argv(args: Args, task: str, eta: float) -> tuple[str, list[str]]:
+    name = f"{task.replace(':', '-')}-{_eta_tag(eta)}"
+    return name, [args.preset, "--task", task, "--algo", args.algo, f"--ddpg.eta={eta}", "--seed", str(args.seed),
+                  "--out", str(args.out / "train"), "--run-name", name, "--physics", args.physics, "--no-progress",
+                  *shlex.split(args.train_args)]
+
+
 def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
     """Train (or resume, or skip) one planner; returns its run folder and the wall-clock spent now."""
-    name = f"{task.replace(':', '-')}-{_eta_tag(eta)}"
+    name, argv = _train_argv(args, task, eta)
     run_dir = args.out / "train" / name
     if (run_dir / "final_policy" / "policy.json").is_file():
         print(f"[reproduce] {name}: trained already, skipping", flush=True)
         return run_dir, 0.0
     resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
-    argv = [args.preset, "--task", task, "--algo", args.algo, f"--ddpg.eta={eta}", "--seed", str(args.seed), "--out",
-            str(args.out / "train"), "--run-name", name, "--physics", args.physics, "--no-progress",
-            *shlex.split(args.train_args)] + (["--resume"] if resume else [])
+    argv = argv + (["--resume"] if resume else [])
     print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
     t0 = time.perf_counter()
     train_cli.main(argv)
@@ -95,18 +108,69 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
     return run_dir, wall
 
 
+def _eval_dir(args: Args, task: str, eta: float) -> Path:
+    return args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
+
+
+def _eval_argv(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> list[str]:
+    """evaluate.py's arguments for one planner ([] when there is nothing to evaluate)."""
+    methods = list(args.methods) if first else [m for m in args.methods if m != "mpc"]
+    if not methods:
+        return []
+    return ["--tasks", task, "--methods", *methods, "--predictor", *args.predictor, "--tolerances",
+            *map(str, args.tolerances), "--episodes", str(args.episodes), "--runs", str(args.runs),
+            "--seed", str(args.seed), "--checkpoint", str(run_dir), "--variant", f"eta={eta:g}",
+            "--clock-s", str(args.clock_s), "--physics", args.physics, "--out", str(_eval_dir(args, task, eta))]
+
+
+def start_precompile(args: Args, task: str, eta: float, first: bool) -> threading.Thread | None:
+    """Compile the evaluation of (task, η) in a daemon thread with an untrained planner of the
+    architecture train.py will export (see ``Args.precompile``); None when there is nothing to do."""
+    import jax  # noqa: PLC0415
+
+    from mpchgg_jax import compile_cache  # noqa: PLC0415
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+
+    wanted = args.precompile == "on" or (args.precompile == "auto" and jax.default_backend() != "cpu")
+    if not wanted or compile_cache.cache_dir() is None or (_eval_dir(args, task, eta) / "results.json").is_file():
+        return None
+    name, train_argv = _train_argv(args, task, eta)
+    eval_argv = _eval_argv(args, task, eta, args.out / "train" / name, first)
+    if not eval_argv:
+        return None
+    try:
+        eval_args = tyro.cli(evaluate_cli.Args, args=eval_argv)
+        ddpg_config = train_cli.parse_args(train_argv).train.ddpg
+        obs = P.make_eval_env(task, "hgg", clock_s=args.clock_s, physics=args.physics).observation_size
+    except (SystemExit, Exception):  # noqa: BLE001  (bad settings: train/evaluate report them themselves)
+        return None
+    planner = P.random_planner(jax.random.key(0), obs, config=ddpg_config)
+
+    def work():
+        t0 = time.perf_counter()
+        try:
+            spent = evaluate_cli.precompile(eval_args, {task: planner})
+        except Exception as e:  # noqa: BLE001  (an optimisation only: the evaluation compiles itself)
+            print(f"[reproduce] precompile of {task} failed ({type(e).__name__}: {e}); the evaluation will "
+                  "compile instead", flush=True)
+            return
+        print(f"[reproduce] precompiled {task} evaluation in the background: "
+              + ", ".join(f"{k.split('/')[-1]} {v:.1f}s" for k, v in spent.items())
+              + f" ({time.perf_counter() - t0:.1f}s)", flush=True)
+
+    thread = threading.Thread(target=work, name=f"precompile-{task}", daemon=True)
+    thread.start()
+    return thread
+
+
 def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> tuple[Path, float]:
-    eval_dir = args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
+    eval_dir = _eval_dir(args, task, eta)
     if (eval_dir / "results.json").is_file():
         print(f"[reproduce] {eval_dir}: evaluated already, skipping", flush=True)
         return eval_dir, 0.0
-    methods = list(args.methods) if first else [m for m in args.methods if m != "mpc"]
-    if not methods:
+    argv = _eval_argv(args, task, eta, run_dir, first)
+    if not argv:
         return eval_dir, 0.0
-    argv = ["--tasks", task, "--methods", *methods, "--predictor", *args.predictor, "--tolerances",
-            *map(str, args.tolerances), "--episodes", str(args.episodes), "--runs", str(args.runs),
-            "--seed", str(args.seed), "--checkpoint", str(run_dir), "--variant", f"eta={eta:g}",
-            "--clock-s", str(args.clock_s), "--physics", args.physics, "--out", str(eval_dir)]
     print(f"[reproduce] evaluate: {' '.join(argv)}", flush=True)
     t0 = time.perf_counter()
     evaluate_cli.main(argv)
@@ -124,12 +188,20 @@ def main(argv: list[str] | None = None) -> Path:
     args = tyro.cli(Args, args=argv, description=__doc__)
     from mpchgg_jax import report as R  # noqa: PLC0415
 
+    from mpchgg_jax import compile_cache  # noqa: PLC0415
+
     tasks = evaluate_cli.expand_tasks(args.tasks)
     args.out.mkdir(parents=True, exist_ok=True)
+    compile_cache.enable()
     walls = {}
     for task in tasks:
         for i, eta in enumerate(args.etas):
+            # Each planner's evaluation compiles while it trains (later η's skip the MPC baseline, so
+            # their MPC-family batch, and program, differ from the first's).
+            thread = start_precompile(args, task, eta, first=i == 0)
             run_dir, t_train = train_task(args, task, eta)
+            if thread is not None:
+                thread.join()  # its compiles are the evaluation's; waiting costs what compiling would
             eval_dir, t_eval = evaluate_task(args, task, eta, run_dir, first=i == 0)
             if t_eval:
                 (eval_dir / "wall.json").write_text(json.dumps({"eval_s": t_eval}))

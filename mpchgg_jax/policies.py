@@ -551,11 +551,14 @@ def load_planner(path: str | Path, task: str, observation_size: int):
     return ParametricPlanner(params=loaded.policy, apply=loaded.ddpg.policy_action), loaded
 
 
-def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...] = (64, 64)) -> ParametricPlanner:
-    """A randomly initialised planner (zero-mean normalisers), for tests and latency benchmarks."""
+def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...] = (64, 64),
+                   config=None) -> ParametricPlanner:
+    """A randomly initialised planner (zero-mean normalisers), for tests and latency benchmarks.
+    ``config`` (a DDPGConfig) gives the architecture of a training run's exports instead of
+    ``hidden``: the same program as its checkpoints (the weights are data)."""
     from mpchgg_jax.agents.ddpg import make_ddpg  # noqa: PLC0415
     from mpchgg_jax.configs import DDPGConfig  # noqa: PLC0415
-    ddpg = make_ddpg(DDPGConfig(hidden=tuple(hidden)), observation_size, 3, 4)
+    ddpg = make_ddpg(DDPGConfig(hidden=tuple(hidden)) if config is None else config, observation_size, 3, 4)
     return ParametricPlanner(params=ddpg.init(key).policy, apply=ddpg.policy_action)
 
 

@@ -264,3 +264,17 @@ def test_planner_weights_are_an_argument_of_the_runner(planner):
     # the AOT path (as evaluate.py uses it) takes the same arguments
     compiled = run_a.lower(key).compile()
     np.testing.assert_allclose(jax.device_get(compiled(key, None, other.params)).action, rec_b.action, atol=1e-6)
+
+
+def test_untrained_planner_of_the_training_config_lowers_to_the_checkpoints_program(planner_dir):
+    """reproduce.py compiles the evaluation during training with ``random_planner(config=...)``; that
+    only pays off if its program is the loaded checkpoint's (same architecture, the config's JSON
+    round trip included)."""
+    env = P.make_eval_env(TASK, "hgg")
+    loaded = P.load_planner(planner_dir, TASK, env.observation_size)[0]
+    template = P.random_planner(jax.random.key(3), env.observation_size, config=DDPGConfig(hidden=(32, 32)))
+    key = jax.random.key(0)
+    text = lambda pl: P.make_episode_runner(env, P.make_policy("hgg", env.spec, planner=pl), E, 5).lower(key).as_text()  # noqa: E731
+    assert text(template) == text(loaded)
+    wider = P.random_planner(jax.random.key(3), env.observation_size, config=DDPGConfig(hidden=(32, 64)))
+    assert text(wider) != text(loaded)

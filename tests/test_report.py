@@ -110,10 +110,11 @@ def test_cli_errors(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_reproduce_smoke(tmp_path):
-    """reproduce.py on the point env: train two tiny planners, evaluate, report, archive; a rerun skips all."""
+    """reproduce.py on the point env: train two tiny planners (their evaluations compiled in the
+    background meanwhile), evaluate, report, archive; a rerun skips all."""
     import reproduce  # noqa: PLC0415
     argv = ["--tasks", TASK, "--preset", "cpu", "--episodes", "2", "--runs", "1", "--clock-s", "0.3",
-            "--predictor", "true", "--out", str(tmp_path),
+            "--predictor", "true", "--out", str(tmp_path), "--precompile", "on",
             "--train-args=--num-cycles 2 --eval-every 2 --warmup-steps 100 --num-envs 2 --ddpg.hidden 16 16"]
     report = reproduce.main(argv)
     data = json.loads((report / "results.json").read_text())
