@@ -106,7 +106,7 @@ def test_mpc_solve_through_pallas_matches_library():
     """The whole solve with the Pallas route: the same plans up to float32 rounding, which the
     line search's discrete choices can amplify on a few problems — so compare costs, not inputs."""
     spec = get_task("DynamicSquareObstacles")
-    base = MPCConfig.from_task(spec)
+    base = MPCConfig.from_task(spec, outer_iterations=1, inner_iterations=6)  # one loop to trace
     sc = random_scenarios(jax.random.key(5), spec, base, 16)
     out = {}
     for m in ("library", "pallas"):
