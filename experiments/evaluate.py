@@ -134,23 +134,38 @@ def actor_overrides(args: Args) -> tuple[dict, dict]:
     return actor, mpc
 
 
-def _planners(args: Args, tasks: list[str]) -> dict:
-    """task -> planner; fails before any rollout when a checkpoint is missing or does not fit."""
+def _planners(args: Args, tasks: list[str]) -> tuple[dict, dict]:
+    """(task -> planner, task -> its DDPGConfig); fails before any rollout when a checkpoint is
+    missing or does not fit."""
     from mpchgg_jax import policies as P  # noqa: PLC0415
     need = [m for m in args.methods if m in ("hgg", "mpc_hgg")]
     if not need:
-        return {}
-    planners = {}
+        return {}, {}
+    planners, configs = {}, {}
     for task in tasks:
         if args.checkpoint is None:
             raise SystemExit(f"methods {need} need a trained planner: pass --checkpoint (a policy export or a run "
                              f"folder, '{{task}}' is filled in); {P._train_hint(task)}")
         env = P.make_eval_env(task, need[0], clock_s=args.clock_s, physics=args.physics)
         try:
-            planners[task], _ = P.load_planner(args.checkpoint, task, env.observation_size)
+            planners[task], loaded = P.load_planner(args.checkpoint, task, env.observation_size)
         except (FileNotFoundError, ValueError) as e:
             raise SystemExit(f"error: {e}") from e
-    return planners
+        configs[task] = loaded.config
+    return planners, configs
+
+
+# Programs compiled ahead by precompile(), for evaluate() in the same process. Keyed by everything
+# that shapes a group's program: the task, the group, the settings and the planner's architecture
+# (its DDPGConfig; the weights are an argument). JAX's persistent cache cannot stand in for this
+# within one process: tracing the same rollout again after other programs (the training's) can
+# outline its jnp.where calls differently, so the second lowering's text, and cache key, differ.
+_PRECOMPILED: dict = {}
+
+
+def _precompiled_key(args: Args, task: str, group: str, planner_config) -> tuple:
+    return (task, group, tuple(args.methods), tuple(args.predictor), args.episodes, args.runs, args.max_batch,
+            args.clock_s, args.physics, repr(actor_overrides(args)), planner_config)
 
 
 def _groups(args: Args, task: str, planners: dict, actor_kw: dict, mpc_kw: dict):
@@ -196,18 +211,19 @@ def _groups(args: Args, task: str, planners: dict, actor_kw: dict, mpc_kw: dict)
         yield group, jobs, env, run, per_call, cells, inputs, summary
 
 
-def precompile(args: Args, planners: dict) -> dict[str, float]:
-    """Compile every group :func:`evaluate` will run, with these planners (e.g. untrained ones of the
-    checkpoints' architecture), and drop the results: with JAX's persistent cache on, the evaluation
-    of the real checkpoints then loads the programs instead of compiling them, since the planner's
-    weights are an argument, not part of the program. ``reproduce.py`` runs this during training.
-    Returns seconds per 'task/group'."""
+def precompile(args: Args, planners: dict, configs: dict) -> dict[str, float]:
+    """Compile every group :func:`evaluate` will run, with these planners (untrained ones of the
+    checkpoints' architecture, ``configs`` their DDPGConfigs), and keep the programs for a later
+    :func:`evaluate` in this process: the planner's weights are an argument, not part of the
+    program, so a checkpoint of the same config runs on them. ``reproduce.py`` runs this during
+    training. Returns seconds per 'task/group'."""
     actor_kw, mpc_kw = actor_overrides(args)
     out = {}
     for task in expand_tasks(args.tasks):
         for group, _, _, run, per_call, cells, inputs, _ in _groups(args, task, planners, actor_kw, mpc_kw):
             t0 = time.perf_counter()
-            run.lower(*inputs(cells[:per_call])).compile()
+            compiled = run.lower(*inputs(cells[:per_call])).compile()
+            _PRECOMPILED[_precompiled_key(args, task, group, configs.get(task))] = compiled
             out[f"{task}/{group}"] = time.perf_counter() - t0
     return out
 
@@ -221,7 +237,7 @@ def evaluate(args: Args) -> tuple[dict, dict]:
     from mpchgg_jax import report as R  # noqa: PLC0415
 
     tasks = expand_tasks(args.tasks)
-    planners = _planners(args, tasks)
+    planners, configs = _planners(args, tasks)
     actor_kw, mpc_kw = actor_overrides(args)
     actor_settings = {}
     entries, episodes, timing = [], {}, {}
@@ -233,13 +249,16 @@ def evaluate(args: Args) -> tuple[dict, dict]:
             if summary is not None:
                 actor_settings[task] = summary
             t0 = time.perf_counter()
-            compiled = run.lower(*inputs(cells[:per_call])).compile()
+            compiled = _PRECOMPILED.pop(_precompiled_key(args, task, group, configs.get(task)), None)
+            if compiled is None:
+                compiled = run.lower(*inputs(cells[:per_call])).compile()
             t_compile = time.perf_counter() - t0
             summaries = {j: [] for j in range(len(jobs))}
             t0 = time.perf_counter()
             for c in range(0, len(cells), per_call):
                 chunk = cells[c:c + per_call]
-                rec = jax.device_get(compiled(*inputs(chunk)))
+                # The weights are passed explicitly: a precompiled program was lowered with other ones.
+                rec = jax.device_get(compiled(*inputs(chunk), params=run.params))
                 for g, (j, r) in enumerate(chunk):
                     one = jax.tree.map(lambda x, g=g: x[g], rec)
                     method, pred = jobs[j]

@@ -74,8 +74,8 @@ class Args:
     precompile: Literal["auto", "on", "off"] = "auto"
     """Compile each planner's evaluation programs in a background thread while it trains, with an
     untrained planner of the same architecture. The planner's weights are an argument of those
-    programs, so the evaluation then loads them from JAX's persistent compile cache instead of
-    compiling them (nothing happens with MPCHGG_JAX_CACHE=off). 'auto': on where training runs on
+    programs, so the evaluation of the trained planner then runs on them instead of compiling its
+    own. 'auto': on where training runs on
     an accelerator, whose host cores are then idle; off on a CPU, where the compile competes with the
     training for the same cores (measured on 2 cores: 66 s against 58 s for a small study)."""
 
@@ -128,11 +128,10 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
     architecture train.py will export (see ``Args.precompile``); None when there is nothing to do."""
     import jax  # noqa: PLC0415
 
-    from mpchgg_jax import compile_cache  # noqa: PLC0415
     from mpchgg_jax import policies as P  # noqa: PLC0415
 
     wanted = args.precompile == "on" or (args.precompile == "auto" and jax.default_backend() != "cpu")
-    if not wanted or compile_cache.cache_dir() is None or (_eval_dir(args, task, eta) / "results.json").is_file():
+    if not wanted or (_eval_dir(args, task, eta) / "results.json").is_file():
         return None
     name, train_argv = _train_argv(args, task, eta)
     eval_argv = _eval_argv(args, task, eta, args.out / "train" / name, first)
@@ -149,7 +148,7 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
     def work():
         t0 = time.perf_counter()
         try:
-            spent = evaluate_cli.precompile(eval_args, {task: planner})
+            spent = evaluate_cli.precompile(eval_args, {task: planner}, {task: ddpg_config})
         except Exception as e:  # noqa: BLE001  (an optimisation only: the evaluation compiles itself)
             print(f"[reproduce] precompile of {task} failed ({type(e).__name__}: {e}); the evaluation will "
                   "compile instead", flush=True)

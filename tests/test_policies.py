@@ -278,3 +278,45 @@ def test_untrained_planner_of_the_training_config_lowers_to_the_checkpoints_prog
     assert text(template) == text(loaded)
     wider = P.random_planner(jax.random.key(3), env.observation_size, config=DDPGConfig(hidden=(32, 64)))
     assert text(wider) != text(loaded)
+
+
+def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir, tmp_path):
+    """evaluate.precompile (reproduce.py's background compile) lowers with an untrained planner; the
+    evaluation must then run the checkpoint's weights on those programs, not the template's."""
+    import sys  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    import tyro  # noqa: PLC0415
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import evaluate as E  # noqa: PLC0415
+
+    def args_for(methods):
+        return tyro.cli(E.Args, args=["--tasks", TASK, "--methods", *methods, "--predictor", "true",
+                                      "--episodes", "3", "--runs", "1", "--clock-s", "0.3",
+                                      "--checkpoint", str(planner_dir), "--out", str(tmp_path)])
+
+    env = P.make_eval_env(TASK, "hgg")
+    cfg = DDPGConfig(hidden=(32, 32))
+    template = P.random_planner(jax.random.key(9), env.observation_size, config=cfg)
+    # weights that push every action to the +1 bound: a run on them cannot pass for the checkpoint's
+    template = P.ParametricPlanner(params=jax.tree.map(lambda x: jnp.full_like(x, 3.0), template.params),
+                                   apply=template.apply)
+    args = args_for(["mpc_hgg"])
+    plain, plain_eps = E.evaluate(args)
+    spent = E.precompile(args, {TASK: template}, {TASK: cfg})
+    assert set(spent) == {f"{TASK}/mpc"}
+    pre, pre_eps = E.evaluate(args)
+    assert not E._PRECOMPILED  # the program was taken
+    assert pre["entries"][0]["compile_s"] < 0.5 * spent[f"{TASK}/mpc"]
+    a, b = plain_eps[TASK][1], pre_eps[TASK][1]  # the records behind the episode figure
+    np.testing.assert_allclose(b.rl_action, a.rl_action, atol=1e-6)
+    assert not np.all(b.rl_action[..., :3] == 1.0)  # not the template's actions
+    assert plain["entries"][0]["mean"] == pytest.approx(pre["entries"][0]["mean"], nan_ok=True)
+    # a template of another architecture is not used for this checkpoint
+    hgg = args_for(["hgg"])
+    other = DDPGConfig(hidden=(16,))
+    E.precompile(hgg, {TASK: P.random_planner(jax.random.key(9), env.observation_size, config=other)},
+                 {TASK: other})
+    E.evaluate(hgg)
+    assert len(E._PRECOMPILED) == 1  # still there: the checkpoint's config did not match
+    E._PRECOMPILED.clear()
