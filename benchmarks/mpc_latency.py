@@ -84,7 +84,7 @@ def main():
     ap.add_argument("--line-search", type=int, default=None, help="line-search steps")
     ap.add_argument("--horizon", type=int, default=8)
     ap.add_argument("--linear-solver", default="auto", choices=("auto", "library", "pallas"),
-                    help="MPCConfig.linear_solver (auto: the Pallas kernel on a GPU, LAPACK on the CPU)")
+                    help="MPCConfig.linear_solver (auto: the library route; pallas: the Pallas kernel, for the GPU)")
     ap.add_argument("--repeats", type=int, default=20, help="batch-1 JAX calls per problem")
     ap.add_argument("--ipopt", type=int, default=50, help="problems timed at batch 1 (IPOPT and JAX)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")

@@ -93,7 +93,8 @@ def test_bad_input_and_method_choice(monkeypatch):
         spd_solve(a, b[:, :3])
     with pytest.raises(ValueError, match="'lu'"):
         spd_solve(a, b, "lu")
-    assert linsolve.resolve_method("auto") == ("pallas" if jax.default_backend() == "gpu" else "library")
+    monkeypatch.delenv(linsolve.ENV_VAR, raising=False)
+    assert linsolve.resolve_method("auto") == "library"
     monkeypatch.setenv(linsolve.ENV_VAR, "pallas")
     assert linsolve.resolve_method("auto") == "pallas"
     assert linsolve.resolve_method("library") == "library"

@@ -102,9 +102,10 @@ class MPCConfig:
     kernels)."""
     linear_solver: Literal["auto", "library", "pallas"] = "auto"
     """How each Newton system is solved (:mod:`mpchgg_jax.mpc.linsolve`): 'library' (the solver
-    library's Cholesky and triangular solves: LAPACK on the CPU), 'pallas' (one written-out Cholesky
-    kernel for the whole batch; the GPU's fast route, interpreted and slow elsewhere), 'auto'
-    (Pallas on a GPU, the library otherwise)."""
+    library's Cholesky and triangular solves: LAPACK on the CPU, cuSOLVER on a GPU), 'pallas' (one
+    written-out Cholesky kernel for the whole batch, meant for the GPU; interpreted and slow
+    elsewhere; its GPU compile took over a minute, so it is opt-in), 'auto' (the library for now;
+    ``MPCHGG_JAX_LINEAR_SOLVER`` overrides)."""
     gradient: Literal["implicit", "unrolled"] = "implicit"
     """How reverse mode differentiates the solve: 'implicit' (implicit function theorem at the
     returned plan: one linear solve, the sensitivity of the optimum) or 'unrolled' (through every

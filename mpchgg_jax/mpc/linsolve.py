@@ -32,9 +32,12 @@ ENV_VAR = "MPCHGG_JAX_LINEAR_SOLVER"
 
 
 def resolve_method(method: Method) -> Literal["library", "pallas"]:
-    """'auto' → 'pallas' on a GPU (the default backend at trace time), else 'library'. The
-    environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library' or 'pallas'), where set, decides
-    what 'auto' means: the way out on a GPU whose Pallas/Triton cannot compile the kernel."""
+    """'auto' → 'library' for now, on every backend. On an H200 the kernel gave LAPACK's solutions
+    (3.6e-7 relative, n = 16), but compiling it took more than a minute: the n = 24 check and a
+    whole solve did not finish in 50–60 s (``benchmarks/RESULTS.md``, seventh session). So the
+    kernel is opt-in ('pallas') until its compile time and speed are measured. The environment
+    variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library' or 'pallas'), where set, decides what 'auto'
+    means."""
     if method not in ("auto", "library", "pallas"):
         raise ValueError(f"linear solver must be 'auto', 'library' or 'pallas', got {method!r}")
     if method == "auto":
@@ -43,7 +46,7 @@ def resolve_method(method: Method) -> Literal["library", "pallas"]:
             if forced not in ("library", "pallas"):
                 raise ValueError(f"{ENV_VAR} must be 'library' or 'pallas', got {forced!r}")
             return forced
-        return "pallas" if jax.default_backend() == "gpu" else "library"
+        return "library"
     return method
 
 
