@@ -75,9 +75,9 @@ class Args:
     """Compile each planner's evaluation programs in a background thread while it trains, with an
     untrained planner of the same architecture. The planner's weights are an argument of those
     programs, so the evaluation of the trained planner then runs on them instead of compiling its
-    own. 'auto': on where training runs on
-    an accelerator, whose host cores are then idle; off on a CPU, where the compile competes with the
-    training for the same cores (measured on 2 cores: 66 s against 58 s for a small study)."""
+    own. 'auto': on where training runs on an accelerator, whose host cores are then idle; off on a
+    CPU, where the compile competes with the training for the same cores (measured on 2 cores:
+    66 s against 58 s for a small study)."""
 
 
 def _eta_tag(eta: float) -> str:

@@ -95,8 +95,9 @@ class ParametricPlanner:
     :func:`load_planner` and :func:`random_planner` return one. The policies and
     :func:`make_episode_runner` then pass ``params`` into the compiled program as an argument
     instead of baking the weights in as constants. The program is then the same for every
-    checkpoint of one architecture: one compile serves them all, and JAX's persistent cache hits
-    across planners and runs. A plain callable still works; its weights stay constants.
+    checkpoint of one architecture: one compiled runner serves them all (``params=``), and JAX's
+    persistent cache serves another process's run of another checkpoint. A plain callable still
+    works; its weights stay constants.
     """
 
     params: Any

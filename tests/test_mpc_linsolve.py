@@ -103,6 +103,7 @@ def test_bad_input_and_method_choice(monkeypatch):
         linsolve.resolve_method("auto")
 
 
+@pytest.mark.slow  # the Pallas route is opt-in; its kernel's unit tests above run in CI
 def test_mpc_solve_through_pallas_matches_library():
     """The whole solve with the Pallas route: the same plans up to float32 rounding, which the
     line search's discrete choices can amplify on a few problems — so compare costs, not inputs."""

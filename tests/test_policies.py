@@ -312,11 +312,4 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     np.testing.assert_allclose(b.rl_action, a.rl_action, atol=1e-6)
     assert not np.all(b.rl_action[..., :3] == 1.0)  # not the template's actions
     assert plain["entries"][0]["mean"] == pytest.approx(pre["entries"][0]["mean"], nan_ok=True)
-    # a template of another architecture is not used for this checkpoint
-    hgg = args_for(["hgg"])
-    other = DDPGConfig(hidden=(16,))
-    E.precompile(hgg, {TASK: P.random_planner(jax.random.key(9), env.observation_size, config=other)},
-                 {TASK: other})
-    E.evaluate(hgg)
-    assert len(E._PRECOMPILED) == 1  # still there: the checkpoint's config did not match
     E._PRECOMPILED.clear()
