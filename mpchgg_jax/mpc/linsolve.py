@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import functools
 import os
-from functools import partial
 from typing import Literal
 
 import jax
@@ -114,7 +113,7 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
     at = jnp.pad(at, ((0, rows - n * n), (0, 0)))
     bt = jnp.pad(b2.T, ((0, rows_b - n), (0, mp - m)))
     xt = pl.pallas_call(
-        partial(_kernel, n=n),
+        functools.partial(_kernel, n=n),
         out_shape=jax.ShapeDtypeStruct((rows_b, mp), a2.dtype),
         grid=(mp // _BLOCK,),
         in_specs=[pl.BlockSpec((rows, _BLOCK), lambda i: (0, i)), pl.BlockSpec((rows_b, _BLOCK), lambda i: (0, i))],
