@@ -14,7 +14,8 @@
 # after 30 s idle).
 #
 # Stages: pallas_check[:S] (run it first: the MPC's GPU linear solver, with a fallback for later stages),
-#         mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S[:flags]], mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+#         mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S[:flags]] (LINEAR_SOLVERS=library,unrolled
+#           and BATCHES=1,4096 in the environment narrow it), mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
 #         env_throughput[:S[:tasks[:caps]]] (B = 256; caps default,-1: the MJX contact cap against none),
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
@@ -31,6 +32,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   >>"$LOG" 2>&1 || { echo "wheel install failed" >>"$LOG"; exit 1; }
 export PYTHONPATH=$PWD/.site:$PWD
 export JAX_DEFAULT_MATMUL_PRECISION=highest
+export PYTHONUNBUFFERED=1  # a stage killed at its limit keeps what it printed
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >>"$LOG" 2>&1
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >>"$LOG" 2>&1
 
@@ -48,8 +50,8 @@ for spec in "$@"; do
   case $stage in
     mpc_parts)
       IFS=: read -r _ limit flags <<<"$spec"
-      run_stage "$spec" "${limit:-120}" python3 benchmarks/mpc_parts.py --batches 1,256,4096,16384 \
-        --linear-solvers library,pallas --json "$OUT/mpc_parts_gpu.json" ${flags//,/ } ;;
+      run_stage "$spec" "${limit:-120}" python3 benchmarks/mpc_parts.py --batches "${BATCHES:-1,256,4096,16384}" \
+        --linear-solvers "${LINEAR_SOLVERS:-library,unrolled,pallas}" --json "$OUT/mpc_parts_gpu.json" ${flags//,/ } ;;
     pallas_check)
       # The Pallas Newton-system kernel against the library route; if it fails here, every later
       # stage in this call uses the library route ('auto' reads MPCHGG_JAX_LINEAR_SOLVER).

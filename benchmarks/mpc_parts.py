@@ -62,7 +62,7 @@ def main():
     print(f"device {jax.devices()[0]}, jax {jax.__version__}, {args.task}, H={base.horizon}, "
           f"{base.outer_iterations}x{base.inner_iterations} = {steps} Newton steps")
     print(f"{'linear solver':>13} {'batch':>6} {'solve ms':>9} {'gn_parts':>9} {'cholesky':>9} {'merit':>9} {'newton step':>11} "
-          f"{'steps x step':>12}  (ms, medians)")
+          f"{'steps x step':>12} {'compile s':>9}  (ms, medians; the whole solve's compile)")
     for solver_name, b in [(m, int(x)) for m in solvers for x in args.batches.split(",")]:
         config = base.replace(linear_solver=solver_name)
         sc = random_scenarios(jax.random.key(0), spec, config, b)
@@ -94,13 +94,17 @@ def main():
                "steps": steps, "steps_x_newton_ms": steps * t_newton}
         rows.append(row)
         print(f"{solver_name:>13} {b:>6} {t_solve:>9.3f} {t_parts:>9.3f} {t_chol:>9.3f} {t_merit:>9.3f} {t_newton:>11.3f} "
-              f"{steps * t_newton:>12.3f}")
+              f"{steps * t_newton:>12.3f} {c_solve:>9.1f}")
+        _write(args.json, rows, args.task)  # after every row: a run stopped at its time limit keeps them
     print("Each piece alone pays its own launch and transfer; the solve fuses them inside one loop, so "
           "the columns are shares to compare, not a sum.")
-    if args.json:
-        with open(args.json, "w") as f:
+
+
+def _write(path, rows, task):
+    if path:
+        with open(path, "w") as f:
             json.dump({"device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
-                       "task": args.task, "rows": rows}, f, indent=1)
+                       "task": task, "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -100,12 +100,13 @@ class MPCConfig:
     """Unroll the fixed-count iteration loops into straight-line code (compiles more slowly; on the
     CPU measured no faster at batch 1 beyond ~2 iterations, since every unrolled step gets its own
     kernels)."""
-    linear_solver: Literal["auto", "library", "pallas"] = "auto"
+    linear_solver: Literal["auto", "library", "pallas", "unrolled"] = "auto"
     """How each Newton system is solved (:mod:`mpchgg_jax.mpc.linsolve`): 'library' (the solver
     library's Cholesky and triangular solves: LAPACK on the CPU, cuSOLVER on a GPU), 'pallas' (one
     written-out Cholesky kernel for the whole batch, meant for the GPU; interpreted and slow
-    elsewhere; its GPU compile took over a minute, so it is opt-in), 'auto' (the library for now;
-    ``MPCHGG_JAX_LINEAR_SOLVER`` overrides)."""
+    elsewhere; its GPU compile took over a minute, so it is opt-in), 'unrolled' (the same
+    written-out Cholesky as elementwise array code for XLA to fuse; slower on the CPU), 'auto' (the
+    library for now; ``MPCHGG_JAX_LINEAR_SOLVER`` overrides)."""
     gradient: Literal["implicit", "unrolled"] = "implicit"
     """How reverse mode differentiates the solve: 'implicit' (implicit function theorem at the
     returned plan: one linear solve, the sensitivity of the optimum) or 'unrolled' (through every
@@ -131,8 +132,9 @@ class MPCConfig:
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{f} must be an integer >= 1, got {v!r}")
-        if self.linear_solver not in ("auto", "library", "pallas"):
-            raise ValueError(f"linear_solver must be 'auto', 'library' or 'pallas', got {self.linear_solver!r}")
+        if self.linear_solver not in ("auto", "library", "pallas", "unrolled"):
+            raise ValueError(f"linear_solver must be 'auto', 'library', 'pallas' or 'unrolled', "
+                             f"got {self.linear_solver!r}")
         if self.gradient not in ("implicit", "unrolled"):
             raise ValueError(f"gradient must be 'implicit' or 'unrolled', got {self.gradient!r}")
         shapes = tuple(self.shapes)

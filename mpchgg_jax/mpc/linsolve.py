@@ -25,25 +25,27 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-Method = Literal["auto", "library", "pallas"]
+Method = Literal["auto", "library", "pallas", "unrolled"]
 _BLOCK = 128  # systems per Pallas program (one per lane of four warps)
 ENV_VAR = "MPCHGG_JAX_LINEAR_SOLVER"
+METHODS = ("auto", "library", "pallas", "unrolled")
 
 
-def resolve_method(method: Method) -> Literal["library", "pallas"]:
+def resolve_method(method: Method) -> Literal["library", "pallas", "unrolled"]:
     """'auto' → 'library' for now, on every backend. On an H200 the kernel gave LAPACK's solutions
     (3.6e-7 relative, n = 16), but compiling it took more than a minute: the n = 24 check and a
     whole solve did not finish in 50–60 s (``benchmarks/RESULTS.md``, seventh session). So the
-    kernel is opt-in ('pallas') until its compile time and speed are measured. The environment
-    variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library' or 'pallas'), where set, decides what 'auto'
-    means."""
-    if method not in ("auto", "library", "pallas"):
-        raise ValueError(f"linear solver must be 'auto', 'library' or 'pallas', got {method!r}")
+    kernel is opt-in ('pallas') until its compile time and speed are measured, as is 'unrolled'
+    (the same written-out Cholesky as plain elementwise array code, for XLA to fuse). The
+    environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library', 'pallas' or 'unrolled'), where
+    set, decides what 'auto' means."""
+    if method not in METHODS:
+        raise ValueError(f"linear solver must be one of {METHODS}, got {method!r}")
     if method == "auto":
         forced = os.environ.get(ENV_VAR, "")
         if forced:
-            if forced not in ("library", "pallas"):
-                raise ValueError(f"{ENV_VAR} must be 'library' or 'pallas', got {forced!r}")
+            if forced not in METHODS[1:]:
+                raise ValueError(f"{ENV_VAR} must be one of {METHODS[1:]}, got {forced!r}")
             return forced
         return "library"
     return method
@@ -58,35 +60,37 @@ def spd_solve(a: jax.Array, b: jax.Array, method: Method = "auto", interpret: bo
     """
     if a.ndim < 2 or a.shape[-1] != a.shape[-2] or b.shape != a.shape[:-1]:
         raise ValueError(f"need a (..., n, n) and b (..., n) with the same leading shape, got {a.shape} and {b.shape}")
-    if resolve_method(method) == "library":
+    resolved = resolve_method(method)
+    if resolved == "library":
         c = jax.lax.linalg.cholesky(a, symmetrize_input=False)
         y = jax.lax.linalg.triangular_solve(c, b[..., None], left_side=True, lower=True)
         return jax.lax.linalg.triangular_solve(c, y, left_side=True, lower=True, transpose_a=True)[..., 0]
+    if resolved == "unrolled":
+        return _solver("unrolled")(a, b)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    return _solver(bool(interpret))(a, b)
+    return _solver("interpret" if interpret else "pallas")(a, b)
 
 
-# --- the Pallas route -------------------------------------------------------------------------
-
-def _kernel(a_ref, b_ref, x_ref, *, n: int):
-    """Each lane: Cholesky of its n×n matrix (entries in rows i·n + j), then L y = b, Lᵀ x = y."""
+def _written_out(get_a, get_b, n: int) -> list:
+    """Cholesky ``L Lᵀ = A`` written out for the fixed n, then ``L y = b`` and ``Lᵀ x = y``; every
+    entry is an array over the systems (``get_a(i, j)``, ``get_b(i)``). Returns x's n entries."""
     L = {}
     inv = [None] * n
     for j in range(n):
-        s = a_ref[j * n + j, :]
+        s = get_a(j, j)
         for k in range(j):
             s = s - L[j, k] * L[j, k]
         d = jnp.sqrt(s)
         inv[j] = 1.0 / d
         for i in range(j + 1, n):
-            t = a_ref[i * n + j, :]
+            t = get_a(i, j)
             for k in range(j):
                 t = t - L[i, k] * L[j, k]
             L[i, j] = t * inv[j]
     y = []
     for i in range(n):
-        s = b_ref[i, :]
+        s = get_b(i)
         for k in range(i):
             s = s - L[i, k] * y[k]
         y.append(s * inv[i])
@@ -96,7 +100,21 @@ def _kernel(a_ref, b_ref, x_ref, *, n: int):
         for k in range(i + 1, n):
             s = s - L[k, i] * x[k]
         x[i] = s * inv[i]
-        x_ref[i, :] = x[i]
+    return x
+
+
+def _unrolled(a: jax.Array, b: jax.Array) -> jax.Array:
+    """The written-out solve as elementwise array code over the leading axes (no kernel)."""
+    n = b.shape[-1]
+    return jnp.stack(_written_out(lambda i, j: a[..., i, j], lambda i: b[..., i], n), axis=-1)
+
+
+# --- the Pallas route -------------------------------------------------------------------------
+
+def _kernel(a_ref, b_ref, x_ref, *, n: int):
+    """Each lane: the written-out solve of its system (entries of A in rows i·n + j)."""
+    for i, xi in enumerate(_written_out(lambda i, j: a_ref[i * n + j, :], lambda i: b_ref[i, :], n)):
+        x_ref[i, :] = xi
 
 
 def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
@@ -125,13 +143,17 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
 
 
 @functools.lru_cache(maxsize=None)
-def _solver(interpret: bool):
-    """The differentiable, vmappable Pallas solve (one per ``interpret`` setting)."""
+def _solver(kind: Literal["pallas", "interpret", "unrolled"]):
+    """The differentiable, vmappable written-out solve: the Pallas kernel (compiled or
+    interpreted) or plain array code, with the closed-form gradient either way."""
 
     @jax.custom_batching.custom_vmap
     def batched(a, b):
+        if kind == "unrolled":
+            return _unrolled(a, b)
         shape = b.shape
-        return _pallas_call(a.reshape((-1,) + a.shape[-2:]), b.reshape(-1, shape[-1]), interpret).reshape(shape)
+        a2, b2 = a.reshape((-1,) + a.shape[-2:]), b.reshape(-1, shape[-1])
+        return _pallas_call(a2, b2, kind == "interpret").reshape(shape)
 
     @batched.def_vmap
     def batched_vmap(axis_size, in_batched, a, b):
