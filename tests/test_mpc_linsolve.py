@@ -1,6 +1,6 @@
-"""The Newton systems' SPD solve (mpchgg_jax.mpc.linsolve): the written-out Cholesky — as the Pallas
-kernel (interpreted on the CPU) and as plain array code ('unrolled') — against the solver library's Cholesky — values, vmap, gradients, failure, bad input — and the
-whole MPC solve through either route."""
+"""The Newton systems' SPD solve (mpchgg_jax.mpc.linsolve): our own Cholesky routes — the Pallas kernel
+(interpreted on the CPU) and the written-out array code ('unrolled') — against the solver library's
+Cholesky: values, vmap, gradients, failure, bad input, and the whole MPC solve through each route."""
 
 from __future__ import annotations
 
@@ -30,12 +30,12 @@ def _solver(method):
     return jax.jit(lambda a, b: spd_solve(a, b, method))
 
 
-WRITTEN_OUT = ["pallas", "unrolled"]
+OWN_ROUTES = ["pallas", "unrolled"]
 
 
-@pytest.mark.parametrize("method,n", [("pallas", 16), pytest.param("pallas", 24, marks=pytest.mark.slow),
-                                      ("unrolled", 24)])
-def test_written_out_solves_the_mpc_sizes(method, n):
+@pytest.mark.parametrize("method,n", [("pallas", 16), ("pallas", 24), ("unrolled", 16),
+                                      pytest.param("unrolled", 24, marks=pytest.mark.slow)])
+def test_own_cholesky_solves_the_mpc_sizes(method, n):
     """n = 16 (planar) and 24 (3-D): the residual, and agreement with the library route."""
     a, b = _spd(np.random.default_rng(n), (3, 2), n)
     x = _solver(method)(a, b)
@@ -43,9 +43,9 @@ def test_written_out_solves_the_mpc_sizes(method, n):
     assert _rel(x, _solver("library")(a, b)) < 1e-5
 
 
-@pytest.mark.parametrize("method", WRITTEN_OUT)
-def test_written_out_matches_library_and_vmaps(method):
-    # The code is written out for any n; a small one keeps the interpreted traces short.
+@pytest.mark.parametrize("method", OWN_ROUTES)
+def test_own_cholesky_matches_library_and_vmaps(method):
+    # Both routes work for any n; a small one keeps the traces short.
     n = 5
     rng = np.random.default_rng(n)
     a, b = _spd(rng, (3, 2), n)
@@ -62,8 +62,8 @@ def test_written_out_matches_library_and_vmaps(method):
     assert _rel(_solver(method)(junk, b), ref) < 1e-5
 
 
-@pytest.mark.parametrize("method", WRITTEN_OUT)
-def test_written_out_gradients_match_library(method):
+@pytest.mark.parametrize("method", OWN_ROUTES)
+def test_own_cholesky_gradients_match_library(method):
     rng = np.random.default_rng(1)
     a, b = _spd(rng, (2, 2), 6)
     loss = lambda m: (lambda a, b: jnp.sum(jnp.sin(3.0 * spd_solve(a, b, m))))  # noqa: E731
@@ -86,7 +86,7 @@ def test_written_out_gradients_match_library(method):
     assert _rel(gv, gb_l) < 1e-5
 
 
-@pytest.mark.parametrize("method", WRITTEN_OUT)
+@pytest.mark.parametrize("method", OWN_ROUTES)
 def test_not_positive_definite_gives_nan_like_the_library(method):
     a = jnp.asarray(np.diag([1.0, -1.0, 2.0]), jnp.float32)[None]
     b = jnp.ones((1, 3), jnp.float32)
@@ -112,10 +112,10 @@ def test_bad_input_and_method_choice(monkeypatch):
         linsolve.resolve_method("auto")
 
 
-@pytest.mark.slow  # the written-out routes are opt-in; their unit tests above run in CI
-@pytest.mark.parametrize("method", WRITTEN_OUT)
-def test_mpc_solve_through_written_out_matches_library(method):
-    """The whole solve with a written-out route: the same plans up to float32 rounding, which the
+@pytest.mark.slow  # the own-Cholesky routes are opt-in; their unit tests above run in CI
+@pytest.mark.parametrize("method", OWN_ROUTES)
+def test_mpc_solve_through_own_cholesky_matches_library(method):
+    """The whole solve with an own-Cholesky route: the same plans up to float32 rounding, which the
     line search's discrete choices can amplify on a few problems — so compare costs, not inputs."""
     spec = get_task("DynamicSquareObstacles")
     base = MPCConfig.from_task(spec, outer_iterations=1, inner_iterations=6)  # one loop to trace

@@ -103,10 +103,10 @@ class MPCConfig:
     linear_solver: Literal["auto", "library", "pallas", "unrolled"] = "auto"
     """How each Newton system is solved (:mod:`mpchgg_jax.mpc.linsolve`): 'library' (the solver
     library's Cholesky and triangular solves: LAPACK on the CPU, cuSOLVER on a GPU), 'pallas' (one
-    written-out Cholesky kernel for the whole batch, meant for the GPU; interpreted and slow
-    elsewhere; its GPU compile took over a minute, so it is opt-in), 'unrolled' (the same
-    written-out Cholesky as elementwise array code for XLA to fuse; slower on the CPU), 'auto' (the
-    library for now; ``MPCHGG_JAX_LINEAR_SOLVER`` overrides)."""
+    Cholesky kernel in column loops for the whole batch, meant for the GPU; interpreted and slow
+    elsewhere; its first, written-out form took over a minute to compile on a GPU, so it is
+    opt-in), 'unrolled' (the Cholesky written out as elementwise array code for XLA to fuse;
+    slower on the CPU), 'auto' (the library for now; ``MPCHGG_JAX_LINEAR_SOLVER`` overrides)."""
     gradient: Literal["implicit", "unrolled"] = "implicit"
     """How reverse mode differentiates the solve: 'implicit' (implicit function theorem at the
     returned plan: one linear solve, the sensitivity of the optimum) or 'unrolled' (through every

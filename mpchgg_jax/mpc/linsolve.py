@@ -8,8 +8,10 @@ spends its time").
 
 ``spd_solve(..., method="pallas")`` does the whole solve in one Pallas kernel instead: the matrices
 are laid out entry-major (``(n·n, m)``, one column per system), each lane of a block of 128 systems
-runs a Cholesky written out for the fixed n in registers, then both substitutions. No pivoting is
-needed (SPD); a matrix that is not positive definite gives NaN, as the library route does.
+runs a Cholesky in column loops, then both substitutions. ``method="unrolled"`` is the same
+Cholesky written out for the fixed n as plain elementwise array code, left to XLA to fuse. No
+pivoting is needed (SPD); a matrix that is not positive definite gives NaN, as the library route
+does.
 
 Differentiable (reverse mode: ``x = A⁻¹b`` gives ``b̄ = A⁻¹x̄``, ``Ā = −b̄ xᵀ``, through the same
 kernel) and batched by ``vmap`` without Pallas' per-element grid: a vmapped call is one call on the
@@ -35,10 +37,10 @@ def resolve_method(method: Method) -> Literal["library", "pallas", "unrolled"]:
     """'auto' → 'library' for now, on every backend. On an H200 the kernel gave LAPACK's solutions
     (3.6e-7 relative, n = 16), but compiling it took more than a minute: the n = 24 check and a
     whole solve did not finish in 50–60 s (``benchmarks/RESULTS.md``, seventh session). So the
-    kernel is opt-in ('pallas') until its compile time and speed are measured, as is 'unrolled'
-    (the same written-out Cholesky as plain elementwise array code, for XLA to fuse). The
-    environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library', 'pallas' or 'unrolled'), where
-    set, decides what 'auto' means."""
+    kernel is opt-in ('pallas', now in column loops, not yet timed on a GPU) until its compile time
+    and speed are measured, as is 'unrolled' (the Cholesky written out as plain elementwise array
+    code, for XLA to fuse). The environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library',
+    'pallas' or 'unrolled'), where set, decides what 'auto' means."""
     if method not in METHODS:
         raise ValueError(f"linear solver must be one of {METHODS}, got {method!r}")
     if method == "auto":
@@ -111,10 +113,51 @@ def _unrolled(a: jax.Array, b: jax.Array) -> jax.Array:
 
 # --- the Pallas route -------------------------------------------------------------------------
 
-def _kernel(a_ref, b_ref, x_ref, *, n: int):
-    """Each lane: the written-out solve of its system (entries of A in rows i·n + j)."""
-    for i, xi in enumerate(_written_out(lambda i, j: a_ref[i * n + j, :], lambda i: b_ref[i, :], n)):
-        x_ref[i, :] = xi
+def _kernel(a_ref, b_ref, x_ref, l_ref, *, n: int):
+    """Each lane: Cholesky of its n×n matrix (entries of A in rows i·n + j), then L y = b, Lᵀ x = y.
+
+    Column loops (``fori_loop``) rather than code written out for n: the kernel's size does not
+    grow with n³ (the written-out form took over a minute to compile on an H200). L is kept in
+    ``l_ref`` (an extra output used as scratch; its diagonal holds 1/L_jj), y and then x in
+    ``x_ref``; each lane only ever reads back what it wrote itself.
+    """
+    from jax.experimental import pallas as pl
+
+    def row(ref, r):
+        return ref[pl.ds(r, 1), :]
+
+    def put(ref, r, v):
+        ref[pl.ds(r, 1), :] = v
+
+    def column(j, carry):
+        s = jax.lax.fori_loop(0, j, lambda k, s: s - row(l_ref, j * n + k) ** 2, row(a_ref, j * n + j))
+        inv = 1.0 / jnp.sqrt(s)
+        put(l_ref, j * n + j, inv)
+
+        def below(i, carry):
+            t = jax.lax.fori_loop(0, j, lambda k, t: t - row(l_ref, i * n + k) * row(l_ref, j * n + k),
+                                  row(a_ref, i * n + j))
+            put(l_ref, i * n + j, t * inv)
+            return carry
+
+        return jax.lax.fori_loop(j + 1, n, below, carry)
+
+    jax.lax.fori_loop(0, n, column, 0)
+
+    def forward(i, carry):  # y_i = (b_i − Σ_{k<i} L_ik y_k) / L_ii, into x_ref
+        s = jax.lax.fori_loop(0, i, lambda k, s: s - row(l_ref, i * n + k) * row(x_ref, k), row(b_ref, i))
+        put(x_ref, i, s * row(l_ref, i * n + i))
+        return carry
+
+    jax.lax.fori_loop(0, n, forward, 0)
+
+    def backward(r, carry):  # x_i = (y_i − Σ_{k>i} L_ki x_k) / L_ii, i = n−1 … 0, in place
+        i = n - 1 - r
+        s = jax.lax.fori_loop(i + 1, n, lambda k, s: s - row(l_ref, k * n + i) * row(x_ref, k), row(x_ref, i))
+        put(x_ref, i, s * row(l_ref, i * n + i))
+        return carry
+
+    jax.lax.fori_loop(0, n, backward, 0)
 
 
 def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
@@ -130,12 +173,13 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
     at = jnp.concatenate([at, jnp.broadcast_to(eye, (n * n, mp - m))], axis=1)  # padding: identities
     at = jnp.pad(at, ((0, rows - n * n), (0, 0)))
     bt = jnp.pad(b2.T, ((0, rows_b - n), (0, mp - m)))
-    xt = pl.pallas_call(
+    spec = lambda r: pl.BlockSpec((r, _BLOCK), lambda i: (0, i))  # noqa: E731
+    xt, _ = pl.pallas_call(
         functools.partial(_kernel, n=n),
-        out_shape=jax.ShapeDtypeStruct((rows_b, mp), a2.dtype),
+        out_shape=(jax.ShapeDtypeStruct((rows_b, mp), a2.dtype), jax.ShapeDtypeStruct((rows, mp), a2.dtype)),
         grid=(mp // _BLOCK,),
-        in_specs=[pl.BlockSpec((rows, _BLOCK), lambda i: (0, i)), pl.BlockSpec((rows_b, _BLOCK), lambda i: (0, i))],
-        out_specs=pl.BlockSpec((rows_b, _BLOCK), lambda i: (0, i)),
+        in_specs=[spec(rows), spec(rows_b)],
+        out_specs=(spec(rows_b), spec(rows)),
         interpret=interpret,
         name="spd_solve",
     )(at, bt)
@@ -144,8 +188,8 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
 
 @functools.lru_cache(maxsize=None)
 def _solver(kind: Literal["pallas", "interpret", "unrolled"]):
-    """The differentiable, vmappable written-out solve: the Pallas kernel (compiled or
-    interpreted) or plain array code, with the closed-form gradient either way."""
+    """Our differentiable, vmappable Cholesky solve: the Pallas kernel (compiled or interpreted)
+    or the written-out array code, with the closed-form gradient either way."""
 
     @jax.custom_batching.custom_vmap
     def batched(a, b):
