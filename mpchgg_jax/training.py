@@ -352,7 +352,7 @@ def _scalars(prefix: str, metrics) -> dict:
 def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None, resume: bool = False,
           goal_fn: Callable[[TrainState, EpisodeStarts], EpisodeStarts] | None = None,
           progress: bool = True, stop_after: int | None = None, meta: dict | None = None,
-          state: TrainState | None = None) -> tuple[TrainState, list[dict]]:
+          state: TrainState | None = None, compile_ahead: bool | None = None) -> tuple[TrainState, list[dict]]:
     """Run ``cfg.num_cycles`` cycles with evaluations, logs, checkpoints and the best policy kept.
 
     Args:
@@ -367,6 +367,10 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
       stop_after: stop after this cycle (as a kill would; for tests).
       meta: extra JSON written into the policy exports (e.g. the task name).
       state: start from this state instead of ``trainer.init(key)``.
+      compile_ahead: before the first cycle, compile the cycle and the test evaluation at once, in
+        two threads (otherwise the evaluation compiles at the first test, after the cycle's
+        compile). None: on with an accelerator, whose host has cores to spare; off on the CPU,
+        where both compiles share the cores the run uses.
     Returns:
       The final state and the logged rows.
     Raises:
@@ -407,6 +411,10 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         bar = tqdm(total=cfg.num_cycles, initial=start_cycle, unit="cycle", dynamic_ncols=True)
     last = stop_after if stop_after is not None else cfg.num_cycles
     t_run = time.perf_counter()
+    if compile_ahead is None:
+        compile_ahead = jax.default_backend() != "cpu"
+    if compile_ahead and start_cycle < min(last, cfg.num_cycles):
+        _compile_in_parallel(trainer, state)
     try:
         for c in range(start_cycle, min(last, cfg.num_cycles)):
             t0 = time.perf_counter()
@@ -463,6 +471,28 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         if store is not None:
             store.close()
     return state, rows
+
+
+def _compile_in_parallel(trainer: Trainer, state: TrainState) -> None:
+    """Compile ``trainer.cycle`` and ``trainer.evaluate`` for ``state`` in two threads; the jitted
+    calls then find the executables (the same lowering). A failure here is left to the real call
+    to raise, with its ordinary traceback."""
+    import threading
+
+    starts = trainer.default_starts(state)  # a goal hook may change the values, not the shapes
+    jobs = [lambda: trainer.cycle.lower(state, starts).compile(), lambda: trainer.evaluate.lower(state).compile()]
+
+    def run(job):
+        try:
+            job()
+        except Exception:  # noqa: BLE001  (the call in the loop reports it)
+            pass
+
+    threads = [threading.Thread(target=run, args=(j,), daemon=True) for j in jobs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
 
 
 def summarise(rows: list[dict]) -> str:

@@ -360,3 +360,26 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     with pytest.raises(SystemExit, match="already holds a run"):  # starting again over a run
         train_cli.main(["cpu", "--task", "Point"] + where)
     assert (run / "args.json").read_text() == started
+
+
+def test_compile_ahead_compiles_cycle_and_evaluation_once_and_changes_nothing(caplog):
+    """compile_ahead compiles the cycle and the test evaluation before the first cycle, in two
+    threads; the loop's calls then find those executables (no second compile), and the run is the
+    one without it."""
+    trainer = make_train(ENV, CFG.replace(num_envs=8, num_cycles=2, eval_every=1, eval_episodes=8,
+                                          warmup_steps=0, ddpg=DDPGConfig(hidden=(16,))))
+    # the global setting (the context manager's is thread-local, and the compiles run in threads)
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level("WARNING"):
+            _, ahead = train(trainer, jax.random.PRNGKey(3), progress=False, compile_ahead=True)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    compiles = [(r.getMessage(), r.threadName) for r in caplog.records if r.getMessage().startswith("Compiling ")]
+    for name in ("cycle", "evaluate"):
+        # once, and in a helper thread (ahead of the loop), not again by the loop's call
+        threads = [t for m, t in compiles if m.startswith(f"Compiling jit({name})")]
+        assert len(threads) == 1 and threads[0] != "MainThread", (name, compiles)
+    _, plain = train(trainer, jax.random.PRNGKey(3), progress=False, compile_ahead=False)
+    drop = lambda rows: [{k: v for k, v in r.items() if k not in _TIMING} for r in rows]  # noqa: E731
+    assert drop(ahead) == drop(plain)
