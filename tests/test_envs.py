@@ -225,7 +225,7 @@ def test_reset_step_shapes_no_nan_and_reward_definition(square_env):
     np.testing.assert_array_equal(last.step, spec.episode_steps)
     np.testing.assert_allclose(last.time, spec.episode_steps * spec.control_dt, rtol=1e-5)
     # Obstacle entries of the observation follow the motion function at the state's time.
-    pos = jax.vmap(O.obstacle_state)(last.obstacles, last.time)[0]
+    pos = jax.jit(jax.vmap(O.obstacle_state))(last.obstacles, last.time)[0]  # one compile, not op by op
     np.testing.assert_allclose(last.obs.observation[:, 25:].reshape(ce.batch, -1, 9)[..., :3], pos, atol=1e-6)
     # The welded cube stays with the gripper through random full-speed motion.
     assert float(jnp.max(jnp.linalg.norm(last.obs.observation[:, 6:9], axis=1))) < 0.01

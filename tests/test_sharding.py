@@ -2,7 +2,6 @@
 
 import json
 import os
-import subprocess
 import sys
 import textwrap
 
@@ -21,14 +20,20 @@ SCRIPT = textwrap.dedent("""
     mesh = shd.data_mesh()
     # One DDPG update on a global batch of 64: split over 2 devices vs one device.
     ddpg = make_ddpg(DDPGConfig(hidden=(32, 32)), 31, 3, 4)
-    k_init, k_o, k_g, k_a, k_r, k_n = jax.random.split(jax.random.PRNGKey(0), 6)
-    state = ddpg.init(k_init)
-    state = ddpg.update_normaliser(state, jax.random.normal(k_o, (256, 31)), jax.random.normal(k_g, (256, 3)))
-    n = 64
-    batch = Transition(obs=jax.random.normal(k_o, (n, 31)), goal=jax.random.normal(k_g, (n, 3)),
-                       action=jax.random.uniform(k_a, (n, 4), minval=-1, maxval=1),
-                       reward=-(jax.random.uniform(k_r, (n,)) < 0.7).astype(jnp.float32),
-                       next_obs=jax.random.normal(k_n, (n, 31)))
+
+    @jax.jit  # one compile for the inputs (op by op, they cost several seconds of dispatch)
+    def inputs():
+        k_init, k_o, k_g, k_a, k_r, k_n = jax.random.split(jax.random.PRNGKey(0), 6)
+        state = ddpg.init(k_init)
+        state = ddpg.update_normaliser(state, jax.random.normal(k_o, (256, 31)), jax.random.normal(k_g, (256, 3)))
+        n = 64
+        batch = Transition(obs=jax.random.normal(k_o, (n, 31)), goal=jax.random.normal(k_g, (n, 3)),
+                           action=jax.random.uniform(k_a, (n, 4), minval=-1, maxval=1),
+                           reward=-(jax.random.uniform(k_r, (n,)) < 0.7).astype(jnp.float32),
+                           next_obs=jax.random.normal(k_n, (n, 31)))
+        return state, batch
+
+    state, batch = inputs()
     dev0 = jax.devices()[0]
     one, m1 = jax.jit(ddpg.update)(jax.device_put(state, dev0), jax.device_put(batch, dev0))
     sharded_batch = shd.shard_batch(batch, mesh)
@@ -60,10 +65,18 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.fixture(scope="module")
-def two_devices():
+def _command():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    return [sys.executable, "-c", SCRIPT], env
+
+
+# conftest.py starts the child when the session begins, so that it runs beside the tests before these.
+BACKGROUND = {"two_devices": _command}
+
+
+@pytest.fixture(scope="module")
+def two_devices(background):
+    proc = background.result("two_devices", _command, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
     return json.loads(line[len("RESULT"):])
