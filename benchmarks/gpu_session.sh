@@ -16,6 +16,7 @@
 # Stages: pallas_check[:S] (run it first: the MPC's GPU linear solver, with a fallback for later stages),
 #         mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S[:flags]] (LINEAR_SOLVERS=library,unrolled
 #           and BATCHES=1,4096 in the environment narrow it), mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+#         train_compile[:S] (the cycle's and the test evaluation's compiles, one after the other vs in two threads),
 #         env_throughput[:S[:tasks[:caps]]] (B = 256; caps default,-1: the MJX contact cap against none),
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
@@ -82,6 +83,9 @@ print('PALLAS_OK')"
       run_stage "$spec" "${limit:-150}" python3 benchmarks/env_throughput.py --tasks "${tasks:-DynamicRectObstacles}" \
         --batches 256 --steps 10 --repeats 3 --max-contacts "${caps:-default,-1}" \
         --json "$OUT/env_throughput_gpu_${TAG:-}$n.json" ;;
+    train_compile)
+      run_stage "$spec" "${a:-300}" python3 benchmarks/train_compile.py --repeats 1 --json "$OUT/train_compile_gpu.json" \
+        -- gpu-fast --task DynamicSquareObstacles --algo hgg --physics mjx ;;
     matching)
       run_stage "$spec" "${a:-90}" python3 benchmarks/matching.py --json "$OUT/matching_gpu.json" ;;
     sweep_scaling)
