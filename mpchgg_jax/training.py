@@ -413,9 +413,9 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
     t_run = time.perf_counter()
     if compile_ahead is None:
         compile_ahead = jax.default_backend() != "cpu"
-    if compile_ahead and start_cycle < min(last, cfg.num_cycles):
-        _compile_in_parallel(trainer, state)
     try:
+        if compile_ahead and start_cycle < min(last, cfg.num_cycles):
+            _compile_in_parallel(trainer, state)
         for c in range(start_cycle, min(last, cfg.num_cycles)):
             t0 = time.perf_counter()
             starts = trainer.default_starts(state)
