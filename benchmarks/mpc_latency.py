@@ -26,6 +26,7 @@ import numpy as np
 from mpchgg_jax import get_task
 from mpchgg_jax.envs.obstacles import sample_obstacle_params
 from mpchgg_jax.mpc import MPCConfig, init_state, prediction, solve, step
+from mpchgg_jax.mpc import linsolve
 from mpchgg_jax.policies import actor_summary, default_actor_config
 from mpchgg_jax.mpc.scenarios import random_scenarios
 from mpchgg_jax.runtime import pin_to_cpu_core
@@ -83,8 +84,9 @@ def main():
     ap.add_argument("--inner", type=int, default=None, help="inner iterations")
     ap.add_argument("--line-search", type=int, default=None, help="line-search steps")
     ap.add_argument("--horizon", type=int, default=8)
-    ap.add_argument("--linear-solver", default="auto", choices=("auto", "library", "pallas"),
-                    help="MPCConfig.linear_solver (auto: the library route; pallas: the Pallas kernel, for the GPU)")
+    ap.add_argument("--linear-solver", default="auto", choices=linsolve.METHODS,
+                    help="MPCConfig.linear_solver (auto: the library route; pallas and unrolled: our own "
+                         "Cholesky, for the GPU)")
     ap.add_argument("--repeats", type=int, default=20, help="batch-1 JAX calls per problem")
     ap.add_argument("--ipopt", type=int, default=50, help="problems timed at batch 1 (IPOPT and JAX)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")

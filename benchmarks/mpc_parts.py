@@ -4,7 +4,8 @@ Times, at each batch size, the whole solve and the pieces one projected Gauss–
 of, each jitted and vmapped alone on the same random problems: the closed-form gradient and
 Hessians (``_gn_parts``), the two Cholesky solves (``_cho_solve`` on the (2, n, n) systems), and
 the batched merit of the line-search candidates (rollout + merit), for each linear solver asked for
-(``--linear-solvers library,pallas``: the solver library's Cholesky against the Pallas kernel). ``steps × (parts)`` next to the
+(``--linear-solvers library,unrolled,pallas``: the solver library's Cholesky against our own, written
+out or as the Pallas kernel). ``steps × (parts)`` next to the
 whole solve says which piece to work on. Host-synchronised medians; compile time apart.
 
     python benchmarks/mpc_parts.py [--task DynamicSquareObstacles] [--batches 1,256,4096] [--json PATH]

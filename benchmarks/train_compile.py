@@ -30,15 +30,8 @@ import json, sys, threading, time
 sys.path.insert(0, sys.argv[1])
 import jax
 import train as T
-from mpchgg_jax.training import make_train
 mode, argv = sys.argv[2], sys.argv[3:]
-args = T.parse_args(argv)
-env = T.make_task_env(args)
-hook = None
-if args.algo == "hgg":
-    from mpchgg_jax.goals.hook import hgg_goal_hook
-    hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
-tr = make_train(env, args.train, goal_hook=hook)
+tr = T.build_trainer(T.parse_args(argv))
 state = tr.init(jax.random.PRNGKey(0))
 starts = tr.default_starts(state)
 jax.block_until_ready((state, starts))

@@ -126,6 +126,19 @@ def parse_args(argv: list[str]) -> Args:
     return args
 
 
+def build_trainer(args: Args):
+    """The task's env and the compiled-cycle Trainer these settings train (HGG's goal hook inside
+    the cycle with ``--algo hgg``)."""
+    from mpchgg_jax.training import make_train
+
+    env = make_task_env(args)
+    hook = None
+    if args.algo == "hgg":
+        from mpchgg_jax.goals.hook import hgg_goal_hook
+        hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
+    return make_train(env, args.train, goal_hook=hook)
+
+
 def main(argv: list[str] | None = None) -> Path:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
@@ -134,7 +147,7 @@ def main(argv: list[str] | None = None) -> Path:
     enable_compile_cache()
 
     from mpchgg_jax.checkpoint import CheckpointError
-    from mpchgg_jax.training import make_train, summarise, train
+    from mpchgg_jax.training import summarise, train
 
     run_dir = run_dir_of(args)
     ckpts = run_dir / "checkpoints"
@@ -145,12 +158,7 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit(f"error: {run_dir} already holds a run: continue it with --resume, or pass another "
                          "--run-name / --out")
 
-    env = make_task_env(args)
-    hook = None
-    if args.algo == "hgg":
-        from mpchgg_jax.goals.hook import hgg_goal_hook
-        hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
-    trainer = make_train(env, args.train, goal_hook=hook)
+    trainer = build_trainer(args)
     print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
           f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
           f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")

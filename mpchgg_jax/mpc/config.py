@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mpchgg_jax.envs.tasks import TaskSpec
+from mpchgg_jax.mpc.linsolve import METHODS as LINEAR_SOLVERS
 
 Vec3 = tuple[float, float, float]
 _FAR = 1.0e3  # a workspace bound that never binds, m
@@ -132,9 +133,8 @@ class MPCConfig:
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{f} must be an integer >= 1, got {v!r}")
-        if self.linear_solver not in ("auto", "library", "pallas", "unrolled"):
-            raise ValueError(f"linear_solver must be 'auto', 'library', 'pallas' or 'unrolled', "
-                             f"got {self.linear_solver!r}")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}")
         if self.gradient not in ("implicit", "unrolled"):
             raise ValueError(f"gradient must be 'implicit' or 'unrolled', got {self.gradient!r}")
         shapes = tuple(self.shapes)

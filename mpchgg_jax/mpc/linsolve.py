@@ -191,21 +191,22 @@ def _solver(kind: Literal["pallas", "interpret", "unrolled"]):
     """Our differentiable, vmappable Cholesky solve: the Pallas kernel (compiled or interpreted)
     or the written-out array code, with the closed-form gradient either way."""
 
-    @jax.custom_batching.custom_vmap
-    def batched(a, b):
-        if kind == "unrolled":
-            return _unrolled(a, b)
-        shape = b.shape
-        a2, b2 = a.reshape((-1,) + a.shape[-2:]), b.reshape(-1, shape[-1])
-        return _pallas_call(a2, b2, kind == "interpret").reshape(shape)
+    if kind == "unrolled":
+        batched = _unrolled  # array code: vmap's own rule batches it
+    else:
+        @jax.custom_batching.custom_vmap
+        def batched(a, b):
+            shape = b.shape
+            a2, b2 = a.reshape((-1,) + a.shape[-2:]), b.reshape(-1, shape[-1])
+            return _pallas_call(a2, b2, kind == "interpret").reshape(shape)
 
-    @batched.def_vmap
-    def batched_vmap(axis_size, in_batched, a, b):
-        # vmap stacks the systems and makes one call, instead of Pallas' grid axis per element.
-        a_b, b_b = in_batched
-        a = a if a_b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-        b = b if b_b else jnp.broadcast_to(b, (axis_size,) + b.shape)
-        return batched(a, b), True
+        @batched.def_vmap
+        def batched_vmap(axis_size, in_batched, a, b):
+            # vmap stacks the systems and makes one call, instead of Pallas' grid axis per element.
+            a_b, b_b = in_batched
+            a = a if a_b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+            b = b if b_b else jnp.broadcast_to(b, (axis_size,) + b.shape)
+            return batched(a, b), True
 
     @jax.custom_vjp
     def solve(a, b):
