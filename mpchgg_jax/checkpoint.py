@@ -48,6 +48,17 @@ def _finite(tree) -> list[str]:
     return [jax.tree_util.keystr(path) for path, ok in jax.tree_util.tree_flatten_with_path(flags)[0] if not ok]
 
 
+def _bad_statistics(tree) -> list[str]:
+    """Paths of running normalisers whose count or M2 is negative: NaN after the square root, so the
+    whole policy acts with NaN, yet finite (a damaged or hand-edited file; updates never make them)."""
+    from mpchgg_jax.agents.normaliser import NormaliserState  # noqa: PLC0415
+    is_norm = lambda x: isinstance(x, NormaliserState)  # noqa: E731
+    leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=is_norm)[0]
+    norms = [(path, x) for path, x in leaves if is_norm(x)]
+    flags = jax.device_get([jnp.all(x.count >= 0) & jnp.all(x.m2 >= 0) for _, x in norms])
+    return [jax.tree_util.keystr(path) for (path, _), ok in zip(norms, flags) if not ok]
+
+
 def env_name(env) -> str:
     """The task name of an env with the env API of mpchgg_jax.envs.env."""
     spec = getattr(env, "spec", None)
@@ -129,6 +140,9 @@ class CheckpointStore:
         bad = _finite(state)
         if bad:
             raise CheckpointError(f"checkpoint {where} holds non-finite values in {bad[:5]}")
+        bad = _bad_statistics(state)
+        if bad:
+            raise CheckpointError(f"checkpoint {where} holds negative normaliser statistics in {bad[:5]}")
         # Orbax hands back arrays committed to a device, fresh states are uncommitted: jit keys its
         # cache on that, so without this the first cycle after a resume would compile again.
         return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
@@ -179,12 +193,18 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
         blob = (directory / "policy.msgpack").read_bytes()
     except (OSError, json.JSONDecodeError) as e:
         raise CheckpointError(f"policy export {directory} is missing or damaged: {e}") from e
-    if info.get("format") != POLICY_FORMAT:
-        raise CheckpointError(f"{directory} is not a {POLICY_FORMAT} export (format {info.get('format')!r})")
-    ddpg_cfg = dict(info["ddpg"])
-    ddpg_cfg["hidden"] = tuple(ddpg_cfg["hidden"])
-    cfg = DDPGConfig(**ddpg_cfg)
-    ddpg = make_ddpg(cfg, info["observation_size"], info["goal_size"], info["action_size"])
+    if not isinstance(info, dict) or info.get("format") != POLICY_FORMAT:
+        got = info.get("format") if isinstance(info, dict) else type(info).__name__
+        raise CheckpointError(f"{directory} is not a {POLICY_FORMAT} export (format {got!r})")
+    try:
+        ddpg_cfg = dict(info["ddpg"])
+        ddpg_cfg["hidden"] = tuple(ddpg_cfg["hidden"])
+        cfg = DDPGConfig(**ddpg_cfg)
+        sizes = [int(info[k]) for k in ("observation_size", "goal_size", "action_size")]
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"policy export {directory}: policy.json lacks or mangles its settings "
+                              f"({type(e).__name__}: {e})") from e
+    ddpg = make_ddpg(cfg, *sizes)
     template = jax.eval_shape(lambda: ddpg.init(jax.random.PRNGKey(0)).policy)
     template = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
     try:
@@ -196,4 +216,7 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
     bad = _finite(policy)
     if bad:
         raise CheckpointError(f"policy export {directory} holds non-finite values in {bad[:5]}")
+    bad = _bad_statistics(policy)
+    if bad:
+        raise CheckpointError(f"policy export {directory} holds negative normaliser statistics in {bad[:5]}")
     return LoadedPolicy(policy=policy, config=cfg, info=info, ddpg=ddpg, jit_action=jax.jit(ddpg.policy_action))

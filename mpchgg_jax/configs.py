@@ -11,6 +11,8 @@ import dataclasses
 import math
 from typing import Literal
 
+from mpchgg_jax._checks import integers
+
 
 def _finite(name: str, value: float) -> None:
     if not math.isfinite(value):
@@ -49,6 +51,11 @@ class DDPGConfig:
     """Exploration: std of the Gaussian added to the actor's action (units of the max action)."""
 
     def __post_init__(self):
+        integers(self, "polyak_span")
+        hidden = tuple(self.hidden)
+        if any(isinstance(h, bool) or not isinstance(h, int) for h in hidden):
+            raise ValueError(f"hidden widths must be integers, got {self.hidden!r}")
+        object.__setattr__(self, "hidden", hidden)
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden widths must be >= 1, got {self.hidden!r}")
         for f in ("actor_lr", "critic_lr", "gamma", "polyak", "action_l2", "eta", "clip_obs",
@@ -102,6 +109,7 @@ class ReplayConfig:
     """EBP: clip of each transition's energy increase, J/kg."""
 
     def __post_init__(self):
+        integers(self, "size", "min_cycles")
         if self.priority not in ("uniform", "energy"):
             raise ValueError(f"priority must be 'uniform' or 'energy', got {self.priority!r}")
         _finite("energy_clip", self.energy_clip)
@@ -153,6 +161,8 @@ class TrainConfig:
     (SPEC §2 layout: entries 3:6 and, consistently, 6:9), m. 0 disables it."""
 
     def __post_init__(self):
+        integers(self, "num_envs", "batch_size", "num_cycles", "warmup_steps", "eval_every", "eval_episodes",
+                 "checkpoint_every", "update_unroll")
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs!r}")
         if self.batch_size < 1:

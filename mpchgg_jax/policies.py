@@ -114,8 +114,13 @@ def _planner_params(planner) -> Any:
 def _act(planner, params, obs, goal):
     """The planner's action with ``params`` (the runner's argument) where it takes them."""
     if params is None or not isinstance(planner, ParametricPlanner):
-        return planner(obs, goal)
-    return planner.apply(params, obs, goal)
+        a = planner(obs, goal)
+    else:
+        a = planner.apply(params, obs, goal)
+    if jnp.shape(a) != (4,):  # static: checked while tracing
+        raise ValueError(f"the planner must return one action of shape (4,) [dx, dy, dz, finger] per "
+                         f"observation, got shape {jnp.shape(a)}")
+    return a
 
 
 @struct.dataclass
@@ -343,6 +348,8 @@ def make_eval_env(task: str, method: str, *, clock_s: float = PAPER_CLOCK_S, phy
     task's obstacles (seconds on a CPU; for tests and smoke runs, not for results).
     """
     from mpchgg_jax.envs.tasks import get_task  # noqa: PLC0415
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if task.startswith("Point:"):
         from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
         name = task.split(":", 1)[1]
@@ -411,6 +418,8 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     if int(num_episodes) < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes!r}")
     steps = env.spec.episode_steps if num_steps is None else int(num_steps)
+    if steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps!r}")
     E, O = int(num_episodes), env.spec.num_obstacles
 
     physics = getattr(env, "physics", None)
@@ -518,7 +527,8 @@ def _train_hint(task: str) -> str:
 
 def resolve_policy_dir(path: str | Path, task: str) -> Path:
     """A policy export folder from a path that is one, or a run folder holding best_policy/."""
-    path = Path(str(path).format(task=task.replace(":", "-")))
+    # A plain replace, not str.format: other braces in a path are the path's own.
+    path = Path(str(path).replace("{task}", task.replace(":", "-")))
     for cand in (path, path / "best_policy", path / "final_policy"):
         if (cand / "policy.json").is_file():
             return cand
@@ -540,7 +550,12 @@ def load_planner(path: str | Path, task: str, observation_size: int):
     """
     from mpchgg_jax import checkpoint as ckpt  # noqa: PLC0415
     directory = resolve_policy_dir(path, task)
-    info = json.loads((directory / "policy.json").read_text())
+    try:
+        info = json.loads((directory / "policy.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ckpt.CheckpointError(f"policy export {directory} is damaged: policy.json: {e}") from e
+    if not isinstance(info, dict):
+        raise ckpt.CheckpointError(f"policy export {directory} is damaged: policy.json holds no settings")
     trained = checkpoint_task(info)
     if trained is not None and trained != task:
         raise ValueError(f"checkpoint {directory} was trained for task {trained!r}, but this evaluates {task!r}; "

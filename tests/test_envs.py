@@ -80,10 +80,16 @@ def test_start_inside_an_obstacle_is_rejected():
 
 
 @pytest.mark.parametrize("field, value", [("substeps", 0), ("episode_steps", -5), ("timestep", 0.0),
-                                          ("distance_threshold", float("nan"))])
+                                          ("distance_threshold", float("nan")), ("substeps", 2.5),
+                                          ("episode_steps", True), ("mjx_max_contacts", 4.0)])
 def test_invalid_task_fields_are_rejected_with_the_value(field, value):
     with pytest.raises(ValueError, match=field):
         get_task("Push", **{field: value})
+
+
+def test_counts_of_numpy_integer_types_are_stored_as_int():
+    spec = get_task("Push", episode_steps=np.int64(20), substeps=np.int32(4))
+    assert (spec.episode_steps, spec.substeps) == (20, 4) and type(spec.episode_steps) is int
 
 
 def test_bad_env_settings_are_rejected():
@@ -91,6 +97,10 @@ def test_bad_env_settings_are_rejected():
         M.make_env("Push", action_mode="velocity")
     with pytest.raises(ValueError, match="eta"):
         M.make_env("Push", eta=-0.5)
+    with pytest.raises(ValueError, match="eta"):
+        M.make_env("Push", eta=float("-inf"))
+    with pytest.raises(ValueError, match=r"goal must have shape \(3,\), got \(2,\)"):
+        M.make_env("Push", physics="native").reset(jax.random.key(0), goal=jnp.zeros(2))
     with pytest.raises(ValueError, match="unknown task field"):
         M.make_env("Push", horizon=3)
 

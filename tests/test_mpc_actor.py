@@ -199,6 +199,39 @@ def test_longer_stage_plan_is_played_by_time():
             assert bool(info.decelerate)
 
 
+@pytest.mark.parametrize("no_plan", ["soft", "decelerate"])
+def test_nonfinite_grip_plays_the_plan_then_holds_the_last_command(no_plan):
+    """A NaN grip reading: never a jump (the soft rule once planned from the solver's stand-in
+    origin and hit the workspace bound) and never a NaN once a command was given."""
+    cfg = ActorConfig(mpc=MPC, no_plan=no_plan)
+    half = jnp.full((2, 3), 0.03)
+    far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
+    goal = jnp.array([1.3, 0.85, 0.427])
+    f = jax.jit(lambda s, o: step_to_subgoal(s, o, goal, jnp.float32(0), far, half, cfg))
+    obs = _obs([1.3, 0.9, 0.427], [0.0, -0.3, 0.0], far[0], half, np.zeros((2, 3)))
+    bad = obs.at[0].set(jnp.nan)
+    # With no command yet the target is NaN, which the env's position mode holds.
+    action, _, info = f(init_state(cfg), bad)
+    assert not bool(info.feasible) and bool(jnp.all(jnp.isnan(action[:3])))
+    # After a feasible solve: the stored plan, then (once it is used up) its last command, held.
+    action, state, info = f(init_state(cfg), obs)
+    assert bool(info.feasible)
+    plan_p, plan_v = state.positions, state.velocities
+    for k in range(1, MPC.horizon + 3):
+        action, state, info = f(state, bad)
+        assert not bool(info.feasible) and bool(jnp.all(jnp.isfinite(action)))
+        if k < MPC.horizon:
+            want = np.clip(plan_p[k] + cfg.lead * plan_v[k], MPC.workspace_low, MPC.workspace_high)
+            np.testing.assert_allclose(action[:3], want, atol=1e-6)
+            last = np.asarray(action[:3])
+        else:
+            assert bool(info.decelerate)
+            np.testing.assert_allclose(action[:3], last, atol=1e-6)
+    # A finite reading again: a fresh plan from there.
+    action, state, info = f(state, obs)
+    assert bool(info.feasible) and int(state.since_feasible) == 0
+
+
 def test_no_fallback_goes_to_the_no_plan_rule_at_once():
     cfg = ActorConfig(mpc=MPC, fallback=False, no_plan="soft")
     half = jnp.full((2, 3), 0.03)

@@ -31,10 +31,31 @@ def single_solver(config: MPCConfig):
 @pytest.mark.parametrize("field,value", [("horizon", 0), ("horizon", -3), ("dt", 0.0), ("dt", -0.01),
                                          ("a_max", -1.0), ("w_pos", -1.0), ("w_slack", 0.0),
                                          ("outer_iterations", 0), ("alpha", float("nan")),
-                                         ("gradient", "adjoint"), ("linear_solver", "lu")])
+                                         ("gradient", "adjoint"), ("linear_solver", "lu"), ("horizon", 8.0),
+                                         ("inner_iterations", True)])
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=str(value) if value == value else "nan"):
         MPCConfig(**{field: value})
+
+
+def test_config_takes_numpy_integers():
+    cfg = MPCConfig(horizon=np.int64(6), outer_iterations=np.int32(2))
+    assert (cfg.horizon, cfg.outer_iterations) == (6, 2) and type(cfg.horizon) is int
+
+
+def test_solve_names_the_argument_of_a_wrong_shape():
+    cfg = MPCConfig.from_task(get_task("DynamicSquareObstacles"))  # H = 8, O = 2
+    H, O = cfg.horizon, cfg.num_obstacles
+    x0, goal, centers, half = jnp.zeros(6), jnp.zeros(3), jnp.ones((H, O, 3)), jnp.full((O, 3), 0.03)
+    solve(x0, goal, centers, half, cfg)  # the right shapes pass
+    bad = {"obstacle_centers": (x0, goal, jnp.swapaxes(centers, 0, 1), half, None),  # as many numbers
+           "half_sizes": (x0, goal, centers, half.ravel(), None),
+           "x0": (x0[:3], goal, centers, half, None),
+           "subgoal": (x0, jnp.zeros((4, 3)), centers, half, None),  # a batch, not vmapped
+           "warm_start": (x0, goal, centers, half, jnp.zeros((H - 1, 3)))}
+    for name, (a, g, c, h, w) in bad.items():
+        with pytest.raises(ValueError, match=f"{name} must have shape.*vmap"):
+            solve(a, g, c, h, cfg, warm_start=w)
 
 
 def test_config_rejects_inverted_bounds_and_bad_shapes():

@@ -211,6 +211,15 @@ def test_bad_arguments():
     env = P.make_eval_env(TASK, "hgg")
     with pytest.raises(ValueError, match="position"):
         P.make_episode_runner(env, P.make_policy("mpc", spec), 2)
+    with pytest.raises(ValueError, match="method must be one of"):
+        P.make_eval_env(TASK, "ppo")
+    mpc_env = P.make_eval_env(TASK, "mpc")
+    with pytest.raises(ValueError, match="num_steps"):
+        P.make_episode_runner(mpc_env, P.make_policy("mpc", spec), 2, num_steps=0)
+    # A planner of the wrong output size (3 numbers: the finger command would read z) is refused.
+    short = P.make_policy("mpc_hgg", spec, planner=lambda obs, goal: jnp.zeros((3,)))
+    with pytest.raises(ValueError, match=r"shape \(4,\).*got shape \(3,\)"):
+        short.step(short.init(), mpc_env.reset(jax.random.key(0)))
 
 
 def test_checkpoint_errors(planner_dir, tmp_path):
@@ -228,6 +237,13 @@ def test_checkpoint_errors(planner_dir, tmp_path):
     (run / "best_policy" / "policy.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match=r"size 43.*size 52"):
         P.load_planner(run, "Point:DynamicLiftedObstacles", 52)
+    # Braces other than {task} are the path's own; a mangled policy.json names its file.
+    braces = tmp_path / "run{seed}"
+    shutil.copytree(planner_dir, braces)
+    assert P.resolve_policy_dir(braces, TASK) == braces
+    (braces / "policy.json").write_text("{not json")
+    with pytest.raises(ckpt.CheckpointError, match=r"run\{seed\}.*policy.json"):
+        P.load_planner(braces, TASK, 43)
 
 
 @pytest.mark.slow

@@ -179,6 +179,17 @@ def test_mismatched_and_corrupt_checkpoints_give_clear_errors(tmp_path):
     (tmp_path / "pol" / "policy.msgpack").write_bytes(b"\x93garbage")
     with pytest.raises(ckpt.CheckpointError, match="damaged"):
         ckpt.load_policy(tmp_path / "pol")
+    # Finite but impossible statistics (a negative M2: NaN after the square root) are refused too.
+    policy = state.agent.policy
+    ckpt.export_policy(tmp_path / "neg", policy.replace(obs_norm=policy.obs_norm.replace(m2=-policy.obs_norm.m2 - 1.0)),
+                       TRAINER)
+    with pytest.raises(ckpt.CheckpointError, match="negative normaliser statistics.*obs_norm"):
+        ckpt.load_policy(tmp_path / "neg")
+    info = json.loads((tmp_path / "neg" / "policy.json").read_text())
+    del info["ddpg"]
+    (tmp_path / "neg" / "policy.json").write_text(json.dumps(info))
+    with pytest.raises(ckpt.CheckpointError, match="lacks or mangles"):
+        ckpt.load_policy(tmp_path / "neg")
 
 
 def test_point_env_learns_within_a_minute():

@@ -15,6 +15,7 @@ velocity (3), finger velocities (2), then per obstacle centre (3), half-size (3)
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
@@ -80,8 +81,8 @@ class Env:
                  physics: str = "auto", num_threads: int | None = None):
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
-        if not (eta <= -1.0):
-            raise ValueError(f"eta (collision reward) must be <= -1, got {eta!r}")
+        if not (eta <= -1.0 and math.isfinite(eta)):
+            raise ValueError(f"eta (collision reward) must be a finite number <= -1, got {eta!r}")
         if physics not in PHYSICS:
             raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
         self.spec = spec
@@ -171,7 +172,9 @@ class Env:
         spec = self.spec
         key_goal, key_obj, key_obst, key_next = jax.random.split(key, 4)
         sampled = self.sample_goal(key_goal)
-        goal = sampled if goal is None else jnp.asarray(goal, jnp.float32).reshape(3)
+        if goal is not None and jnp.shape(goal) != (3,):
+            raise ValueError(f"reset's goal must have shape (3,), got {jnp.shape(goal)}; vmap reset for a batch")
+        goal = sampled if goal is None else jnp.asarray(goal, jnp.float32)
         obj = jnp.asarray(spec.object_start_position, jnp.float32)
         obj = obj + jnp.asarray(spec.object_start_range, jnp.float32) * jax.random.uniform(key_obj, (3,), minval=-1.0, maxval=1.0)
         obstacles = sample_obstacle_params(key_obst, spec)

@@ -12,6 +12,8 @@ import dataclasses
 import math
 from typing import Literal
 
+from mpchgg_jax._checks import integers
+
 Vec3 = tuple[float, float, float]
 
 TABLE_TOP = 0.40
@@ -149,6 +151,7 @@ class TaskSpec:
             object.__setattr__(self, f, _vec3(f, getattr(self, f)))
         if self.object_start not in ("held", "pushed"):
             raise ValueError(f"object_start must be 'held' or 'pushed', got {self.object_start!r}")
+        integers(self, "substeps", "episode_steps", "mjx_max_contacts")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
         if self.episode_steps < 1:

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Float
 
+from mpchgg_jax._checks import integers
 from mpchgg_jax.goals import matching
 from mpchgg_jax.goals.matching import Method
 from mpchgg_jax.goals.pool import MIN_DISPLACEMENT, TrajectoryPool
@@ -95,6 +96,7 @@ class HGGConfig:
             raise ValueError(f"HGG goal_noise must be >= 0, got goal_noise={self.goal_noise}")
         if not self.min_displacement >= 0:
             raise ValueError(f"HGG min_displacement must be >= 0, got {self.min_displacement}")
+        integers(self, "pool_size", "num_targets", "target_chunk", "value_chunk")
         for name in ("pool_size", "num_targets", "target_chunk", "value_chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HGG {name} must be >= 1, got {name}={getattr(self, name)}")

@@ -157,6 +157,7 @@ class ActorState:
     inputs: jax.Array  # (H, 3) f32: last solve's inputs (warm start), m/s²
     since_feasible: jax.Array  # () i32: control steps since the last feasible plan
     has_plan: jax.Array  # () bool: a feasible plan has been found this episode
+    target: jax.Array  # (3,) f32: the last commanded position (NaN before the first finite one), m
 
 
 @struct.dataclass
@@ -173,7 +174,8 @@ def init_state(config: ActorConfig) -> ActorState:
     H = config.mpc.horizon
     z = jnp.zeros((H, 3), jnp.float32)
     return ActorState(positions=z, velocities=z, plan_inputs=z, start=jnp.zeros((6,), jnp.float32), inputs=z,
-                      since_feasible=jnp.asarray(config.since_cap, jnp.int32), has_plan=jnp.asarray(False))
+                      since_feasible=jnp.asarray(config.since_cap, jnp.int32), has_plan=jnp.asarray(False),
+                      target=jnp.full((3,), jnp.nan, jnp.float32))
 
 
 def subgoal_from_action(grip: jax.Array, goal: jax.Array, rl_action: jax.Array, config: ActorConfig) -> jax.Array:
@@ -229,11 +231,18 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
 
     Returns:
       action (4,) position-mode env action, the new state, an :class:`ActorInfo`.
+
+    A non-finite grip position or velocity (a sensor fault) makes the solve infeasible: the stored
+    plan plays while it is usable (it lives in world coordinates), and after it the last commanded
+    position is held. The no-plan rules start from the grip, so they are skipped: the soft rule
+    would plan from the origin the solver puts in its place. Only when no finite command was given
+    yet this episode is the target NaN, which the env's position mode treats as "hold".
     """
     mpc = config.mpc
     Ts = mpc.dt
     grip = observation[OBS_GRIP_POS]
     x0 = jnp.concatenate([grip, observation[OBS_GRIP_VEL]])
+    sensed = jnp.all(jnp.isfinite(x0))
     sol = solve(x0, subgoal, centers, half_sizes, mpc, warm_start=_warm_start(state.inputs, config))
     feasible = sol.feasible
     since = jnp.where(feasible, 0, state.since_feasible + 1)
@@ -262,16 +271,18 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
         fallback_target = jnp.where(jnp.all(jnp.isfinite(fallback_target)), fallback_target, grip)
     else:
         fallback_target = grip
+    fallback_target = jnp.where(sensed, fallback_target, state.target)
     target = jnp.where(usable, target, fallback_target)
     lo = jnp.asarray(mpc.workspace_low, jnp.float32)
     hi = jnp.asarray(mpc.workspace_high, jnp.float32)
     target = jnp.clip(target, lo, hi)
-    target = jnp.where(jnp.all(jnp.isfinite(target)), target, grip)
+    target = jnp.where(jnp.all(jnp.isfinite(target)), target, jnp.where(sensed, grip, state.target))
     if config.finger == "closed":
         finger = jnp.asarray(FINGER_CLOSED_COMMAND, jnp.float32)
     action = jnp.concatenate([target, jnp.reshape(finger, (1,)).astype(jnp.float32)])
     new = ActorState(positions=positions, velocities=velocities, plan_inputs=plan_inputs, start=start,
-                     inputs=sol.inputs, since_feasible=jnp.minimum(since, config.since_cap).astype(jnp.int32), has_plan=has_plan)
+                     inputs=sol.inputs, since_feasible=jnp.minimum(since, config.since_cap).astype(jnp.int32),
+                     has_plan=has_plan, target=target)
     info = ActorInfo(feasible=feasible, fallback=~feasible & usable, decelerate=~usable, subgoal=subgoal,
                      solution=sol)
     return action, new, info

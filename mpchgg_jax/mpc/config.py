@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mpchgg_jax._checks import integers
 from mpchgg_jax.envs.tasks import TaskSpec
 from mpchgg_jax.mpc.linsolve import METHODS as LINEAR_SOLVERS
 
@@ -114,7 +115,8 @@ class MPCConfig:
     iteration: the sensitivity of the finite-iteration solver)."""
 
     def __post_init__(self):
-        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+        integers(self, "horizon", "outer_iterations", "inner_iterations", "line_search_steps")
+        if not self.horizon >= 1:
             raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
         for f in ("dt", "a_max", "v_max", "alpha", "cube_radius", "penalty_init", "slack_tol", "violation_tol"):
             v = getattr(self, f)
@@ -131,7 +133,7 @@ class MPCConfig:
                              f"{self.penalty_growth!r}, {self.penalty_max!r}")
         for f in ("outer_iterations", "inner_iterations", "line_search_steps"):
             v = getattr(self, f)
-            if not (isinstance(v, int) and v >= 1):
+            if not v >= 1:
                 raise ValueError(f"{f} must be an integer >= 1, got {v!r}")
         if self.linear_solver not in LINEAR_SOLVERS:
             raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}")

@@ -375,16 +375,35 @@ class _Prepared(NamedTuple):
     weights: CostWeights
 
 
+def _check_shapes(config: MPCConfig, **arrays) -> None:
+    """Raise ValueError naming the first argument of :func:`solve` whose shape is not one problem's.
+
+    Shapes are static, so this runs at trace time and costs nothing in the compiled solve. It is
+    strict on purpose: (O, H, 3) obstacle centres hold as many numbers as (H, O, 3) ones, and a
+    reshape would quietly give every stage another obstacle's position.
+    """
+    H, O = config.horizon, config.num_obstacles
+    expected = {"x0": (6,), "subgoal": (3,), "obstacle_centers": (H, O, 3), "half_sizes": (O, 3), "warm_start": (H, 3)}
+    labels = {"x0": "(6,) [p, v]", "subgoal": "(3,)", "obstacle_centers": f"(H, O, 3) = {(H, O, 3)}",
+              "half_sizes": f"(O, 3) = {(O, 3)}", "warm_start": f"(H, 3) = {(H, 3)}"}
+    for name, value in arrays.items():
+        shape = tuple(jnp.shape(value))
+        if shape != expected[name]:
+            raise ValueError(f"mpc.solve: {name} must have shape {labels[name]} for this config (horizon {H}, "
+                             f"{O} obstacles), got {shape}; solve takes one problem: vmap it for a batch")
+
+
 def _prepare(x0, subgoal, obstacle_centers, half_sizes, config: MPCConfig,
              weights: CostWeights | None = None) -> _Prepared:
     """:func:`solve`'s inputs made finite and relative to the start, and the solver's problem data."""
-    H, O = config.horizon, config.num_obstacles
     axes = _axes(config)
+    x0 = jnp.asarray(x0)
+    _check_shapes(config, x0=x0, subgoal=subgoal, obstacle_centers=obstacle_centers, half_sizes=half_sizes)
     dtype = jnp.result_type(x0.dtype, jnp.float32) if jnp.issubdtype(x0.dtype, jnp.floating) else jnp.float32
     x0 = jnp.asarray(x0, dtype)
     subgoal = jnp.asarray(subgoal, dtype)
-    centers = jnp.asarray(obstacle_centers, dtype).reshape(H, O, 3)
-    half_sizes = jnp.asarray(half_sizes, dtype).reshape(O, 3)
+    centers = jnp.asarray(obstacle_centers, dtype)
+    half_sizes = jnp.asarray(half_sizes, dtype)
     weights = config.weights if weights is None else weights
     weights = jax.tree.map(lambda w: jnp.asarray(w, dtype), weights)
     mask = jnp.asarray(problem.axis_mask(config), dtype)
@@ -409,7 +428,8 @@ def _prepare(x0, subgoal, obstacle_centers, half_sizes, config: MPCConfig,
 def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_sizes: jax.Array,
           config: MPCConfig, warm_start: jax.Array | None = None,
           weights: CostWeights | None = None) -> Solution:
-    """Solve one MPC problem (SPEC §6) from plain arrays. Never raises inside jit; vmap for a batch.
+    """Solve one MPC problem (SPEC §6) from plain arrays; vmap for a batch. Never raises on values
+    inside jit (only on shapes, at trace time).
 
     Args:
       x0: (6,) start state [p (m), v (m/s)]; planar configs ignore v_z.
@@ -419,6 +439,9 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
       config: the static problem and solver settings.
       warm_start: (H, 3) initial inputs, m/s² (e.g. :func:`shift_inputs` of the last plan);
         default zeros. Projected onto the input box.
+
+    Raises:
+      ValueError (at trace time) when an argument's shape is not the one above.
       weights: cost weights as arrays (differentiable); default ``config.weights``.
 
     Differentiable in every array argument (``config.gradient``); with 'implicit' the warm start
@@ -434,6 +457,8 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
     data, dtype, p0, v0, subgoal, rel_c = pr.data, pr.dtype, pr.p0, pr.v0, pr.subgoal, pr.rel_c
     half_sizes, low, high, mask, finite, weights = pr.half_sizes, pr.low, pr.high, pr.mask, pr.finite, pr.weights
 
+    if warm_start is not None:
+        _check_shapes(config, warm_start=warm_start)
     u0 = jnp.zeros((H, 3), dtype) if warm_start is None else jnp.asarray(warm_start, dtype) / config.a_max
     u0 = jnp.clip(jnp.where(jnp.isfinite(u0), u0, 0.0), -1.0, 1.0)[:, axes]
     u = _optimise(u0, data, config)

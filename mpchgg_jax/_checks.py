@@ -1,0 +1,25 @@
+"""Shared checks of config fields (the configs are frozen dataclasses validated in __post_init__)."""
+
+from __future__ import annotations
+
+import operator
+
+
+def integers(obj, *names: str) -> None:
+    """Make each named field of the frozen dataclass ``obj`` a plain int, or raise ValueError.
+
+    Counts and sizes become shapes, loop lengths and ``range`` bounds: 2.5 substeps would run 3 while
+    the control period said 2.5, and True would pass as 1. So floats and bools are refused, and
+    integer types such as numpy's (sweeps build configs from arrays) are stored as int. None is kept.
+    """
+    for name in names:
+        value = getattr(obj, name)
+        if value is None:
+            continue
+        try:
+            if isinstance(value, bool):
+                raise TypeError
+            as_int = operator.index(value)
+        except TypeError:
+            raise ValueError(f"{name} must be an integer, got {value!r}") from None
+        object.__setattr__(obj, name, as_int)
