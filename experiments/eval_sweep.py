@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import platform
 import sys
 import time
@@ -33,6 +34,8 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
+
+from cli_checks import output_folder  # experiments/ sibling
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -74,6 +77,12 @@ class Args:
             raise ValueError(f"episodes and runs must be >= 1, got {self.episodes}, {self.runs}")
         if not self.grid:
             raise ValueError("give at least one --grid entry")
+        if any(n < 0 for n in self.tolerances):
+            raise ValueError(f"tolerances must be >= 0, got {self.tolerances}")
+        if self.latency_steps < 0:
+            raise ValueError(f"latency_steps must be >= 0, got {self.latency_steps}")
+        if not (self.clock_s > 0 and math.isfinite(self.clock_s)):
+            raise ValueError(f"clock_s must be a finite number of seconds > 0, got {self.clock_s}")
 
 
 def _planner(args: Args, env):
@@ -102,7 +111,10 @@ def run_eval_sweep(args: Args, log=print) -> dict:
     grid.setdefault("method", ["mpc_hgg"] if args.checkpoint or args.random_planner else ["mpc"])
     grid.setdefault("predictor", ["true"])
     settings = es.grid_settings(grid)
-    env = P.make_eval_env(args.task, "mpc_hgg", clock_s=args.clock_s, physics=args.physics)
+    try:
+        env = P.make_eval_env(args.task, "mpc_hgg", clock_s=args.clock_s, physics=args.physics)
+    except ValueError as e:  # an unknown task: building the env compiles nothing
+        raise SystemExit(f"error: {e}") from None
     planner, planner_name = _planner(args, env)
     if planner is None and "mpc_hgg" in grid["method"]:
         raise SystemExit("error: method mpc_hgg needs a planner: pass --checkpoint (or --random-planner)")
@@ -129,7 +141,7 @@ def run_eval_sweep(args: Args, log=print) -> dict:
         timing = saved["timing"]
         done = {t["group"] for t in timing}
         log(f"resuming from {partial}: group(s) {sorted(done)} done already")
-    args.out.mkdir(parents=True, exist_ok=True)
+    output_folder(args.out)
 
     def checkpoint():
         tmp = partial.with_suffix(".tmp")
@@ -198,6 +210,7 @@ def run_eval_sweep(args: Args, log=print) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """The sweep; returns the results (failed groups included: see :func:`exit_status`)."""
     args = tyro.cli(Args, args=argv, description=__doc__)
     from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
     enable_compile_cache()
@@ -208,5 +221,16 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"sweep spec error: {e}") from None
 
 
+def exit_status(results: dict) -> int:
+    """1 (with a message on stderr) when a group failed, else 0: a script or CI job running the sweep
+    must not take a sweep whose groups failed for a success. The other groups' rows are kept."""
+    failed = [g for g in results["groups"] if "error" in g]
+    if not failed:
+        return 0
+    errors = "; ".join(f"group {g['group']}: {g['error']}" for g in failed)
+    print(f"error: {len(failed)} of {len(results['groups'])} group(s) failed ({errors})", file=sys.stderr)
+    return 1
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

@@ -24,6 +24,7 @@ replaced by the task name (':' → '-').
 from __future__ import annotations
 
 import dataclasses
+import math
 import platform
 import sys
 import time
@@ -31,6 +32,8 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
+
+from cli_checks import output_folder  # experiments/ sibling
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -108,6 +111,8 @@ class Args:
             raise ValueError(f"tolerances must be >= 0, got {self.tolerances}")
         if not self.methods or not self.predictor:
             raise ValueError("give at least one method and one predictor")
+        if not (self.clock_s > 0 and math.isfinite(self.clock_s)):
+            raise ValueError(f"clock_s must be a finite number of seconds > 0, got {self.clock_s}")
 
 
 def expand_tasks(tasks) -> list[str]:
@@ -122,6 +127,15 @@ def expand_tasks(tasks) -> list[str]:
             if n not in out:
                 out.append(n)
     return out
+
+
+def nonfinite_warning(mean: dict) -> str:
+    """The result line's warning when the policy gave NaN/inf actions (the env held them in place, so
+    the success rate alone looks like a poor policy, not a broken one); '' otherwise."""
+    n = mean.get("nonfinite_actions", 0.0)
+    if not n > 0:
+        return ""
+    return f"  WARNING: {n:.0f} non-finite actions per run (a damaged checkpoint?)"
 
 
 def actor_overrides(args: Args) -> tuple[dict, dict]:
@@ -281,7 +295,7 @@ def evaluate(args: Args) -> tuple[dict, dict]:
                 print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
                       + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
                       + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
-                      + f"  ttg {m['time_to_goal']:.2f}s", flush=True)
+                      + f"  ttg {m['time_to_goal']:.2f}s" + nonfinite_warning(m), flush=True)
             print(f"{task:28s} [{group}: compile {t_compile:.1f}s, {len(cells)} groups of {args.episodes} episodes "
                   f"in {calls} call(s) of {per_call * args.episodes}: {t_run:.1f}s]", flush=True)
         if figure_rec is not None:
@@ -299,6 +313,9 @@ def evaluate(args: Args) -> tuple[dict, dict]:
 
 def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv, description=__doc__)
+    expand_tasks(args.tasks)  # a bad task name is reported before the folder is made
+    # Checked before the rollouts: the full protocol takes hours, and nothing is saved until the end.
+    output_folder(args.out)
     from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
     enable_compile_cache()
     from mpchgg_jax import report as R  # noqa: PLC0415

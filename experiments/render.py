@@ -9,6 +9,7 @@ Example: python experiments/render.py --task DynamicSquareObstacles --policy scr
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import pathlib
 from typing import Literal
@@ -18,6 +19,7 @@ import numpy as np
 import tyro
 
 import mpchgg_jax as M
+from cli_checks import output_folder  # experiments/ sibling
 from mpchgg_jax.envs.scripted import scripted_policy
 from mpchgg_jax.plotting import plot_episode
 from mpchgg_jax.rollout import episode_stats, rollout
@@ -47,6 +49,36 @@ class Args:
     physics: Literal["auto", "mjx", "native"] = "auto"
     """Physics backend."""
 
+    def __post_init__(self):
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"width and height must be >= 1 px, got {self.width}x{self.height}")
+
+
+def check_args(args: Args) -> None:
+    """SystemExit naming the setting when the episode could not be rendered: checked before the
+    env is built or the episode compiled."""
+    if args.policy in ("hgg", "mpc_hgg") and not args.checkpoint:
+        raise SystemExit(f"error: --policy {args.policy} needs --checkpoint (a policy export or a run folder "
+                         "holding best_policy/)")
+    point = args.task.startswith("Point:")
+    if point and args.policy in ("scripted", "random"):
+        raise SystemExit(f"error: --policy {args.policy} needs a registered task ({', '.join(M.TASKS)}); "
+                         "'Point:<task>' runs with --policy hgg, mpc or mpc_hgg")
+    base = args.task.removeprefix("Point:")
+    if base not in M.TASKS and not (point and base == "Point"):
+        raise SystemExit(f"error: unknown task {args.task!r}; valid: {', '.join(M.TASKS)}, or Point:<task> "
+                         "(with --policy hgg, mpc or mpc_hgg)")
+    if point and args.video != "none":
+        raise SystemExit(f"error: the point env of {args.task} has no 3-D scene to film: pass --video none")
+
+
+def check_camera(mj_model, camera: str) -> None:
+    """SystemExit listing the model's cameras when ``camera`` is not one of them."""
+    import mujoco  # noqa: PLC0415
+    if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+        names = [mj_model.camera(i).name for i in range(mj_model.ncam)]
+        raise SystemExit(f"error: --camera {camera!r} is not a camera of the scene; valid: {', '.join(names)}")
+
 
 def make_policy(env, name: str, key):
     if name == "scripted":
@@ -59,9 +91,19 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
     import imageio.v2 as imageio  # noqa: PLC0415
     import mujoco  # noqa: PLC0415
 
-    m = env.mj_model
+    # A copy: the env keeps its model. MuJoCo's offscreen buffer is 640x480 unless the model asks for
+    # more, and the renderer refuses a larger image, so the copy asks for the video's size.
+    m = copy.copy(env.mj_model)
+    m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+    m.vis.global_.offheight = max(m.vis.global_.offheight, height)
     d = mujoco.MjData(m)
-    renderer = mujoco.Renderer(m, height, width)
+    try:
+        renderer = mujoco.Renderer(m, height, width)
+    except Exception as e:  # noqa: BLE001  (opening the OpenGL context: the failure an install fixes)
+        raise SystemExit(f"error: cannot open a {width}x{height} offscreen OpenGL context ({type(e).__name__}: "
+                         f"{e}). Without an OpenGL backend, install one, e.g. `apt-get install libosmesa6` and set "
+                         "MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa (MUJOCO_GL=egl on a GPU), or pass --video none"
+                         ) from e
     mocap_obst = [m.body(o.name).mocapid[0] for o in env.spec.obstacles]
     frames = []
     try:
@@ -86,29 +128,44 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
     imageio.mimsave(path, frames, fps=fps)
 
 
-def method_episode(args: Args):
-    """One episode of an evaluated method (SPEC §7 clock): env, trajectory-like record, picture."""
+def method_episode(args: Args, env):
+    """One episode of an evaluated method (SPEC §7 clock) in ``env`` (``make_eval_env``'s):
+    trajectory-like record, picture."""
     import types  # noqa: PLC0415
 
     from mpchgg_jax import policies as P  # noqa: PLC0415
     from mpchgg_jax.report import episode_figure  # noqa: PLC0415
-    env = P.make_eval_env(args.task, args.policy, physics=args.physics)
-    planner = None if args.policy == "mpc" else P.load_planner(args.checkpoint or "", args.task, env.observation_size)[0]
+    planner = None
+    if args.policy != "mpc":
+        if not args.checkpoint:  # an empty path would be the current folder
+            raise SystemExit(f"error: --policy {args.policy} needs --checkpoint")
+        try:
+            planner = P.load_planner(args.checkpoint, args.task, env.observation_size)[0]
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"error: {e}") from None
     rec = P.make_episode_runner(env, P.make_policy(args.policy, env.spec, planner=planner), 1)(jax.random.key(args.seed))
     traj = types.SimpleNamespace(qpos=rec.qpos, desired_goal=rec.goal, obstacle_pos=rec.obstacle_pos, grip=rec.grip,
                                  achieved_goal=rec.achieved, collision=rec.collision, is_success=rec.success)
     title = f"{args.task} ({args.policy}, seed {args.seed})"
     fig = (plot_episode(env.spec, rec.grip[0], rec.achieved[0], rec.goal[0], rec.obstacle_pos[0], rec.collision[0],
                         title=title) if args.policy == "hgg" else episode_figure(env.spec, rec, 0, title=title))
-    return env, traj, fig
+    return traj, fig
 
 
 def main(args: Args) -> None:
+    check_args(args)
+    output_folder(args.out)
     if args.policy in ("hgg", "mpc", "mpc_hgg"):
-        env, traj, fig = method_episode(args)
+        from mpchgg_jax import policies as P  # noqa: PLC0415
+        env = P.make_eval_env(args.task, args.policy, physics=args.physics)
+        if args.video != "none":
+            check_camera(env.mj_model, args.camera)
+        traj, fig = method_episode(args, env)
         stats = {"success": bool(traj.is_success[0].any()), "collision_steps": int(traj.collision[0].sum())}
         return _write(args, env, traj, fig, stats)
     env = M.make_env(args.task, physics=args.physics)
+    if args.video != "none":
+        check_camera(env.mj_model, args.camera)
     key = jax.random.key(args.seed)
     policy = make_policy(env, args.policy, key)
     _, traj = jax.jit(lambda k: rollout(env, policy, k, 1))(key)
@@ -118,23 +175,24 @@ def main(args: Args) -> None:
     _write(args, env, traj, fig, stats)
 
 
+def output_stem(args: Args) -> str:
+    """The output files' name without suffix (':' of 'Point:' tasks is not allowed in Windows names)."""
+    return f"{args.task.replace(':', '-')}_{args.policy}_{args.seed}"
+
+
 def _write(args: Args, env, traj, fig, stats) -> None:
-    args.out.mkdir(parents=True, exist_ok=True)
-    pic = args.out / f"{args.task}_{args.policy}_{args.seed}.png"
+    pic = args.out / f"{output_stem(args)}.png"
     fig.savefig(pic, dpi=130, bbox_inches="tight")
     print(f"{args.task}: {stats}\npicture: {pic}")
     if args.video != "none":
-        vid = args.out / f"{args.task}_{args.policy}_{args.seed}.{args.video}"
-        try:
-            write_video(env, traj, vid, args.camera, args.width, args.height, fps=1.0 / env.dt)
-            print(f"video: {vid}")
-        except SystemExit:
-            raise
-        except Exception as e:  # noqa: BLE001  (no OpenGL backend: say how to get one)
-            raise SystemExit(f"video rendering failed ({e!r}); install an OpenGL backend, e.g. "
-                             "`apt-get install libosmesa6` and set MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa, "
-                             "or pass --video none") from e
+        vid = args.out / f"{output_stem(args)}.{args.video}"
+        write_video(env, traj, vid, args.camera, args.width, args.height, fps=1.0 / env.dt)
+        print(f"video: {vid}")
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_args())

@@ -34,6 +34,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evaluate as evaluate_cli  # noqa: E402
 import train as train_cli  # noqa: E402
+from cli_checks import output_folder  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -102,7 +103,13 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
     argv = argv + (["--resume"] if resume else [])
     print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
     t0 = time.perf_counter()
-    train_cli.main(argv)
+    try:
+        train_cli.main(argv)
+    except SystemExit as e:
+        if e.code == 130:  # Ctrl-C: train.py names --resume, which this study passes by itself
+            print("[reproduce] to continue, run the same reproduce.py command again (finished steps are "
+                  "skipped, this training resumes)", file=sys.stderr)
+        raise
     wall = time.perf_counter() - t0
     (run_dir / "wall.json").write_text(json.dumps({"train_s": wall, "resumed": resume}))
     return run_dir, wall
@@ -137,12 +144,10 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
     eval_argv = _eval_argv(args, task, eta, args.out / "train" / name, first)
     if not eval_argv:
         return None
-    try:
-        eval_args = tyro.cli(evaluate_cli.Args, args=eval_argv)
-        ddpg_config = train_cli.parse_args(train_argv).train.ddpg
-        obs = P.make_eval_env(task, "hgg", clock_s=args.clock_s, physics=args.physics).observation_size
-    except (SystemExit, Exception):  # noqa: BLE001  (bad settings: train/evaluate report them themselves)
-        return None
+    # Settings errors are not caught: check_settings has passed these already, so one here is a bug.
+    eval_args = tyro.cli(evaluate_cli.Args, args=eval_argv)
+    ddpg_config = train_cli.parse_args(train_argv).train.ddpg
+    obs = P.make_eval_env(task, "hgg", clock_s=args.clock_s, physics=args.physics).observation_size
     planner = P.random_planner(jax.random.key(0), obs, config=ddpg_config)
 
     def work():
@@ -160,6 +165,28 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
     thread = threading.Thread(target=work, name=f"precompile-{task}", daemon=True)
     thread.start()
     return thread
+
+
+def check_settings(args: Args, tasks: list[str]) -> None:
+    """Parse train.py's and evaluate.py's arguments of every (task, η), as the study will pass them,
+    before the first training: a bad η, --train-args or evaluation setting then fails at once
+    instead of after hours of training. Raises SystemExit naming the planner."""
+    for task in tasks:
+        for i, eta in enumerate(args.etas):
+            name, train_argv = _train_argv(args, task, eta)
+            eval_argv = _eval_argv(args, task, eta, args.out / "train" / name, first=i == 0)
+            for tool, parse, argv in (("train.py", train_cli.parse_args, train_argv),
+                                      ("evaluate.py", lambda a: tyro.cli(evaluate_cli.Args, args=a), eval_argv)):
+                if not argv:
+                    continue
+                try:
+                    parse(argv)
+                except SystemExit as e:
+                    if isinstance(e.code, str):  # one line of ours
+                        raise SystemExit(f"error: planner {name}: {e.code.removeprefix('error: ')}") from None
+                    # tyro has printed its box, which names reproduce.py's --help: say where it came from
+                    print(f"[reproduce] in {tool}'s arguments of planner {name}: {shlex.join(argv)}", file=sys.stderr)
+                    raise
 
 
 def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> tuple[Path, float]:
@@ -190,7 +217,8 @@ def main(argv: list[str] | None = None) -> Path:
     from mpchgg_jax import compile_cache  # noqa: PLC0415
 
     tasks = evaluate_cli.expand_tasks(args.tasks)
-    args.out.mkdir(parents=True, exist_ok=True)
+    check_settings(args, tasks)
+    output_folder(args.out)
     compile_cache.enable()
     walls = {}
     for task in tasks:

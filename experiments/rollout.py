@@ -20,6 +20,7 @@ from mpchgg_jax.plotting import plot_episode
 from mpchgg_jax.rollout import episode_stats, rollout
 
 import render  # noqa: E402  (experiments/ sibling: the same policy choice)
+from cli_checks import output_folder  # noqa: E402  (experiments/ sibling)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -40,8 +41,12 @@ class Args:
 
 def main(args: Args) -> None:
     if args.num_envs < 1:
-        raise SystemExit(f"--num-envs must be >= 1, got {args.num_envs}")
-    args.out.mkdir(parents=True, exist_ok=True)
+        raise SystemExit(f"error: --num-envs must be >= 1, got {args.num_envs}")
+    # The whole list is checked first: a typo in the last name must not cost the earlier tasks' runs.
+    unknown = [name for name in args.tasks if name not in M.TASKS]
+    if unknown:
+        raise SystemExit(f"error: unknown task(s) {', '.join(map(repr, unknown))}; valid: {', '.join(M.TASKS)}")
+    output_folder(args.out)
     results = {}
     print(f"{'task':34s} {'final':>6s} {'ever':>6s} {'no-coll':>7s} {'events':>6s} {'lost':>5s} {'steps/s':>8s}")
     for name in args.tasks:
@@ -65,5 +70,9 @@ def main(args: Args) -> None:
     print(f"wrote {args.out}/stats.json and one picture per task")
 
 
+def parse_args(argv: list[str] | None = None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_args())

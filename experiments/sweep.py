@@ -37,6 +37,7 @@ from typing import Literal
 
 import tyro
 
+from cli_checks import output_folder  # experiments/ sibling
 from mpchgg_jax import sweep as sw
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 
@@ -57,7 +58,7 @@ class Args:
     """Runs per setting (seeds 0..seeds-1; every setting uses the same seeds)."""
     task: str = "Point"
     """'Point' (pure JAX, seconds on a CPU), 'Point:<task>' (point env with a task's obstacles) or an MJX task."""
-    physics: str = "mjx"
+    physics: Literal["auto", "mjx", "native"] = "mjx"
     """MJX tasks: physics backend ('mjx'; the native C backend does not vmap)."""
     out: Path = Path("sweeps/sweep")
     """Output folder (reused by a restart: finished groups are skipped)."""
@@ -133,18 +134,20 @@ def _plots(out: Path, summary: list[dict], trials: list[dict], cfg: TrainConfig)
 
 def run_sweep(args: Args, log=print) -> dict:
     """The sweep of ``args``; returns the results.json content."""
-    settings = settings_of(args)
-    groups = sw.plan(args.train, settings)  # every setting validated here, before any compile
-    groups = sw.split_groups(groups, args.settings_per_trial)
-    seeds = list(range(args.seeds))
     if args.seeds < 1:
         raise sw.SweepSpecError(f"--seeds must be >= 1, got {args.seeds}")
+    settings = settings_of(args)
+    factory = sw.EnvFactory(args.task, args.physics)
+    # Every setting, the task and each group's env.* overrides are checked here, before any compile.
+    groups = sw.plan(args.train, settings, env_spec=factory.spec)
+    groups = sw.split_groups(groups, args.settings_per_trial)
+    seeds = list(range(args.seeds))
     if args.backend == "ray":
         from mpchgg_jax import tune_backend  # noqa: PLC0415
         if not tune_backend.available():
             raise SystemExit(f"error: {tune_backend._INSTALL_HINT}")
     out = args.out
-    (out / "groups").mkdir(parents=True, exist_ok=True)
+    output_folder(out / "groups")
     log(f"{len(settings)} settings × {len(seeds)} seeds in {len(groups)} compiled trial(s), backend {args.backend}")
     done: dict[int, dict] = {}  # trial index -> its record (finished now or earlier)
     failed: dict[int, dict] = {}
@@ -172,7 +175,6 @@ def run_sweep(args: Args, log=print) -> dict:
         log(f"group {gi} ({gid}): {len(group.settings)}×{len(seeds)} runs, compile {record['compile_s']:.1f}s, "
             f"run {record['run_s']:.1f}s")
 
-    factory = sw.EnvFactory(args.task, args.physics)
     if args.backend == "local":
         for gi in pending:
             try:
@@ -201,7 +203,8 @@ def run_sweep(args: Args, log=print) -> dict:
     summary = sw.aggregate(settings, trials)
     table = sw.format_table(summary)
     results = {"settings": settings, "seeds": seeds, "base": dataclasses.asdict(args.train), "task": args.task,
-               "backend": args.backend, "summary": summary, "trials": trials, "groups": timing}
+               "backend": args.backend, "summary": summary, "trials": trials, "groups": timing,
+               "failed_groups": [failed[gi]["group"] for gi in sorted(failed)]}
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "table.md").write_text(table + "\n")
     if args.plots:
@@ -211,7 +214,8 @@ def run_sweep(args: Args, log=print) -> dict:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(Args, args=argv)
+    """The sweep; returns the results (failed groups included: see :func:`exit_status`)."""
+    args = tyro.cli(Args, args=argv, description=__doc__)
     from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
     enable_compile_cache()
     try:
@@ -220,5 +224,17 @@ def main(argv=None) -> dict:
         raise SystemExit(f"sweep spec error: {e}") from None
 
 
+def exit_status(results: dict) -> int:
+    """1 (with a message on stderr) when a group failed, else 0: a script or CI job running the sweep
+    must not take a sweep whose groups failed for a success. The other groups' results are kept."""
+    failed = results.get("failed_groups") or []
+    if not failed:
+        return 0
+    total = len(results["groups"]) + len(failed)
+    print(f"error: {len(failed)} of {total} group(s) failed ({', '.join(failed)}; errors in results.json, "
+          "and a rerun with the same --out retries only them)", file=sys.stderr)
+    return 1
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

@@ -26,6 +26,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from cli_checks import output_folder  # experiments/ sibling
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig, dataclass_from_dict
 from mpchgg_jax.goals import HGGConfig
 
@@ -103,14 +104,44 @@ def run_dir_of(args: Args) -> Path:
     return args.out / (args.run_name or f"{args.task.replace(':', '-')}-s{args.seed}")
 
 
+HELP = (__doc__ + "\nPresets (the first argument; default cpu):\n"
+        + "\n".join(f"- {name}: {text}" for name, (text, _) in PRESETS.items())
+        + "\n\nThe defaults below are the cpu preset's; `train.py PRESET --help` shows another preset's.")
+
+
+def check_task(args: Args) -> None:
+    """SystemExit naming the task (or its --episode-steps) when the env cannot be built: checked on
+    the spec alone, so before any model is built or compiled."""
+    from mpchgg_jax.sweep import EnvFactory  # noqa: PLC0415
+    overrides = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
+    try:
+        EnvFactory(task=args.task, physics=args.physics).spec(overrides)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def _cli(parse):
+    """``parse()`` with the configs' ValueErrors (a nested config's, which tyro shows as a traceback)
+    as one line."""
+    try:
+        return parse()
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
 def parse_args(argv: list[str]) -> Args:
-    """The preset CLI; with --resume, the run folder's saved args.json overridden by the flags given."""
+    """The preset CLI; with --resume, the run folder's saved args.json overridden by the flags given.
+    Settings that cannot run (a bad value, an unknown task) raise SystemExit before anything is built."""
     argv = list(argv)
-    if not argv or (argv[0] not in PRESETS and argv[0] not in ("-h", "--help")):
+    if argv and argv[0] in ("-h", "--help"):
+        # tyro's own top level would list the preset names only; the README promises every setting
+        tyro.cli(Args, default=PRESETS["cpu"][1], args=["--help"], description=HELP)
+    if not argv or argv[0] not in PRESETS:
         argv = ["cpu"] + argv  # the CPU preset is the default
-    args = tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__)
+    args = _cli(lambda: tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__))
     saved_file = run_dir_of(args) / "args.json"
     if not args.resume or not saved_file.exists():
+        check_task(args)
         return args
     try:
         saved = dataclass_from_dict(Args, json.loads(saved_file.read_text()))
@@ -119,10 +150,12 @@ def parse_args(argv: list[str]) -> Args:
                          "given and without that file") from e
     # the flags given on this command line, parsed over the saved settings instead of the preset's
     flags = argv[1:] if argv[0] in PRESETS else argv
-    args = tyro.cli(Args, default=dataclasses.replace(saved, resume=True), args=flags, description=__doc__)
+    args = _cli(lambda: tyro.cli(Args, default=dataclasses.replace(saved, resume=True), args=flags,
+                                 description=__doc__))
     if run_dir_of(args) != saved_file.parent:
         raise SystemExit(f"--resume of {saved_file.parent}: the saved settings name another run folder "
                          f"({run_dir_of(args)}); pass --run-name")
+    check_task(args)
     return args
 
 
@@ -158,20 +191,26 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit(f"error: {run_dir} already holds a run: continue it with --resume, or pass another "
                          "--run-name / --out")
 
-    trainer = build_trainer(args)
-    print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
-          f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
-          f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not (args.resume and (run_dir / "args.json").exists()):
-        # the arguments the run was started with (kept on resume: config.json records what ran last)
-        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
-    t0 = time.perf_counter()
+    output_folder(run_dir, "--out/--run-name")  # before the compile, which takes minutes
     try:
+        trainer = build_trainer(args)
+        print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
+              f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
+              f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")
+        if not (args.resume and (run_dir / "args.json").exists()):
+            # the arguments the run was started with (kept on resume: config.json records what ran last)
+            (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
+        t0 = time.perf_counter()
         _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
                         progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo})
     except CheckpointError as e:
         raise SystemExit(f"error: {e}") from e
+    except KeyboardInterrupt:
+        # train() closes its logs and checkpoint store on the way out; what is left is what to do next
+        steps = sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
+        print("\ninterrupted; " + (f"the last checkpoint is cycle {steps[-1]}; continue with --resume" if steps
+                                   else "no checkpoint was saved yet: start the run again"), file=sys.stderr)
+        raise SystemExit(130) from None
     print(summarise(rows))
     print(f"done in {time.perf_counter() - t0:.1f}s: {run_dir}")
     return run_dir

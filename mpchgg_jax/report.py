@@ -79,9 +79,20 @@ def _num(x) -> float:
 
 
 def load_results(path: str | Path) -> dict:
-    r = json.loads(Path(path).read_text())
+    """A results.json written by :func:`write_report`; ValueError naming the file when it is not one."""
+    try:
+        r = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(r, dict):
+        raise ValueError(f"{path} is not a {RESULTS_FORMAT} file (it holds a JSON {type(r).__name__}, "
+                         "not an object)")
     if r.get("format") != RESULTS_FORMAT:
         raise ValueError(f"{path} is not a {RESULTS_FORMAT} file (format {r.get('format')!r})")
+    if not isinstance(r.get("entries"), list) or not all(
+            isinstance(e, dict) and isinstance(e.get("mean"), dict) and isinstance(e.get("std"), dict)
+            for e in r["entries"]):
+        raise ValueError(f"{path}: 'entries' must be a list of entries with 'mean' and 'std' objects")
     for e in r["entries"]:
         for part in ("mean", "std"):
             e[part] = {k: _num(v) for k, v in e[part].items()}
@@ -120,11 +131,18 @@ def markdown_table(results: dict) -> str:
             + ["paper N=0/1/2", "Δ N=0 vs paper", "collision events / ep", "steps in collision / ep",
                "collision-free eps", "MPC infeasible steps", "time to goal (s)", "MPC actor", "episodes × runs"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    nonfinite = []  # rows whose policy gave NaN/inf actions: listed under the table
     for e in sorted(results["entries"], key=_sort_key):
         m, s = e["mean"], e["std"]
         paper = e.get("paper")
-        row = [e["task"], METHOD_NAMES.get(e["method"], e["method"]), PREDICTOR_NAMES.get(e["predictor"], str(e["predictor"])),
-               e.get("variant") or "—"]
+        method = METHOD_NAMES.get(e["method"], e["method"])
+        predictor = PREDICTOR_NAMES.get(e["predictor"], str(e["predictor"]))
+        # The env holds a NaN action in place, so a broken policy would otherwise read as a poor one.
+        bad = _num(m.get("nonfinite_actions")) > 0
+        if bad:
+            nonfinite.append(f"{e['task']} {method} ({predictor}, planner {e.get('variant') or '—'}): "
+                             f"{_num(m['nonfinite_actions']):.0f} per run")
+        row = [e["task"], method + (" ⚠" if bad else ""), predictor, e.get("variant") or "—"]
         row += [_pm(m.get(f"success@{n}", float("nan")), s.get(f"success@{n}", float("nan"))) for n in tol]
         row.append(" / ".join(f"{v:.2f}" for v in paper) if paper else "—")
         if paper and "success@0" in m and math.isfinite(m["success@0"]):
@@ -137,6 +155,10 @@ def markdown_table(results: dict) -> str:
                 _pm(m["time_to_goal"], s["time_to_goal"]), actor_label(e.get("actor")),
                 f"{int(m.get('episodes', 0))} × {len(e['runs'])}"]
         lines.append("| " + " | ".join(row) + " |")
+    if nonfinite:
+        lines += ["", "⚠ **Non-finite actions** (NaN/inf; the env held the gripper in place instead, so these rows "
+                  "score a broken policy, e.g. a damaged planner checkpoint): "
+                  + "; ".join(nonfinite) + "."]
     return "\n".join(lines)
 
 

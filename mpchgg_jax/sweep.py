@@ -39,7 +39,7 @@ import numpy as np
 
 from mpchgg_jax.agents.ddpg import DDPGHyper, hyper_from_config
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
-from mpchgg_jax.envs.tasks import TaskSpec
+from mpchgg_jax.envs.tasks import TASKS, TaskSpec, get_task
 from mpchgg_jax.training import CycleMetrics, EvalMetrics, make_train
 
 VMAPPED = frozenset({"ddpg.actor_lr", "ddpg.critic_lr", "ddpg.gamma", "ddpg.polyak", "ddpg.polyak_span",
@@ -252,8 +252,13 @@ class Group:
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
-def plan(base: TrainConfig, settings: list[dict]) -> list[Group]:
-    """Validate every setting (before any compile) and group them by their static keys."""
+def plan(base: TrainConfig, settings: list[dict],
+         env_spec: Callable[[dict], Any] | None = None) -> list[Group]:
+    """Validate every setting (before any compile) and group them by their static keys.
+
+    ``env_spec(env_overrides)`` (e.g. :meth:`EnvFactory.spec`) builds each group's task spec, so
+    that the task name and the ``env.*`` values (checked only by the TaskSpec) fail here too.
+    """
     if not settings:
         raise SweepSpecError("the sweep has no settings")
     groups: dict[str, list[int]] = {}
@@ -272,8 +277,15 @@ def plan(base: TrainConfig, settings: list[dict]) -> list[Group]:
         if c.num_cycles % c.eval_every:
             raise SweepSpecError(f"num_cycles {c.num_cycles} must be a multiple of eval_every {c.eval_every} "
                                  "in a sweep (runs evaluate every eval_every cycles)")
-    return [Group(static=statics[t], cfg=apply_overrides(base, statics[t]), settings=tuple(idx),
-                  configs=tuple(configs[i] for i in idx)) for t, idx in groups.items()]
+    out = [Group(static=statics[t], cfg=apply_overrides(base, statics[t]), settings=tuple(idx),
+                 configs=tuple(configs[i] for i in idx)) for t, idx in groups.items()]
+    for g in out if env_spec is not None else ():
+        try:
+            env_spec(g.env_overrides)
+        except ValueError as e:
+            where = f"setting {g.static}: " if g.env_overrides else ""
+            raise SweepSpecError(f"{where}{e}") from None
+    return out
 
 
 def stack_hyper(configs: list[TrainConfig], repeats: int) -> DDPGHyper:
@@ -364,6 +376,25 @@ class EnvFactory:
 
     task: str = "Point"
     physics: str = "mjx"
+
+    def spec(self, env_overrides: dict | None = None) -> TaskSpec:
+        """The task spec the env of ``env_overrides`` will have, without building the env (no MuJoCo
+        model, nothing on a device): checks the task name, the physics and the overrides up front.
+
+        Raises ValueError naming the bad value.
+        """
+        overrides = dict(env_overrides or {})
+        point = self.task == "Point" or self.task.startswith("Point:")
+        name = self.task.split(":", 1)[1] if self.task.startswith("Point:") else self.task
+        if name != "Point" and name not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; valid: Point, {', '.join(TASKS)}, or Point:<task>")
+        if point:
+            from mpchgg_jax.envs.point import POINT_SPEC  # noqa: PLC0415
+            return POINT_SPEC.replace(**overrides) if name == "Point" else get_task(name, **overrides)
+        from mpchgg_jax.envs.env import PHYSICS  # noqa: PLC0415
+        if self.physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {PHYSICS}, got {self.physics!r}")
+        return get_task(self.task, **overrides)
 
     def __call__(self, env_overrides: dict, cfg: TrainConfig):
         eta = cfg.ddpg.eta

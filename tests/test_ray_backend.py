@@ -53,10 +53,21 @@ def test_cli_spec_error_before_ray(local_ray, tmp_path):
     assert not (tmp_path / "groups").exists()
 
 
-def test_cli_ray_sweep_failure_and_restart(local_ray, tmp_path):
-    # Two trials at once: episode_steps 10 (fine; actor lr 1e30 diverges) and 0 (its env raises in the worker).
+class _FailingFactory(sweep_cli.sw.EnvFactory):
+    """An env factory whose env for episode_steps 11 raises when built, i.e. in the worker: the
+    settings check up front passes it (bad settings never reach Ray)."""
+
+    def __call__(self, env_overrides, cfg):
+        if env_overrides.get("episode_steps") == 11:
+            raise ValueError("injected failure building the env of episode_steps 11")
+        return super().__call__(env_overrides, cfg)
+
+
+def test_cli_ray_sweep_failure_and_restart(local_ray, tmp_path, monkeypatch):
+    # Two trials at once: episode_steps 10 (fine; actor lr 1e30 diverges) and 11 (its env raises in the worker).
+    monkeypatch.setattr(sweep_cli.sw, "EnvFactory", _FailingFactory)
     argv = ["--backend", "ray", "--out", str(tmp_path),
-            "--grid", "env.episode_steps=10,0", "ddpg.actor_lr=1e-3,1e30"] + TINY
+            "--grid", "env.episode_steps=10,11", "ddpg.actor_lr=1e-3,1e30"] + TINY
     logs = []
     res = sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=argv), log=logs.append)
     by = {(t["setting"], t["seed"]): t for t in res["trials"]}

@@ -1,0 +1,370 @@
+"""The command lines in experiments/ refuse bad input before any long work (a compile, a rollout, a
+training), with one clear message. Every test here is cheap: it calls the checks directly, or runs
+a CLI with the expensive step replaced by a function that fails the test if it is reached."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from mpchgg_jax import report as R
+from mpchgg_jax import sweep as sw
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+import eval_sweep as eval_sweep_cli  # noqa: E402
+import evaluate as evaluate_cli  # noqa: E402
+import render as render_cli  # noqa: E402
+import report as report_cli  # noqa: E402
+import reproduce as reproduce_cli  # noqa: E402
+import rollout as rollout_cli  # noqa: E402
+import sweep as sweep_cli  # noqa: E402
+import train as train_cli  # noqa: E402
+
+TASK = "Point:DynamicSquareObstacles"
+
+
+def _never(what):
+    def fail(*a, **k):
+        raise AssertionError(f"{what} was reached: the bad input should have been refused before it")
+    return fail
+
+
+@pytest.fixture
+def afile(tmp_path):
+    path = tmp_path / "afile"
+    path.write_text("not a folder")
+    return path
+
+
+# 2. evaluate.py: --out is checked before any rollout; non-finite actions are flagged ---------------
+
+@pytest.mark.parametrize("sub, words", [("", "is a file"), ("eval", "cannot write there")])
+def test_evaluate_checks_out_before_any_rollout(afile, monkeypatch, sub, words):
+    monkeypatch.setattr(evaluate_cli, "evaluate", _never("the evaluation"))
+    out = afile / sub if sub else afile
+    with pytest.raises(SystemExit, match=words) as e:
+        evaluate_cli.main(["--methods", "mpc", "--tasks", TASK, "--episodes", "2", "--runs", "1",
+                           "--predictor", "true", "--out", str(out)])
+    assert str(out) in str(e.value)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into any folder")
+def test_evaluate_refuses_an_unwritable_out(tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate_cli, "evaluate", _never("the evaluation"))
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    with pytest.raises(SystemExit, match="cannot write there"):
+        evaluate_cli.main(["--methods", "mpc", "--tasks", TASK, "--out", str(locked)])
+
+
+def _summary(nonfinite):
+    return {"success@0": 0.0, "success@1": 0.0, "success@2": 0.0, "collision_events": 0.0,
+            "collision_steps": 0.0, "collision_free": 1.0, "time_to_goal": float("nan"), "mpc_infeasible": 0.0,
+            "mpc_fallback": 0.0, "mpc_decelerate": 0.0, "nonfinite_actions": nonfinite, "episodes": 2.0,
+            "steps": 60.0}
+
+
+def test_nonfinite_actions_are_warned_in_the_line_and_the_table():
+    assert "WARNING" in evaluate_cli.nonfinite_warning({"nonfinite_actions": 120.0})
+    assert "120" in evaluate_cli.nonfinite_warning({"nonfinite_actions": 120.0})
+    assert evaluate_cli.nonfinite_warning({"nonfinite_actions": 0.0}) == ""
+    entries = [R.make_entry("DynamicSquareObstacles", "hgg", None, [_summary(120.0)], variant="eta=-4"),
+               R.make_entry("DynamicSquareObstacles", "mpc", "true", [_summary(0.0)])]
+    table = R.markdown_table(R.make_results(entries))
+    hgg = next(line for line in table.splitlines() if "| HGG" in line)
+    mpc = next(line for line in table.splitlines() if "| MPC |" in line)
+    assert "⚠" in hgg and "⚠" not in mpc
+    note = table.splitlines()[-1]
+    assert "Non-finite actions" in note and "HGG" in note and "120" in note and "MPC " not in note
+    assert "Non-finite" not in R.markdown_table(R.make_results(entries[1:]))
+
+
+# 3. reproduce.py: every planner's train and evaluation settings are checked before the first training
+
+@pytest.mark.parametrize("flags, words", [
+    (["--etas", "-4", "-0.5"], "-0.5"),  # the second planner's η
+    (["--episodes", "0"], "episodes and runs"),
+    (["--runs", "0"], "episodes and runs"),
+    (["--tolerances", "-1"], "tolerances"),
+    (["--clock-s", "0"], "clock_s"),
+    (["--train-args=--num-envs 0"], "num_envs"),
+    (["--train-args=--no-such-flag 1"], "no-such-flag"),
+])
+def test_reproduce_checks_everything_before_training(tmp_path, monkeypatch, capsys, flags, words):
+    monkeypatch.setattr(reproduce_cli, "train_task", _never("training"))
+    monkeypatch.setattr(reproduce_cli, "start_precompile", _never("the background compile"))
+    with pytest.raises(SystemExit) as e:
+        reproduce_cli.main(["--tasks", TASK, "--preset", "cpu", "--predictor", "true",
+                            "--out", str(tmp_path / "study"), *flags])
+    assert e.value.code != 0
+    assert words in str(e.value.code) + capsys.readouterr().err
+    assert not (tmp_path / "study").exists()
+
+
+def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path):
+    args = reproduce_cli.Args(tasks=(TASK,), preset="cpu", episodes=0, precompile="on", out=tmp_path)
+    with pytest.raises(SystemExit):
+        reproduce_cli.start_precompile(args, TASK, -4.0, first=True)
+
+
+# 4., 5. render.py: size, camera, checkpoint and task up front; the GL hint only for GL errors -------
+
+@pytest.mark.parametrize("size", [dict(width=0), dict(width=-5), dict(height=0)])
+def test_render_refuses_a_bad_size(size):
+    with pytest.raises(ValueError, match="width and height"):
+        render_cli.Args(**size)
+
+
+def _model():
+    return mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><camera name='top' pos='0 0 1'/><body name='goal' mocap='true'>"
+        "<geom size='.01' contype='0' conaffinity='0'/></body><geom size='.1'/></worldbody></mujoco>")
+
+
+def test_render_refuses_an_unknown_camera():
+    render_cli.check_camera(_model(), "top")
+    with pytest.raises(SystemExit, match="'front'.*valid: top"):
+        render_cli.check_camera(_model(), "front")
+
+
+def _video(monkeypatch, renderer, tmp_path, width=1280, height=720):
+    monkeypatch.setattr(mujoco, "Renderer", renderer)
+    model = _model()
+    env = types.SimpleNamespace(mj_model=model, spec=types.SimpleNamespace(obstacles=()))
+    traj = types.SimpleNamespace(qpos=np.zeros((1, 2, model.nq)), desired_goal=np.zeros((1, 3)),
+                                 obstacle_pos=np.zeros((1, 2, 0, 3)))
+    render_cli.write_video(env, traj, tmp_path / "v.gif", "top", width, height, fps=25.0)
+
+
+def test_render_gives_the_opengl_hint_only_for_a_context_error(tmp_path, monkeypatch):
+    sizes = []
+
+    def no_context(m, height, width):
+        sizes.append((m.vis.global_.offwidth, m.vis.global_.offheight))
+        raise RuntimeError("gladLoadGL error")
+
+    with pytest.raises(SystemExit, match="RuntimeError: gladLoadGL error.*apt-get install libosmesa6"):
+        _video(monkeypatch, no_context, tmp_path)
+    assert sizes == [(1280, 720)]  # the framebuffer was raised to the video's size (on a copy)
+
+    class Renderer:  # the context opens; drawing fails: that error, not the install hint
+        def __init__(self, m, height, width):
+            pass
+
+        def update_scene(self, d, camera):
+            raise ValueError("drawing failed")
+
+        def close(self):
+            pass
+
+    with pytest.raises(ValueError, match="drawing failed"):
+        _video(monkeypatch, Renderer, tmp_path)
+
+
+@pytest.mark.parametrize("policy", ["hgg", "mpc_hgg"])
+def test_render_method_policy_needs_a_checkpoint(tmp_path, monkeypatch, policy):
+    from mpchgg_jax import policies as P
+    monkeypatch.setattr(P, "make_eval_env", _never("building the env"))
+    monkeypatch.chdir(tmp_path)  # where the old code looked for a planner
+    with pytest.raises(SystemExit, match=f"--policy {policy} needs --checkpoint"):
+        render_cli.main(render_cli.Args(policy=policy, out=tmp_path / "r"))
+    with pytest.raises(SystemExit, match="needs --checkpoint"):
+        render_cli.method_episode(render_cli.Args(policy=policy), env=None)
+
+
+@pytest.mark.parametrize("args, words", [
+    (dict(task="Nope"), "unknown task 'Nope'"),
+    (dict(task=TASK, policy="scripted"), "needs a registered task"),
+    (dict(task=TASK, policy="mpc"), "--video none"),
+])
+def test_render_checks_the_task_before_building_anything(tmp_path, monkeypatch, args, words):
+    import mpchgg_jax as M
+    from mpchgg_jax import policies as P
+    monkeypatch.setattr(P, "make_eval_env", _never("building the env"))
+    monkeypatch.setattr(M, "make_env", _never("building the env"))
+    with pytest.raises(SystemExit, match=words):
+        render_cli.main(render_cli.Args(out=tmp_path / "r", **args))
+
+
+def test_render_file_names_have_no_colon():
+    stem = render_cli.output_stem(render_cli.Args(task=TASK, policy="mpc", seed=3))
+    assert ":" not in stem and stem == "Point-DynamicSquareObstacles_mpc_3"
+
+
+@pytest.mark.parametrize("cli, words", [(render_cli, "OpenGL"), (rollout_cli, "Roll out the scripted")])
+def test_render_and_rollout_help_show_the_module_docstring(capsys, cli, words):
+    with pytest.raises(SystemExit) as e:
+        cli.parse_args(["--help"])
+    assert e.value.code == 0 and words in capsys.readouterr().out
+
+
+# 6. sweep.py / eval_sweep.py: settings checked before the first group; failed groups exit non-zero --
+
+SWEEP_TINY = ["--seeds", "1", "--train.num-envs", "2", "--train.num-cycles", "1", "--train.eval-every", "1",
+              "--train.batch-size", "16", "--train.warmup-steps", "0", "--train.eval-episodes", "2",
+              "--train.replay.size", "1000", "--no-plots"]
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--task", "Nope", "--grid", "ddpg.gamma=0.9,0.95"], "unknown task 'Nope'"),
+    (["--task", "Point:Nope", "--grid", "ddpg.gamma=0.9"], "unknown task 'Point:Nope'"),
+    (["--grid", "env.episode_steps=5,0"], "episode_steps must be >= 1"),
+    (["--task", "Push", "--physics", "gpu", "--grid", "ddpg.gamma=0.9"], None),  # tyro: not a choice
+])
+def test_sweep_checks_task_physics_and_env_overrides_first(tmp_path, monkeypatch, capsys, flags, words):
+    monkeypatch.setattr(sw, "run_group", _never("a group's compile"))
+    with pytest.raises(SystemExit) as e:
+        sweep_cli.main([*flags, "--out", str(tmp_path / "s"), *SWEEP_TINY])
+    assert e.value.code != 0
+    if words is None:
+        assert "gpu" in capsys.readouterr().err
+    else:
+        assert words in str(e.value)
+    assert not (tmp_path / "s").exists()
+
+
+def test_sweep_plan_builds_each_groups_task_spec():
+    base = sweep_cli.Args().train
+    settings = sw.grid_settings(sw.parse_grid(["env.episode_steps=5,0"]))
+    sw.plan(base, settings)  # without env_spec the TaskSpec is not consulted (as before)
+    with pytest.raises(sw.SweepSpecError, match="env.episode_steps.*episode_steps must be >= 1"):
+        sw.plan(base, settings, env_spec=sw.EnvFactory("Point").spec)
+    with pytest.raises(sw.SweepSpecError, match="physics"):
+        sw.plan(base, settings[:1], env_spec=sw.EnvFactory("Push", "gpu").spec)
+    assert sw.EnvFactory("Point:DynamicSquareObstacles").spec({"episode_steps": 7}).episode_steps == 7
+
+
+def test_sweep_exits_non_zero_when_a_group_failed(tmp_path):
+    """The script itself (its __main__), with the group's compile replaced by a failure."""
+    code = ("import runpy, sys\n"
+            f"sys.path.insert(0, {str(EXPERIMENTS)!r})\n"
+            "import mpchgg_jax.sweep as sw\n"
+            "def boom(*a, **k):\n"
+            "    raise RuntimeError('injected group failure')\n"
+            "sw.run_group = boom\n"
+            f"sys.argv = ['sweep.py', '--grid', 'ddpg.gamma=0.9', '--out', {str(tmp_path)!r}, *{SWEEP_TINY!r}]\n"
+            f"runpy.run_path({str(EXPERIMENTS / 'sweep.py')!r}, run_name='__main__')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path)
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert "1 of 1 group(s) failed" in done.stderr
+    results = json.loads((tmp_path / "results.json").read_text())  # still written
+    assert results["trials"][0]["status"] == "failed" and len(results["failed_groups"]) == 1
+    assert sweep_cli.exit_status({"groups": [{}], "failed_groups": []}) == 0
+
+
+@pytest.mark.parametrize("field, words", [
+    (dict(tolerances=(0, -1)), "tolerances"),
+    (dict(latency_steps=-5), "latency_steps"),
+    (dict(clock_s=0.0), "clock_s"),
+    (dict(clock_s=float("nan")), "clock_s"),
+])
+def test_eval_sweep_checks_tolerances_latency_and_clock(field, words):
+    with pytest.raises(ValueError, match=words):
+        eval_sweep_cli.Args(grid=("mpc.w_slack=100",), **field)
+
+
+def test_eval_sweep_unknown_task_is_one_line(tmp_path):
+    with pytest.raises(SystemExit, match="^error: unknown task 'Nope'"):
+        eval_sweep_cli.main(["--task", "Nope", "--grid", "mpc.w_slack=100", "--out", str(tmp_path / "e")])
+
+
+def test_eval_sweep_failed_group_gives_a_non_zero_status(tmp_path, monkeypatch, capsys):
+    from mpchgg_jax import eval_sweep as es
+
+    def boom(*a, **k):
+        raise RuntimeError("injected group failure")
+
+    monkeypatch.setattr(es, "make_group_eval", boom)
+    res = eval_sweep_cli.main(["--task", TASK, "--grid", "mpc.w_slack=100,300", "mpc.horizon=4,8", "--no-vmap",
+                               "--episodes", "2", "--latency-steps", "0", "--out", str(tmp_path)])
+    assert (tmp_path / "results.json").is_file()
+    capsys.readouterr()
+    assert eval_sweep_cli.exit_status(res) == 1
+    assert "4 of 4 group(s) failed" in capsys.readouterr().err
+    assert eval_sweep_cli.exit_status({"groups": [{"group": 0}]}) == 0
+
+
+# Nits --------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("flags, words", [
+    (["--num-envs", "0"], "num_envs must be >= 1"),
+    (["--task", "Nope"], "unknown task 'Nope'"),
+    (["--task", "Point", "--episode-steps", "-5"], "episode_steps must be >= 1"),
+])
+def test_train_config_errors_are_one_line(flags, words):
+    with pytest.raises(SystemExit) as e:
+        train_cli.parse_args(flags)
+    assert isinstance(e.value.code, str) and e.value.code.startswith("error: ") and words in e.value.code
+    assert "\n" not in e.value.code
+
+
+def test_train_out_that_is_a_file_is_refused_before_the_compile(afile, monkeypatch):
+    monkeypatch.setattr(train_cli, "build_trainer", _never("building the trainer"))
+    with pytest.raises(SystemExit, match="^error: .*cannot write there"):
+        train_cli.main(["--task", "Point", "--out", str(afile), "--no-progress"])
+
+
+def test_train_help_lists_every_setting(capsys):
+    with pytest.raises(SystemExit) as e:
+        train_cli.parse_args(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0
+    for words in ("--num-envs", "--ddpg.gamma", "--replay.her-ratio", "--hgg.c", "gpu-fast", "PRESET --help"):
+        assert words in out, words
+
+
+def test_train_interrupt_names_the_last_checkpoint(tmp_path, monkeypatch, capsys):
+    from mpchgg_jax import training
+
+    trainer = types.SimpleNamespace(episode_steps=10, updates_per_cycle=1, utd=1.0, capacity_episodes=4)
+    monkeypatch.setattr(train_cli, "build_trainer", lambda args: trainer)
+
+    def interrupted(trainer, key, *, run_dir, **kw):
+        for cycle in (3, 6):
+            (run_dir / "checkpoints" / str(cycle)).mkdir(parents=True)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "train", interrupted)
+    with pytest.raises(SystemExit) as e:
+        try:
+            train_cli.main(["--task", "Point", "--out", str(tmp_path), "--no-progress"])
+        except KeyboardInterrupt:  # pytest would take it for the user's and stop the session
+            pytest.fail("the KeyboardInterrupt escaped train.py's main")
+    assert e.value.code == 130
+    assert "interrupted; the last checkpoint is cycle 6; continue with --resume" in capsys.readouterr().err
+
+
+def test_rollout_checks_the_whole_task_list_first(tmp_path, monkeypatch):
+    import mpchgg_jax as M
+    monkeypatch.setattr(M, "make_env", _never("the first task's rollout"))
+    with pytest.raises(SystemExit, match="unknown task.*'Nope'"):
+        rollout_cli.main(rollout_cli.Args(tasks=("DynamicSquareObstacles", "Nope"), out=tmp_path / "ro"))
+    assert not (tmp_path / "ro").exists()
+
+
+def test_evaluate_clock_must_be_positive():
+    for clock in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="clock_s"):
+            evaluate_cli.Args(clock_s=clock)
+
+
+@pytest.mark.parametrize("text, words", [("[1, 2]", "JSON list"), ('"x"', "JSON str"), ("{bad", "not valid JSON"),
+                                         ('{"format": "mpchgg_jax.results/1", "entries": 3}', "entries")])
+def test_load_results_names_the_file(tmp_path, text, words):
+    path = tmp_path / "results.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=words) as e:
+        R.load_results(path)
+    assert str(path) in str(e.value)
+    with pytest.raises(SystemExit, match=words):
+        report_cli.main([str(path), "--out", str(tmp_path / "rep")])
