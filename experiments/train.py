@@ -168,7 +168,7 @@ def build_trainer(args: Args):
     hook = None
     if args.algo == "hgg":
         from mpchgg_jax.goals.hook import hgg_goal_hook
-        hook = hgg_goal_hook(env, args.hgg, args.train.num_envs)
+        hook = hgg_goal_hook(env, args.hgg, args.train.num_envs, gamma=args.train.ddpg.gamma)
     return make_train(env, args.train, goal_hook=hook)
 
 

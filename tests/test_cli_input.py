@@ -344,6 +344,18 @@ def test_train_interrupt_names_the_last_checkpoint(tmp_path, monkeypatch, capsys
     assert "interrupted; the last checkpoint is cycle 6; continue with --resume" in capsys.readouterr().err
 
 
+def test_train_hgg_takes_the_learners_discount(monkeypatch):
+    """--ddpg.gamma reaches HGG's value clip and L' unless --hgg.gamma is given."""
+    from mpchgg_jax.goals import hook
+    seen = []
+    monkeypatch.setattr(hook, "hgg_goal_hook", lambda env, cfg, num_envs, gamma=None: seen.append(
+        cfg.resolve(env.spec, gamma).gamma))
+    monkeypatch.setattr("mpchgg_jax.training.make_train", lambda env, cfg, goal_hook=None: None)
+    for flags, want in ((["--ddpg.gamma", "0.95"], 0.95), (["--ddpg.gamma", "0.95", "--hgg.gamma", "0.9"], 0.9)):
+        train_cli.build_trainer(train_cli.parse_args(["--task", "Point:DynamicSquareObstacles", "--algo", "hgg"] + flags))
+        assert seen[-1] == want
+
+
 def test_rollout_checks_the_whole_task_list_first(tmp_path, monkeypatch):
     import mpchgg_jax as M
     monkeypatch.setattr(M, "make_env", _never("the first task's rollout"))

@@ -79,8 +79,8 @@ SELECT, TRACES = _select(CFG, B)
 
 def reference_cost(pool, targets, w, cfg):
     """eq. 8 with plain loops."""
-    lo, hi = -1.0 / (1.0 - cfg.gamma), 0.0
-    lip = cfg.lipschitz / cfg.max_dist / (1.0 - cfg.gamma)
+    lo, hi = -1.0 / (1.0 - cfg.discount), 0.0
+    lip = cfg.lipschitz / cfg.max_dist / (1.0 - cfg.discount)
     pv = np.asarray(pool.valid)
     obs, g0, ag = (np.asarray(x, np.float64) for x in (pool.init_obs, pool.init_goal, pool.achieved))
     tg0, tg = np.asarray(targets.init_goal, np.float64), np.asarray(targets.goal, np.float64)
@@ -156,6 +156,11 @@ def test_config_for_task_and_k():
     assert cfg.max_dist == pytest.approx(spec.max_goal_distance)
     assert cfg.lipschitz_scaled == pytest.approx(5.0 / spec.max_goal_distance / 0.02)
     assert cfg.num_targets_for(64) == 64 and cfg.num_targets_for(4096) == 256
+    # γ follows the learner's discount unless it was given (train.py passes --ddpg.gamma).
+    follows = goals.HGGConfig().resolve(spec, gamma=0.95)
+    assert follows.gamma == 0.95 and follows.value_bounds[0] == pytest.approx(-20.0)
+    assert follows.lipschitz_scaled == pytest.approx(5.0 / spec.max_goal_distance / 0.05)
+    assert goals.HGGConfig(gamma=0.9).resolve(spec, gamma=0.95).gamma == 0.9
     strict = goals.HGGConfig(max_dist=0.5, pool_size=100, num_targets=100, fallback=False)
     with pytest.raises(ValueError, match="K=100"):
         goals.select_goals(jax.random.key(0), goals.init_pool(50, OBS, T),

@@ -39,6 +39,7 @@ from flax import struct
 from jaxtyping import Array, Float
 
 from mpchgg_jax._checks import integers
+from mpchgg_jax.configs import DDPGConfig
 from mpchgg_jax.goals import matching
 from mpchgg_jax.goals.matching import Method
 from mpchgg_jax.goals.pool import MIN_DISPLACEMENT, TrajectoryPool
@@ -49,6 +50,9 @@ ValueFn = Callable[[Array, Array], Array]
 INVALID_COST = 1e9
 """Cost written for invalid pool slots. :func:`matching.assign` replaces it by a data-dependent
 finite value, so it never reaches the solver."""
+
+
+_DEFAULT_DISCOUNT = DDPGConfig.gamma  # the learner's default discount
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -66,8 +70,9 @@ class HGGConfig:
     """Weight of the initial-state distance ‖m(ŝ0) − m(s0)‖, per m of distance (> 0)."""
     lipschitz: float = 5.0
     """L of eq. 7 (> 0); the value term is divided by L' = L / max_dist / (1 − γ)."""
-    gamma: float = 0.98
-    """Discount of the critic; V is clipped to [−1/(1−γ), 0]."""
+    gamma: float | None = None
+    """Discount of the critic, for V's clip [−1/(1−γ), 0] and L'. Default: the learner's
+    ``ddpg.gamma`` (filled in by :meth:`resolve`; 0.98, DDPG's default, where it was not given)."""
     goal_noise: float = 0.05
     """Std of the Gaussian noise added to the intermediate goal's x and y, m."""
     min_displacement: float = MIN_DISPLACEMENT
@@ -90,7 +95,7 @@ class HGGConfig:
             raise ValueError(f"HGG L must be > 0 and finite, got lipschitz={self.lipschitz}")
         if self.max_dist is not None and not (self.max_dist > 0 and math.isfinite(self.max_dist)):
             raise ValueError(f"HGG max_dist must be > 0 and finite, got max_dist={self.max_dist}")
-        if not 0.0 < self.gamma < 1.0:
+        if self.gamma is not None and not 0.0 < self.gamma < 1.0:
             raise ValueError(f"HGG gamma must be in (0, 1), got gamma={self.gamma}")
         if not self.goal_noise >= 0:
             raise ValueError(f"HGG goal_noise must be >= 0, got goal_noise={self.goal_noise}")
@@ -111,12 +116,17 @@ class HGGConfig:
         """L' = L / max_dist / (1 − γ)."""
         if self.max_dist is None:
             raise ValueError("HGGConfig.max_dist is None: call cfg.resolve(task_spec) first")
-        return self.lipschitz / self.max_dist / (1.0 - self.gamma)
+        return self.lipschitz / self.max_dist / (1.0 - self.discount)
 
     @property
     def value_bounds(self) -> tuple[float, float]:
         """The clipping range of V, [−1/(1−γ), 0]."""
-        return (-1.0 / (1.0 - self.gamma), 0.0)
+        return (-1.0 / (1.0 - self.discount), 0.0)
+
+    @property
+    def discount(self) -> float:
+        """γ: ``gamma``, or DDPG's default discount where it was left None and not resolved."""
+        return _DEFAULT_DISCOUNT if self.gamma is None else self.gamma
 
     def num_targets_for(self, num_envs: int) -> int:
         """K = min(B, num_targets); raises when K > P and fallback is off."""
@@ -130,11 +140,15 @@ class HGGConfig:
         """Config with max_dist from a TaskSpec (its max_goal_distance)."""
         return cls(max_dist=spec.max_goal_distance, **overrides)
 
-    def resolve(self, spec) -> "HGGConfig":
-        """This config, with max_dist taken from the TaskSpec when it was left None."""
-        if self.max_dist is not None:
-            return self
-        return dataclasses.replace(self, max_dist=spec.max_goal_distance)
+    def resolve(self, spec, gamma: float | None = None) -> "HGGConfig":
+        """This config, with what was left None filled in: max_dist from the TaskSpec, and gamma
+        from ``gamma`` (the learner's discount; HGG's value estimate must use the critic's γ)."""
+        out = self
+        if out.max_dist is None:
+            out = dataclasses.replace(out, max_dist=spec.max_goal_distance)
+        if out.gamma is None and gamma is not None:
+            out = dataclasses.replace(out, gamma=float(gamma))
+        return out
 
 
 @struct.dataclass

@@ -15,11 +15,12 @@ from mpchgg_jax.goals.hgg import HGGConfig, Targets, select_goals, selection_met
 from mpchgg_jax.goals.pool import init_pool, insert
 
 
-def hgg_goal_hook(env, cfg: HGGConfig, num_envs: int):
-    """A :class:`mpchgg_jax.training.GoalHook` running HGG for ``num_envs`` envs of ``env``."""
+def hgg_goal_hook(env, cfg: HGGConfig, num_envs: int, gamma: float | None = None):
+    """A :class:`mpchgg_jax.training.GoalHook` running HGG for ``num_envs`` envs of ``env``; ``gamma``
+    (the learner's discount) fills in ``cfg.gamma`` where that was left None."""
     from mpchgg_jax.training import EpisodeStarts, GoalHook  # noqa: PLC0415  (training imports goals)
 
-    cfg = cfg.resolve(env.spec)
+    cfg = cfg.resolve(env.spec, gamma)
     k = cfg.num_targets_for(num_envs)
     reset = jax.vmap(env.reset)
 
