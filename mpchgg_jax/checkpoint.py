@@ -148,7 +148,16 @@ class CheckpointStore:
         return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
 
     def restore_latest(self):
-        return self.restore(None)
+        """The latest state; when that one is refused, the error names the older cycles and how
+        to resume from one of them (move the refused one out of the way)."""
+        try:
+            return self.restore(None)
+        except CheckpointError as e:
+            steps = self.steps()
+            if len(steps) < 2 or "another setting" in str(e):
+                raise
+            raise CheckpointError(f"{e}. Older checkpoints: cycles {steps[:-1]}; to resume from cycle "
+                                  f"{steps[-2]}, move {self.directory / str(steps[-1])} out of the way") from e
 
     def close(self) -> None:
         self.manager.close()

@@ -157,6 +157,8 @@ def test_nan_loss_stops_naming_the_cycle_and_keeps_last_checkpoint(tmp_path):
     store.manager.wait_until_finished()
     with pytest.raises(ckpt.CheckpointError, match="non-finite"):
         store.restore(7)
+    with pytest.raises(ckpt.CheckpointError, match=r"non-finite.*Older checkpoints: cycles \[.*4\].*from cycle 4"):
+        store.restore_latest()
     store.close()
 
 
