@@ -392,6 +392,14 @@ def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
     return prediction.obstacles_from_observation(observation, num_obstacles)[0]
 
 
+def _typed_keys(keys: jax.Array, shape: tuple) -> jax.Array:
+    """Typed PRNG keys (``jax.random.key``); legacy uint32 ``PRNGKey`` data of ``shape + (2,)`` is
+    wrapped (env.reset takes both kinds, so the runner does too)."""
+    if not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key) and keys.shape == shape + (2,):
+        return jax.random.wrap_key_data(keys)
+    return keys
+
+
 def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int | None = None,
                         num_groups: int | None = None):
     """``run(key, options=None) -> EpisodeRecord``: E episodes reset from ``key``, one jitted vmapped scan.
@@ -465,6 +473,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
 
     if num_groups is None:
         def run(key: jax.Array, options=None, params=None) -> EpisodeRecord:
+            key = _typed_keys(key, ())
             one = None if options is None else jax.tree.map(lambda x: jnp.asarray(x)[None], options)
             return jax.tree.map(lambda x: x[0], grouped(key[None], one, params))
 
@@ -473,6 +482,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     G = int(num_groups)
 
     def run_groups(keys: jax.Array, options=None, params=None) -> EpisodeRecord:
+        keys = _typed_keys(keys, (G,))
         if keys.shape != (G,):
             raise ValueError(f"run_groups needs {G} keys, got shape {keys.shape}")
         return grouped(keys, options, params)

@@ -216,6 +216,9 @@ def test_bad_arguments():
     mpc_env = P.make_eval_env(TASK, "mpc")
     with pytest.raises(ValueError, match="num_steps"):
         P.make_episode_runner(mpc_env, P.make_policy("mpc", spec), 2, num_steps=0)
+    # A legacy uint32 PRNGKey is taken as the typed key with the same data (as env.reset does).
+    run = P.make_episode_runner(mpc_env, P.make_policy("mpc", spec), 2, num_steps=3)
+    np.testing.assert_array_equal(run(jax.random.PRNGKey(3)).grip, run(jax.random.key(3)).grip)
     # A planner of the wrong output size (3 numbers: the finger command would read z) is refused.
     short = P.make_policy("mpc_hgg", spec, planner=lambda obs, goal: jnp.zeros((3,)))
     with pytest.raises(ValueError, match=r"shape \(4,\).*got shape \(3,\)"):
