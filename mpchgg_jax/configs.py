@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 from typing import Literal
 
 from mpchgg_jax._checks import integers
@@ -52,9 +53,12 @@ class DDPGConfig:
 
     def __post_init__(self):
         integers(self, "polyak_span")
-        hidden = tuple(self.hidden)
-        if any(isinstance(h, bool) or not isinstance(h, int) for h in hidden):
-            raise ValueError(f"hidden widths must be integers, got {self.hidden!r}")
+        try:
+            if any(isinstance(h, bool) for h in self.hidden):
+                raise TypeError
+            hidden = tuple(operator.index(h) for h in self.hidden)
+        except TypeError:
+            raise ValueError(f"hidden widths must be integers, got {self.hidden!r}") from None
         object.__setattr__(self, "hidden", hidden)
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden widths must be >= 1, got {self.hidden!r}")

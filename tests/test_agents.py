@@ -38,6 +38,23 @@ def test_batch_larger_than_buffer_rejected_with_value():
         TrainConfig(batch_size=5000, num_envs=2, replay=ReplayConfig(size=1000, min_cycles=1))
 
 
+@pytest.mark.parametrize("make, words", [
+    (lambda: TrainConfig(num_envs=2.5), "num_envs must be an integer, got 2.5"),
+    (lambda: TrainConfig(num_cycles=True), "num_cycles must be an integer, got True"),
+    (lambda: ReplayConfig(size=1e5), "size must be an integer"),
+    (lambda: DDPGConfig(hidden=(64, 8.5)), "hidden widths must be integers"),
+    (lambda: DDPGConfig(polyak_span=2.0), "polyak_span must be an integer"),
+])
+def test_counts_must_be_integers(make, words):
+    with pytest.raises(ValueError, match=words):
+        make()
+
+
+def test_numpy_integer_counts_are_stored_as_int():
+    cfg = TrainConfig(num_envs=np.int64(4), batch_size=np.int32(64), ddpg=DDPGConfig(hidden=(np.int64(8),)))
+    assert (cfg.num_envs, cfg.batch_size, cfg.ddpg.hidden) == (4, 64, (8,)) and type(cfg.num_envs) is int
+
+
 def test_configs_are_frozen_and_keyword_only():
     with pytest.raises(dataclasses.FrozenInstanceError):
         CFG.gamma = 0.5  # type: ignore[misc]
