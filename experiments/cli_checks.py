@@ -3,6 +3,7 @@ files, so checking where a run will write is the CLIs' job)."""
 
 from __future__ import annotations
 
+import sys
 import tempfile
 from pathlib import Path
 
@@ -23,3 +24,13 @@ def output_folder(path: str | Path, flag: str = "--out") -> Path:
     except OSError as e:
         raise SystemExit(f"error: {flag} {path}: cannot write there ({e.strerror or e})") from None
     return path
+
+
+def failed_groups_status(failed: list[str], total: int, where: str = "") -> int:
+    """A sweep's exit status: 1 (with a message on stderr naming the ``failed`` groups) when any of
+    its ``total`` groups failed, else 0. A script or CI job running a sweep must not take one whose
+    groups failed for a success; the other groups' results are kept either way."""
+    if not failed:
+        return 0
+    print(f"error: {len(failed)} of {total} group(s) failed ({'; '.join(failed)}{where})", file=sys.stderr)
+    return 1

@@ -35,7 +35,7 @@ from typing import Literal
 
 import tyro
 
-from cli_checks import output_folder  # experiments/ sibling
+from cli_checks import failed_groups_status, output_folder  # experiments/ sibling
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -222,14 +222,9 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def exit_status(results: dict) -> int:
-    """1 (with a message on stderr) when a group failed, else 0: a script or CI job running the sweep
-    must not take a sweep whose groups failed for a success. The other groups' rows are kept."""
-    failed = [g for g in results["groups"] if "error" in g]
-    if not failed:
-        return 0
-    errors = "; ".join(f"group {g['group']}: {g['error']}" for g in failed)
-    print(f"error: {len(failed)} of {len(results['groups'])} group(s) failed ({errors})", file=sys.stderr)
-    return 1
+    """1 when a group failed (see :func:`cli_checks.failed_groups_status`), else 0."""
+    failed = [f"group {g['group']}: {g['error']}" for g in results["groups"] if "error" in g]
+    return failed_groups_status(failed, len(results["groups"]))
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ from typing import Literal
 
 import tyro
 
-from cli_checks import output_folder  # experiments/ sibling
+from cli_checks import failed_groups_status, output_folder  # experiments/ sibling
 from mpchgg_jax import sweep as sw
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 
@@ -225,15 +225,10 @@ def main(argv=None) -> dict:
 
 
 def exit_status(results: dict) -> int:
-    """1 (with a message on stderr) when a group failed, else 0: a script or CI job running the sweep
-    must not take a sweep whose groups failed for a success. The other groups' results are kept."""
+    """1 when a group failed (see :func:`cli_checks.failed_groups_status`), else 0."""
     failed = results.get("failed_groups") or []
-    if not failed:
-        return 0
-    total = len(results["groups"]) + len(failed)
-    print(f"error: {len(failed)} of {total} group(s) failed ({', '.join(failed)}; errors in results.json, "
-          "and a rerun with the same --out retries only them)", file=sys.stderr)
-    return 1
+    return failed_groups_status(failed, len(results["groups"]) + len(failed),
+                                "; errors in results.json, and a rerun with the same --out retries only them")
 
 
 if __name__ == "__main__":

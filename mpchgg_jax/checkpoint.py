@@ -36,6 +36,11 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, damaged, non-finite or made for another setting."""
 
 
+class CheckpointDamaged(CheckpointError):
+    """A training checkpoint that is there but unusable (unreadable, non-finite, impossible values),
+    unlike one made for another setting: an older checkpoint of the same run may still be good."""
+
+
 @jax.jit
 def _finite_leaves(tree):
     return jax.tree.map(lambda x: jnp.all(jnp.isfinite(x)) if jnp.issubdtype(x.dtype, jnp.floating)
@@ -123,9 +128,9 @@ class CheckpointStore:
         try:
             meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as e:  # orbax raises many kinds; the caller needs one
-            raise CheckpointError(f"checkpoint {where} is damaged (metadata unreadable): {e}") from e
+            raise CheckpointDamaged(f"checkpoint {where} is damaged (metadata unreadable): {e}") from e
         if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"checkpoint {where} is not a {CHECKPOINT_FORMAT} checkpoint")
+            raise CheckpointDamaged(f"checkpoint {where} is not a {CHECKPOINT_FORMAT} checkpoint")
         diff = _diff(meta, fingerprint(self.trainer))
         if diff:
             raise CheckpointError(f"checkpoint {where} was made for another setting: " + "; ".join(diff))
@@ -133,16 +138,16 @@ class CheckpointStore:
         try:
             state = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
         except Exception as e:
-            raise CheckpointError(f"checkpoint {where} is damaged (state unreadable): {e}") from e
+            raise CheckpointDamaged(f"checkpoint {where} is damaged (state unreadable): {e}") from e
         shapes = jax.tree.map(lambda x: (x.shape, x.dtype), state)
         if shapes != jax.tree.map(lambda x: (x.shape, x.dtype), target):
-            raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this setting")
+            raise CheckpointDamaged(f"checkpoint {where} holds arrays of other shapes than this setting")
         bad = _finite(state)
         if bad:
-            raise CheckpointError(f"checkpoint {where} holds non-finite values in {bad[:5]}")
+            raise CheckpointDamaged(f"checkpoint {where} holds non-finite values in {bad[:5]}")
         bad = _bad_statistics(state)
         if bad:
-            raise CheckpointError(f"checkpoint {where} holds negative normaliser statistics in {bad[:5]}")
+            raise CheckpointDamaged(f"checkpoint {where} holds negative normaliser statistics in {bad[:5]}")
         # Orbax hands back arrays committed to a device, fresh states are uncommitted: jit keys its
         # cache on that, so without this the first cycle after a resume would compile again.
         return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
@@ -152,12 +157,12 @@ class CheckpointStore:
         to resume from one of them (move the refused one out of the way)."""
         try:
             return self.restore(None)
-        except CheckpointError as e:
+        except CheckpointDamaged as e:
             steps = self.steps()
-            if len(steps) < 2 or "another setting" in str(e):
+            if len(steps) < 2:
                 raise
-            raise CheckpointError(f"{e}. Older checkpoints: cycles {steps[:-1]}; to resume from cycle "
-                                  f"{steps[-2]}, move {self.directory / str(steps[-1])} out of the way") from e
+            raise CheckpointDamaged(f"{e}. Older checkpoints: cycles {steps[:-1]}; to resume from cycle "
+                                    f"{steps[-2]}, move {self.directory / str(steps[-1])} out of the way") from e
 
     def close(self) -> None:
         self.manager.close()
