@@ -3,7 +3,7 @@
 # its own time limit, writing everything small under $OUT (the device tool returns at most 8 files).
 #
 #   bash benchmarks/gpu_session.sh mpc_latency:120          # ~95 s on an H100
-#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles   # gpu-fast: train 236 s + evaluate 113 s
+#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles   # gpu-fast (H100, tenth session): train 109 s + evaluate 10 s
 #
 # Measured (H100, fifth session): reproduce with the gpu-fast preset took 349 s (Square, 16 cycles:
 # --train-args "--num-cycles 16") and 359 s (Mixed, 20 cycles) including the wheel install's ~10 s;

@@ -2,7 +2,7 @@
 
     python experiments/reproduce.py --tasks all --out runs/reproduce             # the paper study (GPU)
     python experiments/reproduce.py --tasks DynamicSquareObstacles --preset gpu-fast --etas -4
-                                       # one task, one planner: ~6 min on an H100 (train 4, evaluate 2)
+                                       # one task, one planner: ~2 min on an H100 (train 109 s, evaluate 10 s)
     python experiments/reproduce.py --tasks Point:DynamicSquareObstacles --preset cpu \\
         --train-args="--num-cycles 3 --eval-every 3" --episodes 4 --runs 1      # a CPU smoke run
 
@@ -46,8 +46,9 @@ class Args:
     etas: tuple[float, ...] = (-4.0, -1.0)
     """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
     preset: Literal["paper", "cpu", "gpu", "gpu-fast"] = "paper"
-    """train.py preset (the paper's schedule by default; 'gpu-fast' is the one-GPU study's: about
-    4 min of training and 2 of evaluation per task on an H100)."""
+    """train.py preset (the paper's schedule by default; 'gpu-fast' is the one-GPU study's, with
+    its training cycles set per task (GPU_FAST_CYCLES: Square 12, Mixed 20, Rect 14, Lifted 30):
+    2–4 min of training and 10–16 s of evaluation per task on an H100)."""
     algo: Literal["her", "hgg"] = "hgg"
     """Planner learner: 'hgg' (DDPG + HER + HGG goal selection, the paper's planner) or plain 'her'."""
     train_args: str = ""
@@ -85,11 +86,21 @@ def _eta_tag(eta: float) -> str:
     return f"eta{eta:g}"
 
 
+# Training cycles per task on the gpu-fast schedule (256 envs × 50 steps per cycle, UTD 256), from
+# the tenth session's H100 runs (benchmarks/RESULTS.md): the planner's MPC-HGG success is >= 0.98 at
+# N = 0 with these, and each task trains and evaluates in 126–258 s. Lifted's planner needs about
+# 28 cycles (358k steps; 0.66 at 22 cycles on the CPU). --train-args="--num-cycles N" overrides.
+GPU_FAST_CYCLES = {"DynamicSquareObstacles": 12, "DynamicMixedObstacles": 20, "DynamicRectObstacles": 14,
+                   "DynamicLiftedObstacles": 30}
+
+
 def _train_argv(args: Args, task: str, eta: float) -> tuple[str, list[str]]:
     name = f"{task.replace(':', '-')}-{_eta_tag(eta)}"
+    schedule = (["--num-cycles", str(GPU_FAST_CYCLES[task])]
+                if args.preset == "gpu-fast" and task in GPU_FAST_CYCLES else [])
     return name, [args.preset, "--task", task, "--algo", args.algo, f"--ddpg.eta={eta}", "--seed", str(args.seed),
                   "--out", str(args.out / "train"), "--run-name", name, "--physics", args.physics, "--no-progress",
-                  *shlex.split(args.train_args)]
+                  *schedule, *shlex.split(args.train_args)]
 
 
 def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:

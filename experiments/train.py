@@ -81,12 +81,13 @@ PRESETS = {
                                    warmup_steps=10_000, eval_every=2, eval_episodes=100, checkpoint_every=5,
                                    replay=ReplayConfig(size=1_000_000, min_cycles=5),
                                    ddpg=DDPGConfig()))),
-    "gpu-fast": ("The study's GPU schedule (reproduce.py --preset gpu-fast): 256 envs, batch 4096, UTD 128 "
-                 "(400 updates per cycle, as the gpu preset), 20 cycles (256k steps). On an H100 with HGG: "
-                 "DynamicSquareObstacles 0.88 test success at 205k steps (16 cycles, 234 s with ~100 s of "
-                 "compiles), DynamicMixedObstacles 0.93 at 205k and 0.91 at 256k (247 s).",
+    "gpu-fast": ("The study's GPU schedule (reproduce.py --preset gpu-fast, which sets the cycles per task): "
+                 "256 envs, batch 4096, UTD 256 (800 updates per cycle), 20 cycles (256k steps). On an H100 "
+                 "with HGG (training wall-clock in reproduce.py, compiles included): DynamicSquareObstacles 1.00 test success at 10 "
+                 "cycles (12 cycles: 109 s with compiles), DynamicMixedObstacles 1.00 at 12 (20 cycles: 111 s), "
+                 "DynamicRectObstacles 0.92 at 14 (124 s), DynamicLiftedObstacles 0.79 at 28 (30 cycles: 235 s).",
                  Args(task="DynamicSquareObstacles", physics="mjx", algo="hgg",
-                      train=TrainConfig(num_envs=256, batch_size=4096, utd=128.0, num_cycles=20,
+                      train=TrainConfig(num_envs=256, batch_size=4096, utd=256.0, num_cycles=20,
                                         warmup_steps=10_000, eval_every=2, eval_episodes=100, checkpoint_every=5,
                                         replay=ReplayConfig(size=1_000_000, min_cycles=5),
                                         ddpg=DDPGConfig()))),

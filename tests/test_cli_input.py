@@ -116,6 +116,19 @@ def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path):
         reproduce_cli.start_precompile(args, TASK, -4.0, first=True)
 
 
+@pytest.mark.parametrize("task", sorted(reproduce_cli.GPU_FAST_CYCLES))
+def test_reproduce_gpu_fast_sets_cycles_per_task_and_train_args_win(tmp_path, task):
+    """--preset gpu-fast trains each paper task for its own number of cycles; --train-args still
+    overrides it, and other presets keep their own schedule."""
+    def cycles(**kw):
+        args = reproduce_cli.Args(tasks=(task,), out=tmp_path, **kw)
+        return train_cli.parse_args(reproduce_cli._train_argv(args, task, -4.0)[1]).train.num_cycles
+
+    assert cycles(preset="gpu-fast") == reproduce_cli.GPU_FAST_CYCLES[task]
+    assert cycles(preset="gpu-fast", train_args="--num-cycles 3") == 3
+    assert cycles(preset="paper") == train_cli.PRESETS["paper"][1].train.num_cycles
+
+
 # 4., 5. render.py: size, camera, checkpoint and task up front; the GL hint only for GL errors -------
 
 @pytest.mark.parametrize("size", [dict(width=0), dict(width=-5), dict(height=0)])
