@@ -83,8 +83,9 @@ PRESETS = {
                                    ddpg=DDPGConfig()))),
     "gpu-fast": ("The study's GPU schedule (reproduce.py --preset gpu-fast, which sets the cycles per task): "
                  "256 envs, batch 4096, UTD 256 (800 updates per cycle), 20 cycles (256k steps). On an H100 "
-                 "with HGG (training wall-clock in reproduce.py, compiles included): DynamicSquareObstacles 1.00 test success at 10 "
-                 "cycles (12 cycles: 109 s with compiles), DynamicMixedObstacles 1.00 at 12 (20 cycles: 111 s), "
+                 "with HGG (training wall-clock in reproduce.py, compiles included): DynamicSquareObstacles "
+                 "1.00 test success at 10 cycles (12 cycles: 109 s), DynamicMixedObstacles 1.00 at 12 (20 "
+                 "cycles: 111 s), "
                  "DynamicRectObstacles 0.92 at 14 (124 s), DynamicLiftedObstacles 0.79 at 28 (30 cycles: 235 s).",
                  Args(task="DynamicSquareObstacles", physics="mjx", algo="hgg",
                       train=TrainConfig(num_envs=256, batch_size=4096, utd=256.0, num_cycles=20,
