@@ -47,7 +47,7 @@ class Args:
     """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
     preset: Literal["paper", "cpu", "gpu", "gpu-fast"] = "paper"
     """train.py preset (the paper's schedule by default; 'gpu-fast' is the one-GPU study's, with
-    its training cycles set per task (GPU_FAST_CYCLES: Square 12, Mixed 20, Rect 14, Lifted 30):
+    its training cycles set per task (GPU_FAST_CYCLES: Square 12, Mixed 20, Rect 18, Lifted 30):
     2–4 min of training and 10–16 s of evaluation per task on an H100)."""
     algo: Literal["her", "hgg"] = "hgg"
     """Planner learner: 'hgg' (DDPG + HER + HGG goal selection, the paper's planner) or plain 'her'."""
@@ -87,10 +87,11 @@ def _eta_tag(eta: float) -> str:
 
 
 # Training cycles per task on the gpu-fast schedule (256 envs × 50 steps per cycle, UTD 256), from
-# the tenth session's H100 runs (benchmarks/RESULTS.md): the planner's MPC-HGG success is >= 0.98 at
-# N = 0 with these, and each task trains and evaluates in 126–258 s. Lifted's planner needs about
-# 28 cycles (358k steps; 0.66 at 22 cycles on the CPU). --train-args="--num-cycles N" overrides.
-GPU_FAST_CYCLES = {"DynamicSquareObstacles": 12, "DynamicMixedObstacles": 20, "DynamicRectObstacles": 14,
+# the tenth session's runs (benchmarks/RESULTS.md). On an H100 each task trained and evaluated in
+# 126–258 s; Rect ran there with 14 cycles, and its 18 come from the CPU, where MPC-HGG went 0.987
+# -> 0.992 from 14 to 18 (within noise, for ~25 s more on the GPU). Lifted's planner needs about
+# 28 cycles (358k steps; MPC-HGG 0.64 at 22 on the CPU). --train-args="--num-cycles N" overrides.
+GPU_FAST_CYCLES = {"DynamicSquareObstacles": 12, "DynamicMixedObstacles": 20, "DynamicRectObstacles": 18,
                    "DynamicLiftedObstacles": 30}
 
 
