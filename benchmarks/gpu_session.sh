@@ -14,7 +14,10 @@
 # after 30 s idle).
 #
 # Stages: pallas_check[:S] (run it first: the MPC's GPU linear solver, with a fallback for later stages),
-#         mpc_latency[:S[:flags, comma-separated]], mpc_parts[:S[:flags]] (LINEAR_SOLVERS=library,unrolled
+#         mpc_routes[:S[:routes]] (the own Cholesky routes' plans against the library route's; routes
+#           default unrolled, e.g. mpc_routes:150:unrolled,pallas),
+#         mpc_latency[:S[:flags, comma-separated]] (LATENCY_BATCHES=1,4096 in the environment sets the batch
+#           sizes), mpc_parts[:S[:flags]] (LINEAR_SOLVERS=library,unrolled
 #           and BATCHES=1,4096 in the environment narrow it), mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
 #         train_compile[:S] (the cycle's and the test evaluation's compiles, one after the other vs in two threads),
 #         env_throughput[:S[:tasks[:caps]]] (B = 256; caps default,-1: the MJX contact cap against none),
@@ -69,11 +72,15 @@ for n in (16, 24):
 print('PALLAS_OK')"
       grep -q PALLAS_OK "$LOG" || { echo "pallas_check failed: the library route for the rest" >>"$LOG";
         export MPCHGG_JAX_LINEAR_SOLVER=library; } ;;
+    mpc_routes)
+      # The own Cholesky routes' whole solves against the library route's, on the four paper tasks.
+      run_stage "$spec" "${a:-150}" python3 benchmarks/mpc_routes.py --routes "${b:-unrolled}" \
+        --json "$OUT/mpc_routes_gpu.json" ;;
     mpc_latency)
       IFS=: read -r _ limit flags <<<"$spec"
       n=$((n + 1))
       run_stage "$spec" "${limit:-150}" python3 benchmarks/mpc_latency.py --no-ipopt \
-        --batches 1,256,4096,16384,65536 --repeats 20 --json "$OUT/mpc_latency_gpu_$n.json" ${flags//,/ } ;;
+        --batches "${LATENCY_BATCHES:-1,256,4096,16384,65536}" --repeats 20 --json "$OUT/mpc_latency_gpu_$n.json" ${flags//,/ } ;;
     mpc_hgg_latency)
       run_stage "$spec" "${a:-240}" python3 benchmarks/mpc_hgg_latency.py --physics mjx --tasks DynamicSquareObstacles \
         --json "$OUT/mpc_hgg_latency_gpu.json" ;;
