@@ -5,6 +5,13 @@ from __future__ import annotations
 import operator
 
 
+def as_int(value):
+    """``value`` as a plain int; TypeError for a float, a bool or anything else that is not an integer."""
+    if isinstance(value, bool):
+        raise TypeError(f"{value!r} is a bool")
+    return operator.index(value)
+
+
 def integers(obj, *names: str) -> None:
     """Make each named field of the frozen dataclass ``obj`` a plain int, or raise ValueError.
 
@@ -17,9 +24,7 @@ def integers(obj, *names: str) -> None:
         if value is None:
             continue
         try:
-            if isinstance(value, bool):
-                raise TypeError
-            as_int = operator.index(value)
+            value = as_int(value)
         except TypeError:
             raise ValueError(f"{name} must be an integer, got {value!r}") from None
-        object.__setattr__(obj, name, as_int)
+        object.__setattr__(obj, name, value)

@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import operator
 from typing import Literal
 
-from mpchgg_jax._checks import integers
+from mpchgg_jax._checks import as_int, integers
 
 
 def _finite(name: str, value: float) -> None:
@@ -54,9 +53,7 @@ class DDPGConfig:
     def __post_init__(self):
         integers(self, "polyak_span")
         try:
-            if any(isinstance(h, bool) for h in self.hidden):
-                raise TypeError
-            hidden = tuple(operator.index(h) for h in self.hidden)
+            hidden = tuple(as_int(h) for h in self.hidden)
         except TypeError:
             raise ValueError(f"hidden widths must be integers, got {self.hidden!r}") from None
         object.__setattr__(self, "hidden", hidden)

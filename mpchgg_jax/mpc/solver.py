@@ -439,10 +439,10 @@ def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_s
       config: the static problem and solver settings.
       warm_start: (H, 3) initial inputs, m/s² (e.g. :func:`shift_inputs` of the last plan);
         default zeros. Projected onto the input box.
+      weights: cost weights as arrays (differentiable); default ``config.weights``.
 
     Raises:
       ValueError (at trace time) when an argument's shape is not the one above.
-      weights: cost weights as arrays (differentiable); default ``config.weights``.
 
     Differentiable in every array argument (``config.gradient``); with 'implicit' the warm start
     gets a zero gradient (the optimum does not depend on it).
