@@ -18,11 +18,14 @@
 #           default unrolled, e.g. mpc_routes:150:unrolled,pallas),
 #         mpc_latency[:S[:flags, comma-separated]] (LATENCY_BATCHES=1,4096 in the environment sets the batch
 #           sizes), mpc_parts[:S[:flags]] (LINEAR_SOLVERS=library,unrolled
-#           and BATCHES=1,4096 in the environment narrow it), mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
+#           and BATCHES=1,4096 in the environment narrow it; ITERATIONS=3x4,3x4x5 adds whole solves at
+#           those counts), mpc_hgg_latency[:S], matching[:S], sweep_scaling[:S],
 #         train_compile[:S] (the cycle's and the test evaluation's compiles, one after the other vs in two threads),
 #         env_throughput[:S[:tasks[:caps]]] (B = 256; caps default,-1: the MJX contact cap against none),
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
-#           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η),
+#           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η, SEED=1 the seed),
+#         study:<tasks, comma-separated>[:S] (reproduce.py's whole study, both η, resumable across calls
+#           through runs/study: unpack study.tar.gz into runs/ and carry runs/study),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
 # A stage past its limit is killed and the next one runs; the log says which. Several invocations in
@@ -55,7 +58,8 @@ for spec in "$@"; do
     mpc_parts)
       IFS=: read -r _ limit flags <<<"$spec"
       run_stage "$spec" "${limit:-120}" python3 benchmarks/mpc_parts.py --batches "${BATCHES:-1,256,4096,16384}" \
-        --linear-solvers "${LINEAR_SOLVERS:-library,unrolled,pallas}" --json "$OUT/mpc_parts_gpu.json" ${flags//,/ } ;;
+        --linear-solvers "${LINEAR_SOLVERS:-library,unrolled,pallas}" --iterations "${ITERATIONS:-}" \
+        --json "$OUT/mpc_parts_gpu.json" ${flags//,/ } ;;
     pallas_check)
       # The Pallas Newton-system kernel against the library route; if it fails here, every later
       # stage in this call uses the library route ('auto' reads MPCHGG_JAX_LINEAR_SOLVER).
@@ -101,11 +105,21 @@ print('PALLAS_OK')"
         --json "$OUT/sweep_scaling_gpu.json" ;;
     reproduce)
       IFS=: read -r _ task limit flags <<<"$spec"
+      rep="$task${SEED:+-s$SEED}"
       run_stage "$spec" "${limit:-430}" python3 experiments/reproduce.py --tasks "$task" --preset gpu-fast \
-        --physics mjx --etas ${ETAS:--4} --out "/tmp/rep-$task" --train-args="${flags//,/ }"
-      cp "/tmp/rep-$task/reproduce.tar.gz" "$OUT/reproduce-$task.tar.gz" 2>>"$LOG" || {
+        --physics mjx --etas ${ETAS:--4} --seed "${SEED:-0}" --out "/tmp/rep-$rep" --train-args="${flags//,/ }"
+      cp "/tmp/rep-$rep/reproduce.tar.gz" "$OUT/reproduce-$rep.tar.gz" 2>>"$LOG" || {
         # no archive (stopped early): keep the training log and metrics at least
-        tar czf "$OUT/partial-$task.tar.gz" -C "/tmp/rep-$task" --exclude='*checkpoint*' . 2>>"$LOG"; } ;;
+        tar czf "$OUT/partial-$rep.tar.gz" -C "/tmp/rep-$rep" --exclude='*checkpoint*' . 2>>"$LOG"; } ;;
+    study)
+      # The whole study (reproduce.py, both η by default) across calls: carry runs/study from the last
+      # call's study.tar.gz (unpacked into runs/); finished planners and evaluations are skipped.
+      # Checkpoints are left out of the archive (~60 MB each), so a planner cut off at the limit
+      # starts again in the next call: give each call only the tasks that fit.
+      IFS=: read -r _ tasks limit <<<"$spec"
+      run_stage "$spec" "${limit:-540}" python3 experiments/reproduce.py --tasks ${tasks//,/ } --preset gpu-fast \
+        --physics mjx --etas ${ETAS:--4 -1} --seed "${SEED:-0}" --out runs/study
+      tar czf "$OUT/study.tar.gz" --exclude=checkpoints -C runs study 2>>"$LOG" ;;
     train)
       IFS=: read -r _ task limit flags <<<"$spec"
       n=$((n + 1))

@@ -54,7 +54,8 @@ def main():
                     help="comma-separated MPCConfig.linear_solver values to time, e.g. library,pallas")
     ap.add_argument("--iterations", default="",
                     help="also time the whole solve at these OUTERxINNER counts, comma-separated, e.g. 3x4 "
-                         "(the smallest count that meets issue 4's quality criterion)")
+                         "(the smallest count that meets issue 4's quality criterion); OUTERxINNERxL also sets "
+                         "the line search's L step lengths (3x4x5)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     spec = get_task(args.task)
@@ -63,8 +64,8 @@ def main():
     k = S._Consts(base, jnp.float32)
     steps = base.outer_iterations * base.inner_iterations
     extra = [tuple(int(n) for n in c.split("x")) for c in args.iterations.split(",") if c]
-    if any(len(c) != 2 or min(c) < 1 for c in extra):
-        ap.error(f"--iterations wants OUTERxINNER counts >= 1, e.g. 3x4; got {args.iterations!r}")
+    if any(len(c) not in (2, 3) or min(c) < 1 for c in extra):
+        ap.error(f"--iterations wants OUTERxINNER[xL] counts >= 1, e.g. 3x4 or 3x4x5; got {args.iterations!r}")
     rows = []
     print(f"device {jax.devices()[0]}, jax {jax.__version__}, {args.task}, H={base.horizon}, "
           f"{base.outer_iterations}x{base.inner_iterations} = {steps} Newton steps")
@@ -99,15 +100,19 @@ def main():
         row = {"linear_solver": solver_name, "batch": b, "solve_ms": t_solve, "solve_compile_s": c_solve, "gn_parts_ms": t_parts,
                "cholesky_ms": t_chol, "merit_ms": t_merit, "newton_step_ms": t_newton,
                "steps": steps, "steps_x_newton_ms": steps * t_newton}
-        for o, i in extra:
+        for counts in extra:
+            o, i = counts[:2]
             cfg = config.replace(outer_iterations=o, inner_iterations=i)
+            if len(counts) == 3:
+                cfg = cfg.replace(line_search_steps=counts[2])
+            tag = "x".join(map(str, counts))
             fn = jax.jit(jax.vmap(lambda x0, g, c, h, cfg=cfg: solve(x0, g, c, h, cfg).inputs))
-            row[f"solve_ms_{o}x{i}"], row[f"solve_compile_s_{o}x{i}"] = _median_ms(
+            row[f"solve_ms_{tag}"], row[f"solve_compile_s_{tag}"] = _median_ms(
                 fn, (sc.x0, sc.subgoal, sc.centers, sc.half_sizes), args.repeats)
         rows.append(row)
         print(f"{solver_name:>13} {b:>6} {t_solve:>9.3f} {t_parts:>9.3f} {t_chol:>9.3f} {t_merit:>9.3f} {t_newton:>11.3f} "
               f"{steps * t_newton:>12.3f} {c_solve:>9.1f}"
-              + "".join(f"  solve {o}x{i}: {row[f'solve_ms_{o}x{i}']:.3f} ms" for o, i in extra))
+              + "".join(f"  solve {t}: {row[f'solve_ms_{t}']:.3f} ms" for t in ("x".join(map(str, c)) for c in extra)))
         _write(args.json, rows, args.task)  # after every row: a run stopped at its time limit keeps them
     print("Each piece alone pays its own launch and transfer; the solve fuses them inside one loop, so "
           "the columns are shares to compare, not a sum.")
