@@ -1,4 +1,13 @@
-"""Process settings for latency measurements on the CPU.
+"""Process settings for the CPU: an XLA scheduler workaround, and pinning for latency measurements.
+
+XLA:CPU's concurrency-optimised scheduler hangs some of our programs on a 2-core machine: the
+evaluation of the MPC methods with MJX physics at 600 episodes per call waited forever with every
+XLA thread idle (4 of 4 tries; 400 episodes, or the process on one core, ran through). With
+``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (3 of 3).
+:func:`xla_cpu_workaround`, called when ``mpchgg_jax`` is imported, adds that flag to ``XLA_FLAGS``
+unless the flag is set there already or ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``. It affects
+CPU programs only, and only those compiled after the import (XLA reads its flags once, when JAX
+starts its first backend).
 
 At batch 1 the MPC solve is a few hundred tiny XLA kernels, and XLA:CPU runs them on a worker
 thread while the calling thread waits. On a small or shared machine the two threads land on
@@ -11,6 +20,19 @@ latency should pin its process, as real-time code does anyway.
 from __future__ import annotations
 
 import os
+
+_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def xla_cpu_workaround(environ=os.environ) -> bool:
+    """Add ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (see the
+    module's docstring); returns whether it did. It does nothing when the flag is already in
+    ``XLA_FLAGS`` (the user's choice wins) or ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``."""
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("MPCHGG_JAX_XLA_CPU_SCHEDULER", "") == "default" or _SCHEDULER_FLAG in flags:
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {_SCHEDULER_FLAG}=false".strip()
+    return True
 
 
 def pin_to_cpu_core(core: int) -> set[int]:

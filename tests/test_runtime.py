@@ -1,5 +1,5 @@
-"""mpchgg_jax.runtime: pinning a process to one CPU core (run in a child process, so the test
-session itself keeps all its cores)."""
+"""mpchgg_jax.runtime: the XLA:CPU scheduler workaround, and pinning a process to one CPU core (run
+in a child process, so the test session itself keeps all its cores)."""
 
 import os
 import subprocess
@@ -7,7 +7,9 @@ import sys
 
 import pytest
 
-pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux only")
+from mpchgg_jax import runtime
+
+_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 
 _CHILD = """
 import os, threading
@@ -30,6 +32,56 @@ print("ok")
 """
 
 
+def test_xla_cpu_workaround_adds_the_flag_once_and_yields_to_the_user():
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    assert runtime.xla_cpu_workaround(env)
+    assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {_FLAG}=false"
+    assert not runtime.xla_cpu_workaround(env)  # not twice
+    assert env["XLA_FLAGS"].count(_FLAG) == 1
+    empty = {}
+    assert runtime.xla_cpu_workaround(empty) and empty["XLA_FLAGS"] == f"{_FLAG}=false"
+    mine = {"XLA_FLAGS": f"{_FLAG}=true"}  # the user's own setting wins
+    assert not runtime.xla_cpu_workaround(mine) and mine["XLA_FLAGS"] == f"{_FLAG}=true"
+    off = {"MPCHGG_JAX_XLA_CPU_SCHEDULER": "default"}
+    assert not runtime.xla_cpu_workaround(off) and "XLA_FLAGS" not in off
+
+
+def test_importing_the_library_sets_the_flag_before_jax_starts():
+    code = "import os, mpchgg_jax, jax; jax.numpy.ones(1).block_until_ready(); print(os.environ['XLA_FLAGS'])"
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPCHGG_JAX_XLA_CPU_SCHEDULER")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == f"{_FLAG}=false"
+
+
+@pytest.mark.slow
+def test_mjx_evaluation_of_600_episodes_finishes_on_the_cpu(tmp_path):
+    """The hang the workaround is for: without it, this waited forever on the 2-core box (4 of 4
+    tries, every XLA thread idle); with it, ~1 min. A stall of the child's CPU time fails it."""
+    import time  # noqa: PLC0415
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPCHGG_JAX_XLA_CPU_SCHEDULER")}
+    env["MPCHGG_JAX_CACHE"] = "off"
+    script = os.path.join(os.path.dirname(__file__), "..", "experiments", "evaluate.py")
+    proc = subprocess.Popen([sys.executable, script, "--tasks", "DynamicRectObstacles", "--methods", "mpc",
+                             "--predictor", "true", "--episodes", "200", "--runs", "3", "--physics", "mjx",
+                             "--clock-s", "0.2", "--out", str(tmp_path)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    last, still = None, 0
+    while proc.poll() is None:
+        time.sleep(10)
+        with open(f"/proc/{proc.pid}/stat") as f:
+            ticks = sum(int(x) for x in f.read().rsplit(")", 1)[1].split()[11:13])
+        still = still + 1 if ticks == last else 0
+        last = ticks
+        if still >= 4:
+            proc.kill()
+            pytest.fail("the evaluation stopped using CPU for 40 s: the XLA:CPU hang")
+    assert proc.returncode == 0, proc.stderr.read()[-2000:]
+    assert (tmp_path / "results.json").is_file()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux only")
 def test_pin_to_cpu_core_in_child():
     out = subprocess.run([sys.executable, "-c", _CHILD], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
