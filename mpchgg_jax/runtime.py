@@ -5,7 +5,8 @@ evaluation of the MPC methods with MJX physics at 600 episodes per call waited f
 XLA thread idle (4 of 4 tries; 400 episodes, or the process on one core, ran through). With
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (3 of 3).
 :func:`xla_cpu_workaround`, called when ``mpchgg_jax`` is imported, adds that flag to ``XLA_FLAGS``
-unless the flag is set there already or ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``. It affects
+unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, or the installed
+jaxlib does not have the flag (XLA aborts on an unknown one). It affects
 CPU programs only, and only those compiled after the import (XLA reads its flags once, when JAX
 starts its first backend).
 
@@ -24,12 +25,40 @@ import os
 _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 
 
-def xla_cpu_workaround(environ=os.environ) -> bool:
+def _xla_knows(flag: str) -> bool:
+    """Whether the installed jaxlib defines the XLA flag (an unknown flag in ``XLA_FLAGS`` aborts the
+    process when JAX starts). Looks for its name in jaxlib's shared libraries, which the loader has
+    mapped already once jax is imported (~15 ms for the 330 MB library)."""
+    import importlib.util  # noqa: PLC0415
+    import mmap  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    needle = flag.lstrip("-").encode()
+    libs = sorted(Path(next(iter(spec.submodule_search_locations))).glob("*.so"),
+                  key=lambda p: (p.name != "libjax_common.so", p.name))
+    for lib in libs:
+        try:
+            with open(lib, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+                if m.find(needle) >= 0:
+                    return True
+        except (OSError, ValueError):
+            continue
+    return False
+
+
+def xla_cpu_workaround(environ=os.environ, known=None) -> bool:
     """Add ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (see the
     module's docstring); returns whether it did. It does nothing when the flag is already in
-    ``XLA_FLAGS`` (the user's choice wins) or ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``."""
+    ``XLA_FLAGS`` (the user's choice wins), when ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, or when
+    the installed jaxlib does not know the flag (``known``: a predicate on the flag's name,
+    default: look it up in jaxlib)."""
     flags = environ.get("XLA_FLAGS", "")
     if environ.get("MPCHGG_JAX_XLA_CPU_SCHEDULER", "") == "default" or _SCHEDULER_FLAG in flags:
+        return False
+    if not (known or _xla_knows)(_SCHEDULER_FLAG):
         return False
     environ["XLA_FLAGS"] = f"{flags} {_SCHEDULER_FLAG}=false".strip()
     return True

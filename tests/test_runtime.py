@@ -44,6 +44,13 @@ def test_xla_cpu_workaround_adds_the_flag_once_and_yields_to_the_user():
     assert not runtime.xla_cpu_workaround(mine) and mine["XLA_FLAGS"] == f"{_FLAG}=true"
     off = {"MPCHGG_JAX_XLA_CPU_SCHEDULER": "default"}
     assert not runtime.xla_cpu_workaround(off) and "XLA_FLAGS" not in off
+    old = {}  # a jaxlib without the flag: XLA would abort on it, so it is not set
+    assert not runtime.xla_cpu_workaround(old, known=lambda flag: False) and "XLA_FLAGS" not in old
+
+
+def test_the_installed_jaxlib_is_searched_for_the_flag():
+    assert runtime._xla_knows(_FLAG)  # jaxlib 0.10.2 here has it
+    assert not runtime._xla_knows("--xla_cpu_no_such_flag_" + "x" * 12)
 
 
 def test_importing_the_library_sets_the_flag_before_jax_starts():
