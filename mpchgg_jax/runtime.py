@@ -2,8 +2,9 @@
 
 XLA:CPU's concurrency-optimised scheduler hangs some of our programs on a 2-core machine: the
 evaluation of the MPC methods with MJX physics at 600 episodes per call waited forever with every
-XLA thread idle (4 of 4 tries; 400 episodes, or the process on one core, ran through). With
-``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (3 of 3).
+XLA thread idle (7 of 7 tries; 400 episodes, or the process on one core, ran through). With
+``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (5 of 5;
+``benchmarks/RESULTS.md``, eleventh session).
 :func:`xla_cpu_workaround`, called when ``mpchgg_jax`` is imported, adds that flag to ``XLA_FLAGS``
 unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, or the installed
 jaxlib does not have the flag (XLA aborts on an unknown one). It affects

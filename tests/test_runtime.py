@@ -63,7 +63,7 @@ def test_importing_the_library_sets_the_flag_before_jax_starts():
 
 @pytest.mark.slow
 def test_mjx_evaluation_of_600_episodes_finishes_on_the_cpu(tmp_path):
-    """The hang the workaround is for: without it, this waited forever on the 2-core box (4 of 4
+    """The hang the workaround is for: without it, this waited forever on the 2-core box (7 of 7
     tries, every XLA thread idle); with it, ~1 min. A stall of the child's CPU time fails it."""
     import time  # noqa: PLC0415
 
