@@ -29,7 +29,7 @@ _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 def _xla_knows(flag: str) -> bool:
     """Whether the installed jaxlib defines the XLA flag (an unknown flag in ``XLA_FLAGS`` aborts the
     process when JAX starts). Looks for its name in jaxlib's shared libraries, which the loader has
-    mapped already once jax is imported (~15 ms for the 330 MB library)."""
+    mapped already once jax is imported (about 10 ms for the 330 MB library)."""
     import importlib.util  # noqa: PLC0415
     import mmap  # noqa: PLC0415
     from pathlib import Path  # noqa: PLC0415
