@@ -64,7 +64,8 @@ def test_importing_the_library_sets_the_flag_before_jax_starts():
 @pytest.mark.slow
 def test_mjx_evaluation_of_600_episodes_finishes_on_the_cpu(tmp_path):
     """The hang the workaround is for: without it, this waited forever on the 2-core box (7 of 7
-    tries, every XLA thread idle); with it, ~1 min. A stall of the child's CPU time fails it."""
+    tries, every XLA thread idle); with it, ~1 min. A stall of the child's CPU time fails it
+    (checked: with ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default`` in the child's environment it fails)."""
     import time  # noqa: PLC0415
 
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPCHGG_JAX_XLA_CPU_SCHEDULER")}
@@ -74,16 +75,21 @@ def test_mjx_evaluation_of_600_episodes_finishes_on_the_cpu(tmp_path):
                              "--predictor", "true", "--episodes", "200", "--runs", "3", "--physics", "mjx",
                              "--clock-s", "0.2", "--out", str(tmp_path)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    last, still = None, 0
+    tick = os.sysconf("SC_CLK_TCK")
+    last, still = 0, 0
     while proc.poll() is None:
         time.sleep(10)
-        with open(f"/proc/{proc.pid}/stat") as f:
-            ticks = sum(int(x) for x in f.read().rsplit(")", 1)[1].split()[11:13])
-        still = still + 1 if ticks == last else 0
+        try:
+            with open(f"/proc/{proc.pid}/stat") as f:
+                ticks = sum(int(x) for x in f.read().rsplit(")", 1)[1].split()[11:13])
+        except FileNotFoundError:  # it has just ended
+            break
+        # A hung child still wakes now and then (a few % of a core): under 0.5 s of CPU in 10 s is a stall.
+        still = still + 1 if ticks - last < tick // 2 else 0
         last = ticks
         if still >= 4:
             proc.kill()
-            pytest.fail("the evaluation stopped using CPU for 40 s: the XLA:CPU hang")
+            pytest.fail("the evaluation used under 0.5 s of CPU per 10 s for 40 s: the XLA:CPU hang")
     assert proc.returncode == 0, proc.stderr.read()[-2000:]
     assert (tmp_path / "results.json").is_file()
 
