@@ -6,8 +6,9 @@ XLA thread idle (7 of 7 tries; 400 episodes, or the process on one core, ran thr
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (5 of 5;
 ``benchmarks/RESULTS.md``, eleventh session).
 :func:`xla_cpu_workaround`, called when ``mpchgg_jax`` is imported, adds that flag to ``XLA_FLAGS``
-unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, or the installed
-jaxlib does not have the flag (XLA aborts on an unknown one). It affects
+unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, the installed
+jaxlib does not have the flag (XLA aborts on an unknown one), or an accelerator plugin is
+installed (GPU machines; unless ``JAX_PLATFORMS=cpu``). It affects
 CPU programs only, and only those compiled after the import (XLA reads its flags once, when JAX
 starts its first backend).
 
@@ -50,14 +51,32 @@ def _xla_knows(flag: str) -> bool:
     return False
 
 
-def xla_cpu_workaround(environ=os.environ, known=None) -> bool:
+def _accelerator_plugin_installed() -> bool:
+    """Whether a PJRT plugin (``jax_plugins.*``: CUDA, ROCm, TPU...) is installed. A plugin parses
+    ``XLA_FLAGS`` with its own flag table, which this module does not search."""
+    import importlib.util  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    spec = importlib.util.find_spec("jax_plugins")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    return any(p.is_dir() and not p.name.startswith(("_", "."))
+               for loc in spec.submodule_search_locations for p in Path(loc).iterdir())
+
+
+def xla_cpu_workaround(environ=os.environ, known=None, accelerator=None) -> bool:
     """Add ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (see the
     module's docstring); returns whether it did. It does nothing when the flag is already in
-    ``XLA_FLAGS`` (the user's choice wins), when ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, or when
+    ``XLA_FLAGS`` (the user's choice wins), when ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, when
     the installed jaxlib does not know the flag (``known``: a predicate on the flag's name,
-    default: look it up in jaxlib)."""
+    default: look it up in jaxlib), or when an accelerator plugin is installed and
+    ``JAX_PLATFORMS`` is not ``cpu`` (``accelerator``: a predicate, default: look for
+    ``jax_plugins``): the hang was seen on CPU-only machines, and a plugin that did not know the
+    flag would abort the process."""
     flags = environ.get("XLA_FLAGS", "")
     if environ.get("MPCHGG_JAX_XLA_CPU_SCHEDULER", "") == "default" or _SCHEDULER_FLAG in flags:
+        return False
+    if environ.get("JAX_PLATFORMS", "") != "cpu" and (accelerator or _accelerator_plugin_installed)():
         return False
     if not (known or _xla_knows)(_SCHEDULER_FLAG):
         return False

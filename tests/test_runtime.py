@@ -4,6 +4,7 @@ in a child process, so the test session itself keeps all its cores)."""
 import os
 import subprocess
 import sys
+import types
 
 import pytest
 
@@ -33,24 +34,49 @@ print("ok")
 
 
 def test_xla_cpu_workaround_adds_the_flag_once_and_yields_to_the_user():
+    def apply(env, known=True, accelerator=False):
+        return runtime.xla_cpu_workaround(env, known=lambda flag: known, accelerator=lambda: accelerator)
+
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    assert runtime.xla_cpu_workaround(env)
+    assert apply(env)
     assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {_FLAG}=false"
-    assert not runtime.xla_cpu_workaround(env)  # not twice
+    assert not apply(env)  # not twice
     assert env["XLA_FLAGS"].count(_FLAG) == 1
     empty = {}
-    assert runtime.xla_cpu_workaround(empty) and empty["XLA_FLAGS"] == f"{_FLAG}=false"
+    assert apply(empty) and empty["XLA_FLAGS"] == f"{_FLAG}=false"
     mine = {"XLA_FLAGS": f"{_FLAG}=true"}  # the user's own setting wins
-    assert not runtime.xla_cpu_workaround(mine) and mine["XLA_FLAGS"] == f"{_FLAG}=true"
+    assert not apply(mine) and mine["XLA_FLAGS"] == f"{_FLAG}=true"
     off = {"MPCHGG_JAX_XLA_CPU_SCHEDULER": "default"}
-    assert not runtime.xla_cpu_workaround(off) and "XLA_FLAGS" not in off
+    assert not apply(off) and "XLA_FLAGS" not in off
     old = {}  # a jaxlib without the flag: XLA would abort on it, so it is not set
-    assert not runtime.xla_cpu_workaround(old, known=lambda flag: False) and "XLA_FLAGS" not in old
+    assert not apply(old, known=False) and "XLA_FLAGS" not in old
+    gpu = {}  # a GPU plugin parses the flags with its own table: left alone
+    assert not apply(gpu, accelerator=True) and "XLA_FLAGS" not in gpu
+    cpu_only = {"JAX_PLATFORMS": "cpu"}  # ... unless JAX is told to use the CPU alone
+    assert apply(cpu_only, accelerator=True) and cpu_only["XLA_FLAGS"] == f"{_FLAG}=false"
 
 
 def test_the_installed_jaxlib_is_searched_for_the_flag():
     assert runtime._xla_knows(_FLAG)  # jaxlib 0.10.2 here has it
     assert not runtime._xla_knows("--xla_cpu_no_such_flag_" + "x" * 12)
+
+
+def test_accelerator_plugins_are_found_under_jax_plugins(tmp_path, monkeypatch):
+    import importlib.util  # noqa: PLC0415
+
+    real = importlib.util.find_spec
+
+    def fake(name, *a):  # jax_plugins is a namespace package: its folders are the plugins
+        if name != "jax_plugins":
+            return real(name, *a)
+        return types.SimpleNamespace(submodule_search_locations=[str(tmp_path)])
+
+    monkeypatch.setattr(importlib.util, "find_spec", fake)
+    assert not runtime._accelerator_plugin_installed()  # an empty namespace
+    (tmp_path / "__pycache__").mkdir()
+    assert not runtime._accelerator_plugin_installed()
+    (tmp_path / "xla_cuda12").mkdir()
+    assert runtime._accelerator_plugin_installed()
 
 
 def test_importing_the_library_sets_the_flag_before_jax_starts():
