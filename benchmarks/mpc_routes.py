@@ -23,13 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpchgg_jax import get_task
+from mpchgg_jax import PAPER_TASKS, get_task
 from mpchgg_jax.mpc import MPCConfig, solve
 from mpchgg_jax.mpc.linsolve import METHODS, spd_solve
 from mpchgg_jax.mpc.scenarios import random_scenarios
-
-PAPER_TASKS = "DynamicSquareObstacles,DynamicMixedObstacles,DynamicRectObstacles,DynamicLiftedObstacles"
-
 
 def _spd_rel_diff(route: str, n: int, batch: int) -> float:
     r = np.random.default_rng(0)
@@ -53,7 +50,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--routes", default="unrolled", help="comma-separated MPCConfig.linear_solver values "
                     "to compare with 'library', e.g. unrolled,pallas")
-    ap.add_argument("--tasks", default=PAPER_TASKS, help="comma-separated task names")
+    ap.add_argument("--tasks", default=",".join(PAPER_TASKS), help="comma-separated task names")
     ap.add_argument("--batch", type=int, default=4096, help="random problems per task")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -72,11 +69,13 @@ def main(argv=None):
     print(f"device {jax.devices()[0]}, jax {jax.__version__}, {args.batch} random problems per task, seed {args.seed}")
     print(f"{'route':>9} {'task':>24} {'spd rel diff':>12} {'|da0|/amax p50':>14} {'p99':>9} "
           f"{'|cost ratio-1| p50':>18} {'p99':>9} {'feasible agree':>14}")
-    rows = []
+    rows, refs = [], {}
     for route in routes:
         spd = max(_spd_rel_diff(route, n, min(args.batch, 1024)) for n in (16, 24))
         for task in tasks:
-            config, ref = _solves(task, "library", args.batch, args.seed)
+            if task not in refs:  # the library route's solves, once per task for every route
+                refs[task] = _solves(task, "library", args.batch, args.seed)
+            config, ref = refs[task]
             _, sol = _solves(task, route, args.batch, args.seed)
             da0 = np.max(np.abs(sol.inputs[:, 0] - ref.inputs[:, 0]), -1) / config.a_max
             ratio = np.abs(sol.cost / np.maximum(ref.cost, 1e-6) - 1.0)

@@ -22,7 +22,10 @@ latency should pin its process, as real-time code does anyway.
 
 from __future__ import annotations
 
+import importlib.util
+import mmap
 import os
+from pathlib import Path
 
 _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 
@@ -31,10 +34,6 @@ def _xla_knows(flag: str) -> bool:
     """Whether the installed jaxlib defines the XLA flag (an unknown flag in ``XLA_FLAGS`` aborts the
     process when JAX starts). Looks for its name in jaxlib's shared libraries, which the loader has
     mapped already once jax is imported (about 10 ms for the 330 MB library)."""
-    import importlib.util  # noqa: PLC0415
-    import mmap  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
-
     spec = importlib.util.find_spec("jaxlib")
     if spec is None or not spec.submodule_search_locations:
         return False
@@ -54,9 +53,6 @@ def _xla_knows(flag: str) -> bool:
 def _accelerator_plugin_installed() -> bool:
     """Whether a PJRT plugin (``jax_plugins.*``: CUDA, ROCm, TPU...) is installed. A plugin parses
     ``XLA_FLAGS`` with its own flag table, which this module does not search."""
-    import importlib.util  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
-
     spec = importlib.util.find_spec("jax_plugins")
     if spec is None or not spec.submodule_search_locations:
         return False
