@@ -148,10 +148,16 @@ def main():
 
     # The default actor checks a stored plan before replaying it (fallback_check); the same step
     # without the check (Algorithm 2's replay) is timed beside it, so the check's cost is the gap.
-    variants = [("actor_step", actor)]
+    variants = [("actor_step", actor, obs)]
     if actor.fallback_check:
-        variants.append(("actor_step_unchecked", dataclasses.replace(actor, fallback_check=False)))
-    for what, cfg in variants:
+        variants.append(("actor_step_unchecked", dataclasses.replace(actor, fallback_check=False), obs))
+    if actor.restarts:
+        # The restarts run only when the warm-started solve is infeasible: time that case too (the
+        # grip inside obstacle 0), with and without them, so their cost on such a step is the gap.
+        inside = obs.at[0:3].set(prediction.true_motion(params, jnp.float32(0.5), actor.mpc)[0, 0])
+        variants += [("actor_step_infeasible", actor, inside),
+                     ("actor_step_infeasible_no_restarts", dataclasses.replace(actor, restarts=()), inside)]
+    for what, cfg, o in variants:
         @jax.jit
         def actor_step(state, obs, t, cfg=cfg):
             centers = prediction.true_motion(params, t, cfg.mpc)
@@ -159,11 +165,11 @@ def main():
 
         st = init_state(cfg)
         t0 = jnp.float32(0.5)
-        comp = _compile_s(actor_step, (st, obs, t0))
+        comp = _compile_s(actor_step, (st, o, t0))
         # A state holding a plan, as after a feasible step: the fallback path has something to check.
         st = actor_step(st, obs, t0)[1]
         row = {"what": what, "batch": 1, "compile_s": comp,
-               **_stats(_timed(actor_step, (st, obs, t0), args.repeats * 10)),
+               **_stats(_timed(actor_step, (st, o, t0), args.repeats * 10)),
                "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS, "actor": actor_summary(cfg)}
         row["ratio_vs_paper"] = PAPER_STEP_MS / row["ms_median"]
         if ipopt_ms:
@@ -202,7 +208,7 @@ def main():
           f"{mpc.outer_iterations}x{mpc.inner_iterations} iterations, gradient={mpc.gradient}, "
           f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}, "
           f"{'pinned to core %d' % args.cpu_core if args.cpu_core is not None else 'not pinned'}")
-    print(f"{'what':17s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'cpu ms':>8s} {'solves/s':>10s} "
+    print(f"{'what':33s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'cpu ms':>8s} {'solves/s':>10s} "
           f"{'compile s':>9s}  reference")
     for r in rows:
         ref_s = ""
@@ -218,7 +224,7 @@ def main():
         if "backward_over_forward" in r:
             ref_s += f"  (backward/forward {r['backward_over_forward']:.2f}x)"
         sps = f"{r['solves_per_s']:10.0f}" if "solves_per_s" in r else f"{'':10s}"
-        print(f"{r['what']:17s} {r['batch']:6d} {r['ms_median']:8.3f} {r['ms_p10']:8.3f} {r['ms_p99']:8.3f} "
+        print(f"{r['what']:33s} {r['batch']:6d} {r['ms_median']:8.3f} {r['ms_p10']:8.3f} {r['ms_p99']:8.3f} "
               f"{r['cpu_ms_median']:8.3f} {sps} "
               f"{r['compile_s']:9.1f}  {ref_s}")
     if args.json:

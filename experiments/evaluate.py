@@ -74,6 +74,10 @@ class Args:
     """Infeasible solve: check the stored plan against this step's prediction before replaying it,
     and use the no-plan rule if it enters a keep-out. Default: mpchgg_jax.policies.ACTOR_DEFAULTS
     (True; False is Algorithm 2)."""
+    restarts: tuple[Literal["zero", "escape", "brake", "none"], ...] | None = None
+    """Infeasible warm-started solve: solve again from these first guesses and keep the best plan
+    (mpchgg_jax.mpc.actor); 'none' turns restarts off (Algorithm 2). Default:
+    mpchgg_jax.policies.ACTOR_DEFAULTS."""
     lead: float | None = None
     """'paper' command rule: target = p + lead·v, s (original 0.035)."""
     reach: float | None = None
@@ -113,6 +117,9 @@ class Args:
             raise ValueError("give at least one method and one predictor")
         if not (self.clock_s > 0 and math.isfinite(self.clock_s)):
             raise ValueError(f"clock_s must be a finite number of seconds > 0, got {self.clock_s}")
+        r = self.restarts
+        if r is not None and ((not r) or ("none" in r and len(r) > 1) or len(set(r)) != len(r)):
+            raise ValueError(f"restarts must be 'none' or distinct starts of zero/escape/brake, got {r}")
 
 
 def expand_tasks(tasks) -> list[str]:
@@ -140,8 +147,10 @@ def nonfinite_warning(mean: dict) -> str:
 
 def actor_overrides(args: Args) -> tuple[dict, dict]:
     """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
-    actor = {k: getattr(args, k) for k in ("no_plan", "finger", "command", "fallback", "fallback_check", "lead", "reach")
+    actor = {k: getattr(args, k) for k in ("no_plan", "finger", "command", "fallback", "fallback_check", "restarts", "lead", "reach")
              if getattr(args, k) is not None}
+    if "restarts" in actor:
+        actor["restarts"] = tuple(r for r in actor["restarts"] if r != "none")
     names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack",
              "outer_iterations": "outer_iterations", "inner_iterations": "inner_iterations"}
     mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}

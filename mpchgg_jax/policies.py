@@ -45,9 +45,9 @@ HGG_RATE_HZ = 25.0
 """The planner's training (and HGG evaluation) control rate."""
 MPC_RATE_HZ = 100.0
 """The MPC and MPC-HGG evaluation control rate."""
-ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed", "fallback_check": True}
+ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed", "fallback_check": True, "restarts": ("escape", "brake")}
 """Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
-(whose defaults are Algorithm 2 and the original code). Three departures from the paper, chosen by
+(whose defaults are Algorithm 2 and the original code). Four departures from the paper, chosen by
 ablation (benchmarks/RESULTS.md):
 
 * ``no_plan='soft'`` (MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
@@ -70,7 +70,17 @@ ablation (benchmarks/RESULTS.md):
   tasks (0.998 / 0.998 / 0.993 / 1.000 on Square / Mixed / Rect / Lifted, checked or not); with the
   constant-velocity predictor they rise from 0.977 / 0.970 / 0.953 / 0.86 to 0.998 / 0.998 / 0.988
   / 0.995: a stored plan made with a straight-line prediction runs into a cube that has reflected
-  since (on Lifted 0.12 of 0.15 collision events per episode began on a replayed step)."""
+  since (on Lifted 0.12 of 0.15 collision events per episode began on a replayed step).
+* ``restarts=('escape', 'brake')`` (MPC-HGG, 200 × 3 episodes, CPU seed 3000 and H100 seed 0): an
+  infeasible warm-started solve is solved again from two more first guesses (full input away from
+  the obstacle the grip is heading into, and full braking) and the best plan is kept. Rect's
+  remaining collisions came after a run of infeasible solves near the bar's end where IPOPT from
+  other starts found a clear plan: the sub-goal had pulled the warm start into a local minimum
+  inside the keep-out. MPC-HGG on Rect went from 0.982–0.993 to 0.997–1.000 on three planners,
+  and stayed at 0.997–1.000 on the other tasks. The MPC baseline on Mixed drops from 0.61 to 0.49
+  (more time-outs, no collisions either way) and on Lifted rises from 0.01 to 0.37. Under
+  ``vmap`` every step pays for the two extra solves (CPU evaluation about 3× slower, H100 about
+  1.1×); a single unbatched step pays only when its warm solve is infeasible."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
@@ -170,7 +180,7 @@ def actor_summary(config: mpc.ActorConfig) -> dict:
     m = config.mpc
     return {"command": config.command, "no_plan": config.no_plan, "finger": config.finger,
             "fallback": config.fallback, "fallback_check": config.fallback_check, "lead": config.lead,
-            "reach": config.goal_reach,
+            "reach": config.goal_reach, "restarts": list(config.restarts),
             "horizon": m.horizon, "stage_dt": m.dt, "lookahead_s": m.horizon * m.dt,
             "iterations": f"{m.outer_iterations}x{m.inner_iterations}", "cube_radius": m.cube_radius,
             "w_slack": m.w_slack, "w_pos": m.w_pos, "subgoal_scale": config.subgoal_scale}

@@ -120,6 +120,7 @@ def actor_label(actor: dict | None) -> str:
     its = f", {actor['iterations']} it" if actor.get("iterations") else ""
     fingers = f", fingers {actor['finger']}" if actor.get("finger") else ""
     fingers += ", checked fallback" if actor.get("fallback_check") else ""
+    fingers += f", restarts {'+'.join(actor['restarts'])}" if actor.get("restarts") else ""
     return (f"{actor['command']}, {actor['no_plan']}{fingers}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms{its}, "
             f"r={actor['cube_radius']:.3g}")
 

@@ -383,6 +383,15 @@ def test_evaluate_clock_must_be_positive():
             evaluate_cli.Args(clock_s=clock)
 
 
+def test_evaluate_restarts_flag():
+    assert evaluate_cli.actor_overrides(evaluate_cli.Args(restarts=("none",)))[0]["restarts"] == ()
+    assert evaluate_cli.actor_overrides(evaluate_cli.Args(restarts=("zero", "brake")))[0]["restarts"] == ("zero", "brake")
+    assert "restarts" not in evaluate_cli.actor_overrides(evaluate_cli.Args())[0]  # the library default
+    for bad in (("none", "zero"), ("brake", "brake"), ()):
+        with pytest.raises(ValueError, match="restarts"):
+            evaluate_cli.Args(restarts=bad)
+
+
 @pytest.mark.parametrize("text, words", [("[1, 2]", "JSON list"), ('"x"', "JSON str"), ("{bad", "not valid JSON"),
                                          ('{"format": "mpchgg_jax.results/1", "entries": 3}', "entries")])
 def test_load_results_names_the_file(tmp_path, text, words):

@@ -334,3 +334,81 @@ def test_checked_fallback_replays_only_a_stored_plan_that_is_still_clear():
     assert bool(i_pln.fallback) and not bool(i_chk.feasible)
     assert bool(i_chk.decelerate) and not bool(i_chk.fallback)
     np.testing.assert_allclose(a_chk[:2], grip[:2], atol=1e-6)  # 'decelerate': hold the grip
+
+
+def test_restart_settings_are_checked():
+    assert ActorConfig(mpc=MPC, restarts=["zero", "brake"]).restarts == ("zero", "brake")
+    with pytest.raises(ValueError, match="restarts"):
+        ActorConfig(mpc=MPC, restarts=("zero", "sideways"))
+    with pytest.raises(ValueError, match="restarts"):
+        ActorConfig(mpc=MPC, restarts=("zero", "zero"))
+
+
+def test_restart_guesses_escape_the_obstacle_ahead_and_brake():
+    from mpchgg_jax.mpc.actor import restart_guesses
+
+    cfg = ActorConfig(mpc=MPC, restarts=("zero", "escape", "brake"))
+    x0 = jnp.array([1.3, 0.9, 0.427, 0.0, -0.6, 0.0])  # heading at a cube 0.1 m ahead (-y)
+    centers = jnp.broadcast_to(jnp.array([[1.31, 0.8, 0.435], [1.6, 0.6, 0.435]]), (MPC.horizon, 2, 3))
+    g = np.asarray(restart_guesses(x0, centers, jnp.full((2, 3), 0.03), cfg))
+    assert g.shape == (3, MPC.horizon, 3)
+    np.testing.assert_array_equal(g[0], 0.0)
+    escape, brake = g[1, 0], g[2, 0]
+    assert np.all(g[1] == escape) and np.all(g[2] == brake)  # held over the horizon
+    np.testing.assert_allclose(np.linalg.norm(escape), MPC.a_max, rtol=1e-5)
+    assert escape[1] > 0.9 * MPC.a_max and escape[0] < 0 and escape[2] == 0  # away from the cube (+y, -x)
+    np.testing.assert_allclose(brake, [0.0, MPC.a_max, 0.0], atol=1e-4)
+    # Nothing ahead and at rest: no direction, so both fall back to zero input.
+    still = restart_guesses(x0.at[3:].set(0.0), centers + 1.0, jnp.full((2, 3), 0.03), cfg)
+    np.testing.assert_array_equal(np.asarray(still), 0.0)
+
+
+def test_restarts_keep_the_best_of_the_solves():
+    """With restarts an infeasible warm-started step plays the best of the warm solve and the
+    restart solves: a feasible one if any (the cheapest), else the cheapest; feasible steps are
+    unchanged. On random Rect problems with a random warm start some steps are rescued."""
+    from mpchgg_jax.mpc import solve
+    from mpchgg_jax.mpc.actor import _warm_start, restart_guesses
+    from mpchgg_jax.mpc.scenarios import random_scenarios
+
+    spec = get_task("DynamicRectObstacles")
+    mpc = MPCConfig.from_task(spec, dt=0.02)
+    plain = ActorConfig(mpc=mpc)
+    cfg = plain.replace(restarts=("zero", "escape", "brake"))
+    n = 96
+    sc = random_scenarios(jax.random.key(3), spec, mpc, n)
+    warm = jax.random.uniform(jax.random.key(4), (n, mpc.horizon, 3), minval=-mpc.a_max, maxval=mpc.a_max)
+    obs = jnp.zeros((n, spec.observation_size)).at[:, 0:3].set(sc.x0[:, :3]).at[:, 20:23].set(sc.x0[:, 3:])
+
+    def run(config):
+        def one(o, g, c, h, w):
+            state = init_state(config).replace(inputs=w)
+            return step_to_subgoal(state, o, g, jnp.float32(0.0), c, h, config)[2].solution
+        return jax.jit(jax.vmap(one))(obs, sc.subgoal, sc.centers, sc.half_sizes, warm)
+
+    base, best = run(plain), run(cfg)
+
+    def candidates(x0, g, c, h, w):  # solved as the actor does (the line search is rounding-sensitive)
+        first = solve(x0, g, c, h, mpc, warm_start=_warm_start(w, cfg))
+        more = jax.vmap(lambda s: solve(x0, g, c, h, mpc, warm_start=s))(restart_guesses(x0, c, h, cfg))
+        return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, more)
+
+    cand = jax.jit(jax.vmap(candidates))(sc.x0, sc.subgoal, sc.centers, sc.half_sizes, warm)
+    feas, cost = np.asarray(cand.feasible), np.asarray(cand.cost)
+    b_feas, b_cost = np.asarray(base.feasible), np.asarray(base.cost)
+    kept = b_feas
+    np.testing.assert_array_equal(np.asarray(best.feasible)[kept], True)  # a feasible warm solve is kept
+    np.testing.assert_allclose(np.asarray(best.inputs)[kept], np.asarray(base.inputs)[kept])
+    # Otherwise the pick is never worse than the warm solve: feasible if it was not, or cheaper.
+    got_feas, got_cost = np.asarray(best.feasible)[~kept], np.asarray(best.cost)[~kept]
+    assert np.all(got_feas | (got_cost <= b_cost[~kept] * (1 + 1e-5)))
+    # And it is the rule's pick among the candidates solved apart. The line search is
+    # rounding-sensitive (another batch shape can tip it to another step), so allow a few misses.
+    want = np.where(feas.any(1, keepdims=True), np.where(feas, cost, np.inf), cost).min(1)
+    want = np.where(feas[:, 0], cost[:, 0], want)
+    agree = np.isclose(np.asarray(best.cost), want, rtol=1e-4) & (np.asarray(best.feasible) == feas.any(1))
+    rescued = int((~b_feas & np.asarray(best.feasible)).sum())
+    print(f"{int((~b_feas).sum())} of {n} warm solves infeasible, {rescued} rescued by a restart; "
+          f"pick agrees with the candidates solved apart in {int(agree.sum())}")
+    assert agree.mean() >= 0.95
+    assert rescued >= max(1, 0.15 * (~b_feas).sum())

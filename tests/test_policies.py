@@ -175,17 +175,18 @@ def test_soft_no_plan_rule_moves_out():
 
 
 def test_default_actor_and_the_papers_settings():
-    """The evaluation defaults depart from Algorithm 2 in four documented settings; all can be put back."""
+    """The evaluation defaults depart from Algorithm 2 in five documented settings; all can be put back."""
     spec = make_point_env("DynamicSquareObstacles").spec
     cfg = P.default_actor_config(spec)
     assert cfg.no_plan == "soft" and cfg.mpc.dt == pytest.approx(0.02) and cfg.mpc.horizon == 8
     assert cfg.finger == "closed" and P.actor_summary(cfg)["finger"] == "closed"
     assert cfg.fallback_check and P.actor_summary(cfg)["fallback_check"] is True
     assert cfg.command == "paper" and cfg.lead == pytest.approx(0.035)
+    assert cfg.restarts == ("escape", "brake") and P.actor_summary(cfg)["restarts"] == ["escape", "brake"]
     paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate", "finger": "planner",
-                                                          "fallback_check": False}, dt=0.01)
+                                                          "fallback_check": False, "restarts": ()}, dt=0.01)
     assert paper.no_plan == "decelerate" and paper.mpc.dt == pytest.approx(0.01) and paper.plan_steps == 8
-    assert paper.finger == "planner" and not paper.fallback_check
+    assert paper.finger == "planner" and not paper.fallback_check and paper.restarts == ()
     assert P.actor_summary(paper)["lookahead_s"] == pytest.approx(0.08)
     with pytest.raises(ValueError, match="command"):
         P.default_actor_config(spec, actor_overrides={"command": "mocap"})

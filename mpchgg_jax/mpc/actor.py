@@ -8,6 +8,14 @@ Per control step: sub-goal = grip + ``subgoal_scale``·a_RL (or the final goal o
 * else (no plan left) the ``no_plan`` rule: 'decelerate' (Algorithm 2: command the current grip
   position) or 'soft' (play this step's slack-minimising plan, which moves out of the keep-out).
 
+``restarts`` (beyond the paper, off in :class:`ActorConfig`): when the warm-started solve is
+infeasible, solve the same problem again from other first guesses and keep the best plan (a
+feasible one before any infeasible one, then the lowest cost). The warm start is a local method's
+only guess, and near a moving obstacle the sub-goal can pull it into a local minimum inside the
+keep-out while a plan around it exists (IPOPT from several starts finds one). The starts:
+'zero' (no input), 'escape' (full input down the gradient of the slack that the constant-velocity
+path of the grip would need) and 'brake' (full input against the grip velocity).
+
 A plan is a start state (p_0, v_0) and inputs a_0 … a_{N−1}, each held for Ts, so its state is known
 at any time τ (exact double integrator). ``command`` turns it into an env ``position``-mode target:
 
@@ -45,6 +53,8 @@ COMMAND_RULES = ("paper", "servo")
 """How a plan becomes a position target (see the module docstring)."""
 NO_PLAN_RULES = ("decelerate", "soft")
 """What the actor plays when the solve is infeasible and no step of a feasible plan is left."""
+RESTART_STARTS = ("zero", "escape", "brake")
+"""First guesses a restart may use (see the module docstring)."""
 FINGER_RULES = ("planner", "closed")
 """Where the finger command comes from: the planner's a_RL[3] (paper) or a closed grasp."""
 FINGER_CLOSED_COMMAND = 0.0
@@ -93,6 +103,10 @@ class ActorConfig:
     that are wrong in ways the stored plan could not know, such as constant velocity at a reflection."""
     reach: float | None = None
     """Track the final goal itself within this distance, m; None: N·Ts·v_max (Algorithm 2 line 9)."""
+    restarts: tuple[Literal["zero", "escape", "brake"], ...] = ()
+    """Infeasible warm-started solve: solve again from each of these first guesses and keep the best
+    plan (feasible first, then the lowest cost); () (Algorithm 2): no second solve. Under ``vmap``
+    every step pays for them (the branch becomes a select); unbatched, only infeasible steps do."""
     finger: Literal["planner", "closed"] = "planner"
     """The finger command of the env action: 'planner' passes the given one (a_RL[3] in MPC-HGG:
     "we still need RL action to control the gripper", paper §IV-D) or 'closed' holds the grasp
@@ -113,6 +127,10 @@ class ActorConfig:
             raise ValueError(f"command must be one of {COMMAND_RULES}, got {self.command!r}")
         if self.no_plan not in NO_PLAN_RULES:
             raise ValueError(f"no_plan must be one of {NO_PLAN_RULES}, got {self.no_plan!r}")
+        object.__setattr__(self, "restarts", tuple(self.restarts))
+        bad = [r for r in self.restarts if r not in RESTART_STARTS]
+        if bad or len(set(self.restarts)) != len(self.restarts):
+            raise ValueError(f"restarts must be distinct entries of {RESTART_STARTS}, got {self.restarts!r}")
         if self.finger not in FINGER_RULES:
             raise ValueError(f"finger must be one of {FINGER_RULES}, got {self.finger!r}")
         if self.reach is not None and not (self.reach >= 0 and math.isfinite(self.reach)):
@@ -213,6 +231,55 @@ def _warm_start(inputs: jax.Array, config: ActorConfig) -> jax.Array:
     return inputs[idx]
 
 
+def restart_guesses(x0: jax.Array, centers: jax.Array, half_sizes: jax.Array, config: ActorConfig) -> jax.Array:
+    """(K, H, 3) the first guesses of ``config.restarts`` (inputs held over the horizon, m/s²).
+
+    'escape' is −∇ of Σ_k ξ_k² along the grip's constant-velocity path (the path shifted as a
+    whole), scaled to a_max; 'brake' is −v/‖v‖ · a_max; either falls back to zero input where its
+    direction is undefined (no slack needed, or at rest)."""
+    mpc = config.mpc
+    H = mpc.horizon
+    mask = jnp.asarray(problem.axis_mask(mpc), jnp.float32)
+    x0 = jnp.where(jnp.isfinite(x0), x0, 0.0)
+    p, v = x0[:3], x0[3:] * mask
+    times = mpc.dt * jnp.arange(1, H + 1, dtype=jnp.float32)
+
+    def unit(d):
+        n = jnp.linalg.norm(d)
+        return jnp.where(n > 1e-9, d / jnp.maximum(n, 1e-9), 0.0)
+
+    guesses = []
+    for name in config.restarts:
+        if name == "zero":
+            d = jnp.zeros((3,), jnp.float32)
+        elif name == "brake":
+            d = -unit(v)
+        else:
+            def need(shift):
+                path = (p + shift)[None] + times[:, None] * v[None]
+                return jnp.sum(problem.required_slack(path, centers, half_sizes, mpc) ** 2)
+            g = jax.grad(need)(jnp.zeros((3,), jnp.float32)) * mask if mpc.num_obstacles else jnp.zeros((3,))
+            d = -unit(jnp.where(jnp.isfinite(g), g, 0.0))
+        guesses.append(jnp.broadcast_to(d * mpc.a_max, (H, 3)))
+    return jnp.stack(guesses)
+
+
+def _best_of(sol: Solution, x0, subgoal, centers, half_sizes, config: ActorConfig) -> Solution:
+    """``sol`` if feasible, else the best of it and the solves from :func:`restart_guesses`."""
+    mpc = config.mpc
+
+    def again(_):
+        guesses = restart_guesses(x0, centers, half_sizes, config)
+        more = jax.vmap(lambda w: solve(x0, subgoal, centers, half_sizes, mpc, warm_start=w))(guesses)
+        every = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), sol, more)
+        cost = jnp.where(jnp.isfinite(every.cost), every.cost, jnp.inf)
+        i = jnp.argmin(jnp.where(every.feasible, cost, jnp.inf))
+        i = jnp.where(jnp.any(every.feasible), i, jnp.argmin(cost))
+        return jax.tree.map(lambda a: a[i], every)
+
+    return jax.lax.cond(sol.feasible, lambda _: sol, again, None)
+
+
 def _plan_start(x0: jax.Array, sol: Solution, config: MPCConfig) -> jax.Array:
     v0 = sol.velocities[0] - config.dt * sol.inputs[0]  # v_0 as the solver saw it (planar: v_z = 0)
     return jnp.concatenate([x0[:3], v0])
@@ -244,6 +311,8 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
     x0 = jnp.concatenate([grip, observation[OBS_GRIP_VEL]])
     sensed = jnp.all(jnp.isfinite(x0))
     sol = solve(x0, subgoal, centers, half_sizes, mpc, warm_start=_warm_start(state.inputs, config))
+    if config.restarts:
+        sol = _best_of(sol, x0, subgoal, centers, half_sizes, config)
     feasible = sol.feasible
     since = jnp.where(feasible, 0, state.since_feasible + 1)
     positions = jnp.where(feasible, sol.positions, state.positions)
