@@ -199,11 +199,11 @@ def test_longer_stage_plan_is_played_by_time():
             assert bool(info.decelerate)
 
 
-@pytest.mark.parametrize("no_plan", ["soft", "decelerate"])
-def test_nonfinite_grip_plays_the_plan_then_holds_the_last_command(no_plan):
+@pytest.mark.parametrize("no_plan, restarts", [("soft", ()), ("decelerate", ()), ("soft", ("zero", "escape", "brake"))])
+def test_nonfinite_grip_plays_the_plan_then_holds_the_last_command(no_plan, restarts):
     """A NaN grip reading: never a jump (the soft rule once planned from the solver's stand-in
-    origin and hit the workspace bound) and never a NaN once a command was given."""
-    cfg = ActorConfig(mpc=MPC, no_plan=no_plan)
+    origin and hit the workspace bound) and never a NaN once a command was given, restarts or not."""
+    cfg = ActorConfig(mpc=MPC, no_plan=no_plan, restarts=restarts)
     half = jnp.full((2, 3), 0.03)
     far = jnp.broadcast_to(jnp.array([[1.1, 0.6, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
     goal = jnp.array([1.3, 0.85, 0.427])
