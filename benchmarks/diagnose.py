@@ -5,6 +5,9 @@
         --checkpoint runs/hgg-cpu/lifted-hgg-eta-1 --episodes 48 --seed 5     # MPC-HGG failures, collisions
     python benchmarks/diagnose.py flag-misses --task DynamicMixedObstacles --n 300
     python benchmarks/diagnose.py contacts [--mjx-check]   # touching contacts against the MJX cap
+    python benchmarks/diagnose.py restarts --task DynamicRectObstacles --checkpoint runs/rect-fast/best-s1-c26 \
+        --episodes 200 --seed 3000 [--episode 112 --steps 20 42]   # infeasible steps re-solved from other starts
+    python benchmarks/diagnose.py mpc-paths --task DynamicLiftedObstacles --episodes 100 --seed 3000
 
 ``crossing``: carry Lifted's held cube over the bar at the top of the workspace for each z limit
 (moving obstacles parked away, C MuJoCo): control steps with a bar contact.
@@ -21,6 +24,13 @@ every 10 control steps; Rect and Lifted open the fingers in 10 % of the steps): 
 condim-3 contacts (all but the finger pads') touch at once, against ``TaskSpec.max_contacts``.
 ``--mjx-check``: the same random-action MJX rollout of ``--check-task`` with the cap and without,
 and the largest difference of their observations.
+``restarts``: MPC-HGG episodes of the actor without restarts; each infeasible step's problem (start
+velocity by finite difference of the grip path) solved again from the restart guesses and from full
+input along ±x and ±y: how many of those steps each start makes feasible. ``--episode E --steps A B``
+lists steps A..B of episode E: the grip speed, the recorded slack, each start's, and IPOPT's best
+over five starts.
+``mpc-paths``: the MPC baseline without and with the default restarts: success, infeasible steps,
+and per successful / failed episode the highest grip z, the final grip and its distance to the goal.
 """
 
 from __future__ import annotations
@@ -46,7 +56,8 @@ def episodes(args):
     from mpchgg_jax import policies as P
     env = P.make_eval_env(args.task, "mpc_hgg")
     planner, _ = P.load_planner(args.checkpoint, args.task, env.spec.observation_size)
-    actor = P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides={"finger": args.finger})
+    over = {"finger": args.finger} | ({"restarts": ()} if args.no_restarts else {})
+    actor = P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides=over)
     policy = P.make_policy("mpc_hgg", env.spec, planner=planner, actor_config=actor)
     rec = P.make_episode_runner(env, policy, args.episodes)(jax.random.key(args.seed))
     coll, succ = np.asarray(rec.collision), np.asarray(rec.success).any(1)
@@ -66,8 +77,9 @@ def episodes(args):
         k = int(np.argmin(clearance))
         counts[(env.spec.obstacles[k].name, r["branch"])] += 1
         if args.verbose:
-            print(f"  ep {e} step {t}: {env.spec.obstacles[k].name}, {r['branch']}, grip z {grip[e, t, 2]:.3f}, "
-                  f"object z {obj[e, t, 2]:.3f}")
+            print(f"  ep {e} step {t}: {env.spec.obstacles[k].name}, {r['branch']}, after {r['infeasible_for']} "
+                  f"infeasible solves, grip {r['grip_speed']:.2f} m/s, obstacle {r['obstacle_speed']:.2f} m/s, "
+                  f"grip z {grip[e, t, 2]:.3f}, object z {obj[e, t, 2]:.3f}")
     print(f"collision events by (nearest obstacle, branch): {dict(counts)} ({len(rows)} events)")
     for e in np.nonzero(~succ)[0][:args.show_failures]:
         print(f"  failed ep {e}: goal {np.round(np.asarray(rec.goal)[e], 3)}, final grip {np.round(grip[e, -1], 3)}, "
@@ -158,6 +170,81 @@ def contacts(args):
               f"observation entry {diff.max():.2e}")
 
 
+def _guesses(x0, centers, half, actor):
+    """{name: (H, 3) first guess}: the restart guesses and full input along ±x, ±y."""
+    import jax.numpy as jnp
+    from mpchgg_jax.mpc.actor import RESTART_STARTS, restart_guesses
+    H, a = actor.mpc.horizon, actor.mpc.a_max
+    g = restart_guesses(x0, centers, half, actor.replace(restarts=RESTART_STARTS))
+    out = dict(zip(RESTART_STARTS, g))
+    for name, d in (("+x", (1, 0, 0)), ("-x", (-1, 0, 0)), ("+y", (0, 1, 0)), ("-y", (0, -1, 0))):
+        out[name] = jnp.broadcast_to(a * jnp.asarray(d, jnp.float32), (H, 3))
+    return out
+
+
+def restarts(args):
+    import jax.numpy as jnp
+    from mpchgg_jax import policies as P
+    from mpchgg_jax.mpc import solve
+    env = P.make_eval_env(args.task, "mpc_hgg")
+    planner, _ = P.load_planner(args.checkpoint, args.task, env.spec.observation_size)
+    actor = P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides={"restarts": ()})
+    rec = P.make_episode_runner(env, P.make_policy("mpc_hgg", env.spec, planner=planner, actor_config=actor),
+                                args.episodes)(jax.random.key(args.seed))
+    cfg, dt = actor.mpc, env.spec.control_dt
+    half = jnp.asarray([o.half_size for o in env.spec.obstacles], jnp.float32)
+    grip, sub, pred = np.asarray(rec.grip), np.asarray(rec.subgoal), np.asarray(rec.predicted)
+    slack = jax.jit(lambda x, g, c, w: solve(x, g, c, half, cfg, warm_start=w).max_slack)
+
+    def problem(e, t):
+        x0 = jnp.asarray(np.concatenate([grip[e, t], (grip[e, t] - grip[e, t - 1]) / dt]), jnp.float32)
+        return x0, jnp.asarray(sub[e, t]), jnp.asarray(pred[e, t])
+
+    steps = [(e, t) for e, t in np.argwhere(~np.asarray(rec.feasible)) if t > 0]
+    made = Counter()
+    for e, t in steps:
+        x0, g, c = problem(e, t)
+        ok = {k: float(slack(x0, g, c, w)) <= cfg.slack_tol for k, w in _guesses(x0, c, half, actor).items()}
+        made.update(k for k, v in ok.items() if v)
+        made["escape or brake"] += ok["escape"] or ok["brake"]
+    print(f"{args.task}, {args.episodes} episodes (seed {args.seed}): {len(steps)} infeasible steps; made feasible "
+          f"by a solve from: " + ", ".join(f"{k} {made[k] / max(len(steps), 1):.0%}"
+                                           for k in ("zero", "escape", "brake", "+x", "-x", "+y", "-y", "escape or brake")))
+    if args.episode is None:
+        return
+    from mpchgg_jax.mpc.ipopt_reference import IpoptReference
+    ref = IpoptReference(cfg)
+    for t in range(max(args.steps[0], 1), args.steps[1] + 1):
+        x0, g, c = problem(args.episode, t)
+        guesses = _guesses(x0, c, half, actor)
+        ours = {k: float(slack(x0, g, c, w)) for k, w in guesses.items()}
+        ip = min(float(ref.solve(np.asarray(x0), np.asarray(g), np.asarray(c), np.asarray(half),
+                                 warm_start=np.asarray(guesses[k]) * 0.5).slack.max())
+                 for k in ("zero", "+x", "-x", "+y", "-y"))
+        state = "feasible  " if rec.feasible[args.episode, t] else "infeasible"
+        print(f"  step {t:3d} {state} grip speed {float(jnp.linalg.norm(x0[3:])):.2f} m/s, recorded slack "
+              f"{float(rec.max_slack[args.episode, t]):.4f}; from "
+              + " ".join(f"{k} {v:.4f}" for k, v in ours.items()) + f"; IPOPT best of 5 starts {ip:.4f}")
+
+
+def mpc_paths(args):
+    from mpchgg_jax import policies as P
+    env = P.make_eval_env(args.task, "mpc")
+    for r in (("restarts", None), ("no restarts", ())):
+        over = {} if r[1] is None else {"restarts": r[1]}
+        actor = P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides=over)
+        rec = P.make_episode_runner(env, P.make_policy("mpc", env.spec, actor_config=actor),
+                                    args.episodes)(jax.random.key(args.seed))
+        won, grip, goal = np.asarray(rec.success).any(1), np.asarray(rec.grip), np.asarray(rec.goal)
+        print(f"{args.task} MPC, {r[0]} {actor.restarts}: success {won.mean():.2f}, infeasible steps "
+              f"{1 - np.asarray(rec.feasible).mean():.0%}")
+        for name, m in (("successful", won), ("failed", ~won)):
+            if m.any():
+                print(f"  {name} episodes: highest grip z median {np.median(grip[m, :, 2].max(1)):.3f} m, final grip "
+                      f"median {np.round(np.median(grip[m, -1], 0), 3)}, final distance to the goal median "
+                      f"{np.median(np.linalg.norm(grip[m, -1] - goal[m], axis=-1)):.3f} m")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -172,6 +259,7 @@ def main():
     e.add_argument("--verbose", action="store_true", help="one line per collision event")
     e.add_argument("--finger", choices=["planner", "closed"], default="closed",
                    help="MPC-HGG finger rule (planner: the paper's; closed: the evaluation default)")
+    e.add_argument("--no-restarts", action="store_true", help="the actor without restarts (Algorithm 2's single solve)")
     f = sub.add_parser("flag-misses")
     f.add_argument("--task", default="DynamicMixedObstacles")
     f.add_argument("--n", type=int, default=300)
@@ -186,8 +274,20 @@ def main():
     k.add_argument("--check-task", default="DynamicRectObstacles")
     k.add_argument("--check-envs", type=int, default=16)
     k.add_argument("--check-steps", type=int, default=25)
+    r = sub.add_parser("restarts")
+    r.add_argument("--task", default="DynamicRectObstacles")
+    r.add_argument("--checkpoint", required=True)
+    r.add_argument("--episodes", type=int, default=200)
+    r.add_argument("--seed", type=int, default=3000)
+    r.add_argument("--episode", type=int, default=None, help="list the steps of this episode")
+    r.add_argument("--steps", type=int, nargs=2, default=[20, 42], metavar=("FIRST", "LAST"))
+    m = sub.add_parser("mpc-paths")
+    m.add_argument("--task", default="DynamicLiftedObstacles")
+    m.add_argument("--episodes", type=int, default=100)
+    m.add_argument("--seed", type=int, default=3000)
     args = ap.parse_args()
-    {"crossing": crossing, "episodes": episodes, "flag-misses": flag_misses, "contacts": contacts}[args.what](args)
+    {"crossing": crossing, "episodes": episodes, "flag-misses": flag_misses, "contacts": contacts,
+     "restarts": restarts, "mpc-paths": mpc_paths}[args.what](args)
 
 
 if __name__ == "__main__":

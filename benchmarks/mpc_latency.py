@@ -145,6 +145,7 @@ def main():
            .at[20:23].set(jnp.array([0.0, -0.4, 0.0])))
     goal = jnp.asarray(spec.goal_center)
     rl = jnp.array([0.0, -1.0, 0.0, 0.0])
+    t0 = jnp.float32(0.5)
 
     # The default actor checks a stored plan before replaying it (fallback_check); the same step
     # without the check (Algorithm 2's replay) is timed beside it, so the check's cost is the gap.
@@ -154,7 +155,7 @@ def main():
     if actor.restarts:
         # The restarts run only when the warm-started solve is infeasible: time that case too (the
         # grip inside obstacle 0), with and without them, so their cost on such a step is the gap.
-        inside = obs.at[0:3].set(prediction.true_motion(params, jnp.float32(0.5), actor.mpc)[0, 0])
+        inside = obs.at[0:3].set(prediction.true_motion(params, t0, actor.mpc)[0, 0])
         variants += [("actor_step_infeasible", actor, inside),
                      ("actor_step_infeasible_no_restarts", dataclasses.replace(actor, restarts=()), inside)]
     for what, cfg, o in variants:
@@ -164,7 +165,6 @@ def main():
             return step(state, obs, goal, rl, centers, params.half_size, cfg)
 
         st = init_state(cfg)
-        t0 = jnp.float32(0.5)
         comp = _compile_s(actor_step, (st, o, t0))
         # A state holding a plan, as after a feasible step: the fallback path has something to check.
         st = actor_step(st, obs, t0)[1]

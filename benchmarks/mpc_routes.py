@@ -28,6 +28,7 @@ from mpchgg_jax.mpc import MPCConfig, solve
 from mpchgg_jax.mpc.linsolve import METHODS, spd_solve
 from mpchgg_jax.mpc.scenarios import random_scenarios
 
+
 def _spd_rel_diff(route: str, n: int, batch: int) -> float:
     r = np.random.default_rng(0)
     m = r.normal(size=(batch, 2, n, n))
