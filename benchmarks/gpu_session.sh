@@ -25,7 +25,9 @@
 #         reproduce:<task>[:S[:train.py flags, comma-separated]] (HGG planner, gpu-fast preset, eta -4, MJX;
 #           archive copied to $OUT; ETAS="-1" in the environment picks the planners' η, SEED=1 the seed),
 #         study:<tasks, comma-separated>[:S] (reproduce.py's whole study, both η, resumable across calls
-#           through runs/study: unpack study.tar.gz into runs/ and carry runs/study),
+#           through runs/study: unpack study.tar.gz into runs/ and carry runs/study; STUDY=<name>
+#           uses runs/<name> and <name>.tar.gz instead, e.g. STUDY=study-s1 SEED=1 for a second seed,
+#           whose planners would otherwise count as trained already),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
 # A stage past its limit is killed and the next one runs; the log says which. Several invocations in
@@ -115,11 +117,13 @@ print('PALLAS_OK')"
       # The whole study (reproduce.py, both η by default) across calls: carry runs/study from the last
       # call's study.tar.gz (unpacked into runs/); finished planners and evaluations are skipped.
       # Checkpoints are left out of the archive (~60 MB each), so a planner cut off at the limit
-      # starts again in the next call: give each call only the tasks that fit.
+      # starts again in the next call: give each call only the tasks that fit. Measured (H200,
+      # thirteenth session): Square, Mixed, Rect 321-384 s per call with both η; Lifted ~280 s per η,
+      # so split it: ETAS="-4" first (the first η evaluates the MPC baseline too), then ETAS="-4 -1".
       IFS=: read -r _ tasks limit <<<"$spec"
       run_stage "$spec" "${limit:-540}" python3 experiments/reproduce.py --tasks ${tasks//,/ } --preset gpu-fast \
-        --physics mjx --etas ${ETAS:--4 -1} --seed "${SEED:-0}" --out runs/study
-      tar czf "$OUT/study.tar.gz" --exclude=checkpoints -C runs study 2>>"$LOG" ;;
+        --physics mjx --etas ${ETAS:--4 -1} --seed "${SEED:-0}" --out "runs/${STUDY:-study}"
+      tar czf "$OUT/${STUDY:-study}.tar.gz" --exclude=checkpoints -C runs "${STUDY:-study}" 2>>"$LOG" ;;
     train)
       IFS=: read -r _ task limit flags <<<"$spec"
       n=$((n + 1))

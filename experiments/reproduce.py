@@ -12,7 +12,9 @@ reward η (default −4 and −1) it trains a planner with the ``--preset`` sche
 checkpoint by test success, SPEC §7), then evaluates into ``out/eval/<task>/eta<η>``: all methods
 for the first η, the planner methods (hgg, mpc_hgg) for the others (MPC alone has no planner).
 Everything is resumable per task: a finished training (``final_policy/``) or evaluation
-(``results.json``) is skipped, an interrupted training is resumed from its checkpoint. At the end
+(``results.json``) is skipped, an interrupted training is resumed from its checkpoint. One made with
+other settings (another --seed, schedule or evaluation protocol) stops the study before any work,
+naming the differences: pass another ``--out`` for another study. At the end
 the results of every task are merged into ``out/report`` (table next to the paper, bar charts,
 Fig.-7-like pictures, wall-clock per task) and packed into ``out/reproduce.tar.gz``.
 """
@@ -179,10 +181,73 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
     return thread
 
 
+# Keys of a planner's saved args.json that may differ from this study's without changing the planner.
+_IGNORED_KEYS = {"out", "run_name", "resume", "progress"}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_existing_planner(name: str, run_dir: Path, wanted) -> None:
+    """A planner already in the study folder (finished, to be skipped, or interrupted, to be resumed)
+    must have been started with the settings this study would train it with, or the study would
+    silently report another planner (say, another --seed) under these settings. Raises SystemExit
+    naming each difference; an interrupted run may differ in its cycle count (a resume extends it)."""
+    saved_file = run_dir / "args.json"
+    if not saved_file.is_file():
+        return
+    try:
+        saved = _flat(json.loads(saved_file.read_text()))
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"error: planner {name}: cannot read {saved_file} ({e}); move the folder away or "
+                         "pass another --out") from None
+    now = _flat(json.loads(json.dumps(dataclasses.asdict(wanted), default=str)))
+    ignored = _IGNORED_KEYS | ({"train.num_cycles"} if not (run_dir / "final_policy" / "policy.json").is_file()
+                               else set())
+    diffs = [f"{k}: {saved.get(k, '(unset)')!r} there, {now.get(k, '(unset)')!r} here"
+             for k in sorted(set(saved) | set(now)) if k not in ignored and saved.get(k) != now.get(k)]
+    if diffs:
+        raise SystemExit(f"error: planner {name} in {run_dir} was trained with other settings than this study's "
+                         f"({'; '.join(diffs)}); pass another --out, or the same settings as before")
+
+
+def check_existing_evaluation(name: str, eval_dir: Path, wanted) -> None:
+    """An evaluation already in the study folder (to be skipped) must have run this study's protocol
+    (episodes, runs, seed, clock, physics, methods, predictors, tolerances); raises SystemExit naming
+    each difference. The actor's settings are not compared: the table names them on every row."""
+    path = eval_dir / "results.json"
+    if not path.is_file():
+        return
+    try:
+        done = json.loads(path.read_text())
+        meta = done["meta"]
+        there = {"episodes": meta["episodes"], "runs": meta["runs"], "seed": meta["seed"],
+                 "clock_s": meta["clock_s"], "physics": meta["physics"], "methods": sorted(meta["methods"]),
+                 "predictors": sorted(meta["predictors"]), "tolerances": list(done["tolerances"])}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"error: planner {name}: cannot read {path} ({type(e).__name__}: {e}); move it away "
+                         "or pass another --out") from None
+    here = {"episodes": wanted.episodes, "runs": wanted.runs, "seed": wanted.seed, "clock_s": wanted.clock_s,
+            "physics": wanted.physics, "methods": sorted(wanted.methods), "predictors": sorted(wanted.predictor),
+            "tolerances": list(wanted.tolerances)}
+    diffs = [f"{k}: {there[k]!r} there, {here[k]!r} here" for k in here if there[k] != here[k]]
+    if diffs:
+        raise SystemExit(f"error: the evaluation of planner {name} in {eval_dir} ran another protocol than this "
+                         f"study's ({'; '.join(diffs)}); pass another --out, or the same settings as before")
+
+
 def check_settings(args: Args, tasks: list[str]) -> None:
     """Parse train.py's and evaluate.py's arguments of every (task, η), as the study will pass them,
     before the first training: a bad η, --train-args or evaluation setting then fails at once
-    instead of after hours of training. Raises SystemExit naming the planner."""
+    instead of after hours of training; so does a planner or evaluation already in ``--out`` that
+    was made with other settings (it would be skipped). Raises SystemExit naming the planner."""
     for task in tasks:
         for i, eta in enumerate(args.etas):
             name, train_argv = _train_argv(args, task, eta)
@@ -192,13 +257,17 @@ def check_settings(args: Args, tasks: list[str]) -> None:
                 if not argv:
                     continue
                 try:
-                    parse(argv)
+                    parsed = parse(argv)
                 except SystemExit as e:
                     if isinstance(e.code, str):  # one line of ours
                         raise SystemExit(f"error: planner {name}: {e.code.removeprefix('error: ')}") from None
                     # tyro has printed its box, which names reproduce.py's --help: say where it came from
                     print(f"[reproduce] in {tool}'s arguments of planner {name}: {shlex.join(argv)}", file=sys.stderr)
                     raise
+                if tool == "train.py":
+                    check_existing_planner(name, args.out / "train" / name, parsed)
+                else:
+                    check_existing_evaluation(name, _eval_dir(args, task, eta), parsed)
 
 
 def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> tuple[Path, float]:
@@ -252,8 +321,8 @@ def main(argv: list[str] | None = None) -> Path:
             d = args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
             if (d / "results.json").is_file():
                 results.append(R.load_results(d / "results.json"))
-                figures += [p for p in sorted(d.glob("episode_*.png"))
-                            if eta == args.etas[0]]
+                # every planner's episode picture, named with its η (evaluate.py names it by task only)
+                figures += [(p, f"{p.stem}_{_eta_tag(eta)}{p.suffix}") for p in sorted(d.glob("episode_*.png"))]
     merged = R.merge_results(results)
     merged["meta"].update({"study": dataclasses.asdict(args) | {"out": str(args.out)}, "wall_clock": walls})
     diffs = R.paper_differences(merged)
@@ -266,8 +335,8 @@ def main(argv: list[str] | None = None) -> Path:
     report_dir = args.out / "report"
     # Episode pictures come from the per-task evaluation folders (records are not kept in JSON).
     named = []
-    for f in figures:
-        dst = report_dir / f.name
+    for f, name in figures:
+        dst = report_dir / name
         report_dir.mkdir(parents=True, exist_ok=True)
         dst.write_bytes(f.read_bytes())
         named.append(dst)

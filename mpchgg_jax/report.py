@@ -113,6 +113,12 @@ def _sort_key(e: dict):
     return (t, e["task"], e.get("variant", ""), m, p)
 
 
+def _planner_label(e: dict) -> str:
+    """The planner column of an entry: its variant, except for MPC alone, which has no planner (the
+    study evaluates it once, beside the first η's planner, and keeps that variant in the JSON)."""
+    return "—" if e["method"] == "mpc" else (e.get("variant") or "—")
+
+
 def actor_label(actor: dict | None) -> str:
     """Short label of an entry's MPC actor settings (``policies.actor_summary``), e.g. 'servo, soft, N=8×20 ms'."""
     if not actor:
@@ -143,7 +149,7 @@ def markdown_table(results: dict) -> str:
         if bad:
             nonfinite.append(f"{e['task']} {method} ({predictor}, planner {e.get('variant') or '—'}): "
                              f"{_num(m['nonfinite_actions']):.0f} per run")
-        row = [e["task"], method + (" ⚠" if bad else ""), predictor, e.get("variant") or "—"]
+        row = [e["task"], method + (" ⚠" if bad else ""), predictor, _planner_label(e)]
         row += [_pm(m.get(f"success@{n}", float("nan")), s.get(f"success@{n}", float("nan"))) for n in tol]
         row.append(" / ".join(f"{v:.2f}" for v in paper) if paper else "—")
         if paper and "success@0" in m and math.isfinite(m["success@0"]):
@@ -221,7 +227,7 @@ def paper_differences(results: dict, threshold: float = 0.1) -> list[str]:
             v = e["mean"].get(f"success@{n}", float("nan"))
             if int(n) < len(paper) and math.isfinite(v) and abs(v - paper[int(n)]) > threshold:
                 out.append(f"{e['task']} {METHOD_NAMES.get(e['method'], e['method'])}"
-                           f"{' (' + e['variant'] + ')' if e.get('variant') else ''} N={n}: "
+                           f"{' (' + _planner_label(e) + ')' if _planner_label(e) != '—' else ''} N={n}: "
                            f"{v:.2f} vs paper {paper[int(n)]:.2f} ({v - paper[int(n)]:+.2f})")
     return out
 

@@ -4,6 +4,7 @@ a CLI with the expensive step replaced by a function that fails the test if it i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -108,6 +109,53 @@ def test_reproduce_checks_everything_before_training(tmp_path, monkeypatch, caps
     assert e.value.code != 0
     assert words in str(e.value.code) + capsys.readouterr().err
     assert not (tmp_path / "study").exists()
+
+
+def _saved_planner(study: Path, args, eta: float, finished: bool) -> Path:
+    """A planner folder as train.py leaves it: args.json (and final_policy/ when it finished)."""
+    name, argv = reproduce_cli._train_argv(args, TASK, eta)
+    run = study / "train" / name
+    run.mkdir(parents=True)
+    (run / "args.json").write_text(json.dumps(dataclasses.asdict(train_cli.parse_args(argv)), default=str))
+    if finished:
+        (run / "final_policy").mkdir()
+        (run / "final_policy" / "policy.json").write_text("{}")
+    return run
+
+
+def test_reproduce_refuses_a_planner_or_evaluation_made_with_other_settings(tmp_path, monkeypatch):
+    """A study folder's planners are skipped or resumed: one trained with another seed, or an
+    evaluation of another protocol, stops the study before any work, naming the difference; the
+    same settings pass, and an interrupted planner may be resumed with more cycles."""
+    monkeypatch.setattr(reproduce_cli, "train_task", _never("training"))
+    monkeypatch.setattr(reproduce_cli, "start_precompile", _never("the background compile"))
+    study = tmp_path / "study"
+    base = ["--tasks", TASK, "--preset", "cpu", "--predictor", "true", "--etas", "-4", "--out", str(study)]
+    _saved_planner(study, reproduce_cli.Args(tasks=(TASK,), preset="cpu", etas=(-4.0,), out=study), -4.0, True)
+    with pytest.raises(SystemExit, match=r"seed: 0 there, 3 here"):
+        reproduce_cli.main(base + ["--seed", "3"])
+    with pytest.raises(SystemExit, match=r"num_cycles"):  # a finished planner is not extended silently
+        reproduce_cli.main(base + ["--train-args=--num-cycles 7"])
+    args = reproduce_cli.Args(tasks=(TASK,), preset="cpu", etas=(-4.0,), predictor=("true",), out=study)
+    reproduce_cli.check_settings(args, [TASK])  # the same settings: nothing to say
+    # an interrupted planner (no final_policy) resumes with a longer schedule
+    other = tmp_path / "other"
+    _saved_planner(other, reproduce_cli.Args(tasks=(TASK,), preset="cpu", etas=(-4.0,), out=other), -4.0, False)
+    reproduce_cli.check_settings(dataclasses.replace(args, out=other, train_args="--num-cycles 7"), [TASK])
+    # an evaluation of another protocol
+    eval_dir = reproduce_cli._eval_dir(args, TASK, -4.0)
+    eval_dir.mkdir(parents=True)
+    meta = {"episodes": 50, "runs": args.runs, "seed": 0, "clock_s": args.clock_s, "physics": args.physics,
+            "methods": list(args.methods), "predictors": ["true"]}
+    (eval_dir / "results.json").write_text(json.dumps({"meta": meta, "tolerances": list(args.tolerances)}))
+    with pytest.raises(SystemExit, match=r"episodes: 50 there, 200 here"):
+        reproduce_cli.check_settings(args, [TASK])
+    (eval_dir / "results.json").write_text(json.dumps({"meta": meta | {"episodes": 200},
+                                                       "tolerances": list(args.tolerances)}))
+    reproduce_cli.check_settings(args, [TASK])
+    (eval_dir / "results.json").write_text("{")
+    with pytest.raises(SystemExit, match="cannot read"):
+        reproduce_cli.check_settings(args, [TASK])
 
 
 def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path):

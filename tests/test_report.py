@@ -87,6 +87,11 @@ def test_table_next_to_the_paper_and_mean_std(tmp_path):
     merged = R.merge_results([results, R.make_results([R.make_entry("DynamicSquareObstacles", "mpc", "true",
                                                                     [_summary(0.7)])])])
     assert len(merged["entries"]) == 3
+    # MPC alone has no planner: the study files it beside the first η's, but the table says so
+    mpc = R.make_entry("DynamicSquareObstacles", "mpc", "true", [_summary(0.5)], variant="eta=-4")
+    mrow = next(line for line in R.markdown_table(R.make_results([mpc, e])).splitlines() if "| MPC |" in line)
+    assert mrow.split(" | ")[3] == "—" and "eta=-4" not in mrow
+    assert R.paper_differences(R.make_results([mpc]))[0].startswith("DynamicSquareObstacles MPC N=0:")
 
 
 def test_aggregate_and_record_summary():
@@ -121,6 +126,9 @@ def test_reproduce_smoke(tmp_path):
     assert {(e["method"], e["variant"]) for e in data["entries"]} == {
         ("hgg", "eta=-4"), ("mpc", "eta=-4"), ("mpc_hgg", "eta=-4"), ("hgg", "eta=-1"), ("mpc_hgg", "eta=-1")}
     assert (tmp_path / "reproduce.tar.gz").is_file()
+    # every planner's episode picture, told apart by its η
+    assert {p.name for p in report.glob("episode_*.png")} == {
+        f"episode_{TASK.replace(':', '-')}_eta{eta}.png" for eta in ("-4", "-1")}
     before = (report / "results.json").stat().st_mtime_ns
     reproduce.main(argv)
     assert json.loads((report / "results.json").read_text())["entries"] == data["entries"]
