@@ -78,9 +78,11 @@ ablation (benchmarks/RESULTS.md):
   other starts found a clear plan: the sub-goal had pulled the warm start into a local minimum
   inside the keep-out. MPC-HGG on Rect went from 0.982–0.993 to 0.997–1.000 on three planners,
   and stayed at 0.997–1.000 on the other tasks. The MPC baseline on Mixed drops from 0.61 to 0.49
-  (more time-outs, no collisions either way) and on Lifted rises from 0.01 to 0.37. Under
-  ``vmap`` every step pays for the two extra solves (CPU evaluation about 3× slower, H100 about
-  1.1×); a single unbatched step pays only when its warm solve is infeasible."""
+  (more time-outs, no collisions either way) and on Lifted rises from 0.01 to 0.37. Only
+  infeasible steps pay for the two extra solves, under ``vmap`` too (the infeasible lanes are
+  gathered and solved apart, ``ActorConfig.restart_lanes``): a CPU evaluation of 400 episodes took
+  1.05× the time without restarts on Square and 3.7× on Lifted (53 % infeasible steps), where
+  solving them on every lane took 2.2× and 4.2×."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the

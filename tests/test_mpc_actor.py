@@ -338,6 +338,10 @@ def test_checked_fallback_replays_only_a_stored_plan_that_is_still_clear():
 
 def test_restart_settings_are_checked():
     assert ActorConfig(mpc=MPC, restarts=["zero", "brake"]).restarts == ("zero", "brake")
+    assert ActorConfig(mpc=MPC, restart_lanes=np.int64(3)).restart_lanes == 3
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="restart_lanes"):
+            ActorConfig(mpc=MPC, restart_lanes=bad)
     with pytest.raises(ValueError, match="restarts"):
         ActorConfig(mpc=MPC, restarts=("zero", "sideways"))
     with pytest.raises(ValueError, match="restarts"):
@@ -412,3 +416,50 @@ def test_restarts_keep_the_best_of_the_solves():
           f"pick agrees with the candidates solved apart in {int(agree.sum())}")
     assert agree.mean() >= 0.95
     assert rescued >= max(1, 0.15 * (~b_feas).sum())
+
+
+def test_batched_restarts_solve_the_infeasible_lanes_apart():
+    """Under vmap the restarts run on the infeasible lanes only, a chunk at a time: the plans are
+    those of restarting every lane and keeping the warm solve where it was feasible (the select a
+    cond becomes under vmap), whatever the chunk width and under nested vmap; the chunk width
+    defaults to the batch on an accelerator and to an eighth of it on the CPU."""
+    from mpchgg_jax.mpc import solve
+    from mpchgg_jax.mpc.actor import _restarted, _warm_start, restart_chunk
+    from mpchgg_jax.mpc.scenarios import random_scenarios
+
+    spec = get_task("DynamicRectObstacles")
+    mpc = MPCConfig.from_task(spec, dt=0.02, outer_iterations=2, inner_iterations=3)
+    cfg = ActorConfig(mpc=mpc, restarts=("escape", "brake"))
+    n = 48
+    sc = random_scenarios(jax.random.key(3), spec, mpc, n)
+    warm = jax.random.uniform(jax.random.key(4), (n, mpc.horizon, 3), minval=-mpc.a_max, maxval=mpc.a_max)
+    obs = jnp.zeros((n, spec.observation_size)).at[:, 0:3].set(sc.x0[:, :3]).at[:, 20:23].set(sc.x0[:, 3:])
+    args = (obs, sc.subgoal, sc.centers, sc.half_sizes, warm)
+
+    def one(config):
+        def f(o, g, c, h, w):
+            return step_to_subgoal(init_state(config).replace(inputs=w), o, g, jnp.float32(0.0), c, h,
+                                   config)[2].solution
+        return f
+
+    def every_lane(o, g, c, h, w):  # restarts solved on every lane, the warm solve kept where feasible
+        x0 = jnp.concatenate([o[0:3], o[20:23]])
+        sol = solve(x0, g, c, h, mpc, warm_start=_warm_start(w, cfg))
+        again = _restarted(sol, x0, g, c, h, cfg)
+        return jax.tree.map(lambda a, b: jnp.where(sol.feasible, a, b), sol, again), sol.feasible
+
+    want, warm_feasible = jax.jit(jax.vmap(every_lane))(*args)
+    assert 3 <= (~np.asarray(warm_feasible)).sum() < n  # some lanes restart, not all
+    nested = jax.jit(lambda *a: jax.vmap(jax.vmap(one(cfg.replace(restart_lanes=5))))(
+        *[x.reshape(4, n // 4, *x.shape[1:]) for x in a]))
+    for name, got in [("default", jax.jit(jax.vmap(one(cfg)))(*args)),
+                      ("one lane a pass", jax.jit(jax.vmap(one(cfg.replace(restart_lanes=1))))(*args)),
+                      ("nested", jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), nested(*args)))]:
+        np.testing.assert_array_equal(np.asarray(got.feasible), np.asarray(want.feasible), err_msg=name)
+        np.testing.assert_allclose(np.asarray(got.cost), np.asarray(want.cost), rtol=1e-2, err_msg=name)
+        # Another program's rounding (fusion; a one-lane pass compiles like unbatched code) moves the
+        # inputs by ~2e-3 m/s² of a_max = 30, and can tip a rounding-sensitive line search on a lane.
+        off = np.abs(np.asarray(got.inputs) - np.asarray(want.inputs)).max(axis=(1, 2)) > 0.05
+        assert off.sum() <= 2, (name, np.flatnonzero(off))
+    assert restart_chunk(4096, cfg, "gpu") == 4096 and restart_chunk(4096, cfg, "cpu") == 512
+    assert restart_chunk(5, cfg, "cpu") == 1 and restart_chunk(9, cfg.replace(restart_lanes=50), "cpu") == 9

@@ -105,8 +105,11 @@ class ActorConfig:
     """Track the final goal itself within this distance, m; None: N·Ts·v_max (Algorithm 2 line 9)."""
     restarts: tuple[Literal["zero", "escape", "brake"], ...] = ()
     """Infeasible warm-started solve: solve again from each of these first guesses and keep the best
-    plan (feasible first, then the lowest cost); () (Algorithm 2): no second solve. Under ``vmap``
-    every step pays for them (the branch becomes a select); unbatched, only infeasible steps do."""
+    plan (feasible first, then the lowest cost); () (Algorithm 2): no second solve. Only infeasible
+    steps pay for them, under ``vmap`` too (the infeasible lanes are solved apart, see ``restart_lanes``)."""
+    restart_lanes: int | None = None
+    """Under ``vmap``: how many infeasible lanes the restarts solve per pass (as many passes run as
+    the infeasible lanes need); None: the whole batch on an accelerator, an eighth of it on the CPU."""
     finger: Literal["planner", "closed"] = "planner"
     """The finger command of the env action: 'planner' passes the given one (a_RL[3] in MPC-HGG:
     "we still need RL action to control the gripper", paper §IV-D) or 'closed' holds the grasp
@@ -131,6 +134,12 @@ class ActorConfig:
         bad = [r for r in self.restarts if r not in RESTART_STARTS]
         if bad or len(set(self.restarts)) != len(self.restarts):
             raise ValueError(f"restarts must be distinct entries of {RESTART_STARTS}, got {self.restarts!r}")
+        if self.restart_lanes is not None and not (isinstance(self.restart_lanes, (int, np.integer))
+                                                   and not isinstance(self.restart_lanes, bool)
+                                                   and self.restart_lanes >= 1):
+            raise ValueError(f"restart_lanes must be None or an integer >= 1, got {self.restart_lanes!r}")
+        if self.restart_lanes is not None:
+            object.__setattr__(self, "restart_lanes", int(self.restart_lanes))
         if self.finger not in FINGER_RULES:
             raise ValueError(f"finger must be one of {FINGER_RULES}, got {self.finger!r}")
         if self.reach is not None and not (self.reach >= 0 and math.isfinite(self.reach)):
@@ -264,20 +273,70 @@ def restart_guesses(x0: jax.Array, centers: jax.Array, half_sizes: jax.Array, co
     return jnp.stack(guesses)
 
 
-def _best_of(sol: Solution, x0, subgoal, centers, half_sizes, config: ActorConfig) -> Solution:
-    """``sol`` if feasible, else the best of it and the solves from :func:`restart_guesses`."""
+def _restarted(sol: Solution, x0, subgoal, centers, half_sizes, config: ActorConfig) -> Solution:
+    """The best of ``sol`` and the solves from :func:`restart_guesses` (one problem, unconditionally)."""
     mpc = config.mpc
+    guesses = restart_guesses(x0, centers, half_sizes, config)
+    more = jax.vmap(lambda w: solve(x0, subgoal, centers, half_sizes, mpc, warm_start=w))(guesses)
+    every = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), sol, more)
+    cost = jnp.where(jnp.isfinite(every.cost), every.cost, jnp.inf)
+    i = jnp.argmin(jnp.where(every.feasible, cost, jnp.inf))
+    i = jnp.where(jnp.any(every.feasible), i, jnp.argmin(cost))
+    return jax.tree.map(lambda a: a[i], every)
 
-    def again(_):
-        guesses = restart_guesses(x0, centers, half_sizes, config)
-        more = jax.vmap(lambda w: solve(x0, subgoal, centers, half_sizes, mpc, warm_start=w))(guesses)
-        every = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), sol, more)
-        cost = jnp.where(jnp.isfinite(every.cost), every.cost, jnp.inf)
-        i = jnp.argmin(jnp.where(every.feasible, cost, jnp.inf))
-        i = jnp.where(jnp.any(every.feasible), i, jnp.argmin(cost))
-        return jax.tree.map(lambda a: a[i], every)
 
-    return jax.lax.cond(sol.feasible, lambda _: sol, again, None)
+def restart_chunk(batch: int, config: ActorConfig, backend: str | None = None) -> int:
+    """Lanes per pass of the batched restarts (see :func:`_best_of`): ``config.restart_lanes``, or
+    by default the whole batch on an accelerator (one pass costs about one solve there, whatever
+    its width) and an eighth of it on the CPU (whose cost grows with the lanes solved)."""
+    if config.restart_lanes is not None:
+        return max(1, min(batch, config.restart_lanes))
+    backend = jax.default_backend() if backend is None else backend
+    return batch if backend != "cpu" else max(1, -(-batch // 8))
+
+
+def _best_of(sol: Solution, x0, subgoal, centers, half_sizes, config: ActorConfig) -> Solution:
+    """``sol`` if feasible, else the best of it and the solves from :func:`restart_guesses`.
+
+    Unbatched this is a ``lax.cond``. Under ``vmap`` a cond turns into a select, which would solve
+    the restarts on every lane, so a batching rule takes over: the infeasible lanes are gathered,
+    ``restart_chunk`` at a time, in a ``while_loop`` that runs as many passes as they need, and their
+    picks are scattered back. Every infeasible lane gets its restarts, however many there are, so a
+    lane's result does not depend on the other lanes (up to float rounding of the batch width), and
+    a batch with no infeasible lane pays for none."""
+
+    @jax.custom_batching.custom_vmap
+    def pick(sol, x0, subgoal, centers, half_sizes):
+        return jax.lax.cond(sol.feasible, lambda: sol,
+                            lambda: _restarted(sol, x0, subgoal, centers, half_sizes, config))
+
+    @pick.def_vmap
+    def pick_batched(axis_size, in_batched, sol, x0, subgoal, centers, half_sizes):
+        args = (sol, x0, subgoal, centers, half_sizes)
+        args = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a))),
+                            args, tuple(in_batched))
+        sol = args[0]
+        k = restart_chunk(axis_size, config)
+        need = ~sol.feasible
+        count = jnp.sum(need.astype(jnp.int32))
+        order = jnp.argsort(~need, stable=True).astype(jnp.int32)  # infeasible lanes first
+        passes = -(-axis_size // k)
+        order = jnp.concatenate([order, jnp.zeros((passes * k - axis_size,), jnp.int32)])
+
+        def body(carry):
+            i, out = carry
+            slot = i * k + jnp.arange(k, dtype=jnp.int32)
+            lanes = jax.lax.dynamic_slice(order, (i * k,), (k,))
+            part = jax.tree.map(lambda a: a[lanes], args)
+            best = jax.vmap(lambda *a: _restarted(*a, config))(*part)
+            dest = jnp.where(slot < count, lanes, axis_size)  # lanes past the count: dropped
+            out = jax.tree.map(lambda o, b: o.at[dest].set(b, mode="drop"), out, best)
+            return i + 1, out
+
+        _, out = jax.lax.while_loop(lambda c: c[0] * k < count, body, (jnp.int32(0), sol))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return pick(sol, x0, subgoal, centers, half_sizes)
 
 
 def _plan_start(x0: jax.Array, sol: Solution, config: MPCConfig) -> jax.Array:
