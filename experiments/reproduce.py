@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> Path:
     results, figures = [], []
     for task in tasks:
         for eta in args.etas:
-            d = args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
+            d = _eval_dir(args, task, eta)
             if (d / "results.json").is_file():
                 results.append(R.load_results(d / "results.json"))
                 # every planner's episode picture, named with its η (evaluate.py names it by task only)
