@@ -26,8 +26,9 @@ def _check(cost, rtol=1e-4, col_valid=None):
     sub = cost if col_valid is None else cost[:, np.asarray(col_valid)]
     ref = _scipy_total(sub)
     ours = float(np.asarray(cost, np.float64)[np.arange(len(col))[out.matched], used].sum())
-    assert ours == pytest.approx(ref, rel=rtol, abs=1e-6 * (1 + np.abs(sub).max()))
-    assert float(out.total_cost) == pytest.approx(ref, rel=rtol, abs=1e-6 * (1 + np.abs(sub).max()))
+    tol = float(1e-6 * (1 + np.abs(sub).max()))  # pytest.approx takes Python numbers only
+    assert ours == pytest.approx(ref, rel=rtol, abs=tol)
+    assert float(out.total_cost) == pytest.approx(ref, rel=rtol, abs=tol)
     assert int(out.num_matched) == min(sub.shape)
     return out
 
