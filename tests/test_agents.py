@@ -156,11 +156,26 @@ def test_target_q_clipped_to_eta_over_one_minus_gamma_and_zero():
 
 
 def test_update_moves_targets_by_polyak_per_update():
+    # Targets that differ from the online networks in every weight (another init, shifted by 0.5),
+    # so a no-op update cannot pass:
+    # target' = ρ·target + (1 − ρ)·online_after_update for the actor and the critic alike.
     state = INIT(jax.random.PRNGKey(0))
+    other = INIT(jax.random.PRNGKey(7))
+    shift = lambda tree: jax.tree.map(lambda x: x + 0.5, tree)  # noqa: E731
+    state = state.replace(actor_target=shift(other.actor), critic_target=shift(other.critic))
     new, metrics = UPDATE(state, _batch(jax.random.PRNGKey(1)))
-    rho = CFG.polyak_per_update
-    expect = jax.tree.map(lambda t, o: rho * t + (1 - rho) * o, state.critic_target, new.critic)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7), new.critic_target, expect)
+    rho = CFG.polyak ** (1.0 / CFG.polyak_span)
+    leaves = jax.tree.leaves
+    for name in ("actor", "critic"):
+        target, online = leaves(getattr(state, f"{name}_target")), leaves(getattr(new, name))
+        got = leaves(getattr(new, f"{name}_target"))
+        assert len(got) == len(target) == len(online) > 0
+        for t, o, g, o0 in zip(target, online, got, leaves(getattr(state, name))):
+            t, o, g = (np.asarray(x, np.float64) for x in (t, o, g))
+            assert not np.allclose(o, o0)  # the online network moved
+            # the step (1 − ρ)·(online − target) is about 1e-3 here, far above the tolerance
+            assert np.abs((1 - rho) * (o - t)).mean() > 10 * (1e-6 + 1e-5 * np.abs(g).max())
+            np.testing.assert_allclose(g, rho * t + (1 - rho) * o, rtol=1e-5, atol=1e-6)
     assert int(new.updates) == 1 and np.isfinite(float(metrics.critic_loss))
 
 

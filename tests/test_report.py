@@ -129,10 +129,24 @@ def test_reproduce_smoke(tmp_path):
     # every planner's episode picture, told apart by its η
     assert {p.name for p in report.glob("episode_*.png")} == {
         f"episode_{TASK.replace(':', '-')}_eta{eta}.png" for eta in ("-4", "-1")}
-    before = (report / "results.json").stat().st_mtime_ns
+    # The rerun skips training and evaluation (their folders stay byte for byte as they were) and
+    # writes the report again from them (a report file removed in between comes back, the same).
+    def files(folder):
+        return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+    done = {d: files(tmp_path / d) for d in ("train", "eval")}
+    assert any(p.name == "policy.json" for p in done["train"]) and any(p.name == "results.json" for p in done["eval"])
+    table = (report / "results.md").read_bytes()
+    (report / "results.md").unlink()
+    (report / "results.json").unlink()
     reproduce.main(argv)
-    assert json.loads((report / "results.json").read_text())["entries"] == data["entries"]
-    assert (report / "results.json").stat().st_mtime_ns >= before
+    for d, before in done.items():
+        assert files(tmp_path / d) == before, f"{d}/ changed on a rerun that should skip it"
+    again = json.loads((report / "results.json").read_text())
+    assert again["entries"] == data["entries"]
+    assert again["meta"]["wall_clock"] == data["meta"]["wall_clock"]  # the first run's times, read back
+    assert all(v["train_s"] > 0 and v["eval_s"] > 0 for v in again["meta"]["wall_clock"].values())
+    assert (report / "results.md").read_bytes() == table
 
 
 def test_report_cli_merges_results_and_lists_paper_differences(cli_run, tmp_path):
