@@ -11,7 +11,6 @@ import pytest
 import mpchgg_jax as M
 from mpchgg_jax.envs import obstacles as O
 from mpchgg_jax.envs import scene
-from mpchgg_jax.envs.reward import compute_reward
 from mpchgg_jax.envs.scripted import bar_crossing_contacts, scripted_policy
 from mpchgg_jax.envs.tasks import ObstacleSpec, TaskSpec, get_task
 from mpchgg_jax.envs.wrappers import AutoReset
@@ -228,7 +227,11 @@ def test_reset_step_shapes_no_nan_and_reward_definition(square_env):
                   spec.episode_steps)
     for s in states:
         assert bool(jnp.all(jnp.isfinite(s.obs.observation)))
-        expect = compute_reward(s.obs.achieved_goal, s.obs.desired_goal, s.info.collision, ce.env.eta)
+        # the reward written out: η on a collided step (at the goal or not), else 0 within the
+        # threshold of the goal, else −1
+        dist = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1)
+        expect = np.where(np.asarray(s.info.collision), ce.env.eta,
+                          np.where(dist < spec.distance_threshold, 0.0, -1.0)).astype(np.float32)
         np.testing.assert_array_equal(s.reward, expect)
     last = states[-1]
     assert bool(jnp.all(last.done)) and not bool(jnp.any(states[-2].done))
@@ -383,17 +386,22 @@ def test_autoreset_fresh_goal_and_terminal_observation_kept(square_native):
     assert not bool(jnp.any(s2.extras["episode_done"]))
 
 
-@pytest.mark.parametrize("fixture, seed", [("square_env", 10), ("push_env", 11)])
-def test_scripted_controller_reaches_the_goal_sometimes(fixture, seed, request):
-    """The tasks are solvable: carry past the moving cubes (Square, MJX) and push (Push, native)."""
-    ce = request.getfixturevalue(fixture)
-    pol = jax.jit(jax.vmap(scripted_policy(ce.env.spec)))
-    s = ce.reset(ce.keys(seed))
-    success = np.zeros(ce.batch, bool)
-    for _ in range(ce.env.spec.episode_steps):
-        s = ce.step(s, pol(s.obs.observation, s.obs.desired_goal))
+@pytest.mark.parametrize("name, seed, bound", [("DynamicSquareObstacles", 10, 0.9), ("Push", 11, 0.65)])
+def test_scripted_controller_reaches_the_goal_mostly(name, seed, bound):
+    """The tasks are solvable: carry past the moving cubes (Square) and push (Push), on native
+    physics (the engines agree; see test_native). Measured over these 64 episodes: Square 1.00
+    (0.97 over another 64), Push 0.80."""
+    env = M.make_env(name, physics="native")
+    n = 64
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    pol = jax.jit(jax.vmap(scripted_policy(env.spec)))
+    s = reset(jax.random.split(jax.random.key(seed), n))
+    success = np.zeros(n, bool)
+    for _ in range(env.spec.episode_steps):
+        s = step(s, pol(s.obs.observation, s.obs.desired_goal))
         success |= np.asarray(s.info.is_success)
-    assert success.any(), f"the scripted controller never reached the goal in {ce.env.spec.name}"
+    print(f"{name}: scripted success {success.mean():.3f} over {n} episodes")
+    assert success.mean() >= bound, f"the scripted controller reached the goal in {success.mean():.2f} of {name}'s episodes"
 
 
 @pytest.mark.parametrize("name", ["Push", "DynamicSquareObstacles-pushed"])

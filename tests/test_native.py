@@ -98,7 +98,6 @@ def test_one_control_step_agrees_with_mjx(episodes):
 
 
 def test_episode_stays_close_to_mjx_obstacles_and_reward_identical(episodes, nat):
-    square_env_reward = nat.env.compute_reward
     sm, om, cm, rm = episodes["mjx"]
     sn, on, cn, rn = episodes["native"]
     assert not cm.any() and not cn.any(), "the probe episode must stay clear of the obstacles"
@@ -110,9 +109,12 @@ def test_episode_stays_close_to_mjx_obstacles_and_reward_identical(episodes, nat
     np.testing.assert_array_equal(rn, rm)
     np.testing.assert_array_equal(np.asarray(sn.step), np.asarray(sm.step))
     np.testing.assert_array_equal(np.asarray(sn.time), np.asarray(sm.time))
-    # The reward is the env's SPEC §3 reward of the native state.
-    want = jax.vmap(square_env_reward)(sn.obs.achieved_goal, sn.obs.desired_goal, sn.info.collision)
-    np.testing.assert_array_equal(np.asarray(want), rn[-1])
+    # The reward of the native state, written out: η on a collided step, else 0 within the
+    # threshold of the goal, else −1.
+    dist = np.linalg.norm(np.asarray(sn.obs.achieved_goal) - np.asarray(sn.obs.desired_goal), axis=-1)
+    want = np.where(np.asarray(sn.info.collision), nat.env.eta,
+                    np.where(dist < nat.env.spec.distance_threshold, 0.0, -1.0)).astype(np.float32)
+    np.testing.assert_array_equal(want, rn[-1])
 
 
 def test_collisions_agree_with_mjx_when_driving_into_the_rows(square_env, nat):

@@ -11,7 +11,6 @@ import pytest
 from mpchgg_jax import checkpoint as ckpt
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
-from mpchgg_jax.envs.reward import compute_reward
 from mpchgg_jax.training import EpisodeStarts, TrainingDiverged, _noisy_observation, make_train, train
 
 
@@ -74,12 +73,55 @@ def test_cycle_compiles_once_and_counts():
     assert int(state.cycle) == 4 and int(state.env_steps) == 4 * B * T
     assert int(state.agent.updates) == 4 * TRAINER.updates_per_cycle and int(state.buffer.size) == 4 * B
     assert bool(metrics.finite)
-    e = TRAINER.evaluate(state)
-    # Collision-free success is success without any collided step: never above success, equal when
-    # no step collided.
-    assert 0.0 <= float(e.collision_free_success) <= float(e.success)
-    if float(e.collision_rate) == 0.0:
-        assert float(e.collision_free_success) == float(e.success)
+
+
+@pytest.mark.heavy
+def test_collision_counts_match_a_replay_on_an_obstacle_task():
+    """On a task with moving obstacles, the cycle's and the evaluation's success and collision
+    figures equal those of the same episodes replayed step by step through env.step."""
+    env = make_point_env("DynamicSquareObstacles", episode_steps=11, distance_threshold=0.1)
+    cfg = TrainConfig(num_envs=16, batch_size=32, utd=1.0, num_cycles=1, warmup_steps=0, eval_every=1,
+                      eval_episodes=64, checkpoint_every=0, replay=ReplayConfig(size=1000),
+                      ddpg=DDPGConfig(hidden=(8,)))
+    trainer = make_train(env, cfg)
+    steps = env.spec.episode_steps
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+    def replay(keys, actions):  # actions (B, T, 4) -> per-step collisions (B, T), success at the end (B,)
+        s, hits = reset(keys), []
+        for t in range(steps):
+            s = step(s, actions[:, t])
+            hits.append(np.asarray(s.info.collision))
+        dist = np.linalg.norm(np.asarray(s.obs.achieved_goal - s.obs.desired_goal), axis=-1)
+        return np.stack(hits, 1), dist < env.spec.distance_threshold
+
+    state = trainer.init(jax.random.PRNGKey(11))
+    starts = trainer.default_starts(state)
+    state, m, eps = trainer.cycle(state, starts)
+    hits, won = replay(starts.keys, eps.action)
+    assert hits.any()  # the noisy training episodes do hit the moving cubes
+    np.testing.assert_array_equal(eps.collision, hits)
+    assert float(m.collision_rate) == pytest.approx(hits.mean(), abs=1e-6)
+    assert float(m.success) == pytest.approx(won.mean(), abs=1e-6)
+
+    # An actor that always drives at full speed towards −y (through the obstacles' lane, ending
+    # about at the goals' row): some test episodes collide, some of them still end at the goal.
+    actor = jax.tree.map(jnp.zeros_like, state.agent.actor)
+    dense = actor["params"]["MLP_0"]
+    last = max(dense, key=lambda k: int(k.rsplit("_", 1)[1]))
+    dense[last]["bias"] = jnp.asarray([0.0, -10.0, 0.0, 0.0])
+    state = state.replace(agent=state.agent.replace(actor=actor))
+    e = trainer.evaluate(state)
+    # the evaluation's starts: its reset keys, split from the run's eval key and cycle
+    key_reset = jax.random.split(jax.random.fold_in(state.eval_key, state.cycle))[0]
+    keys = jax.random.split(key_reset, cfg.eval_episodes)
+    hits, won = replay(keys, jnp.tile(jnp.tanh(jnp.asarray([0.0, -10.0, 0.0, 0.0])), (cfg.eval_episodes, steps, 1)))
+    clean = ~hits.any(1)
+    assert (won & ~clean).any() and (won & clean).any()  # both kinds of success occur
+    assert float(e.collision_rate) == pytest.approx(hits.mean(), abs=1e-6)
+    assert float(e.success) == pytest.approx(won.mean(), abs=1e-6)
+    assert float(e.collision_free_success) == pytest.approx((won & clean).mean(), abs=1e-6)
+    assert float(e.collision_free_success) < float(e.success)
 
 
 def test_same_seed_identical_different_seed_differs():
@@ -194,8 +236,9 @@ def test_mismatched_and_corrupt_checkpoints_give_clear_errors(tmp_path):
         ckpt.load_policy(tmp_path / "neg")
 
 
-def test_point_env_learns_within_a_minute():
-    """CI learning check: success of the deterministic policy rises by a margin with a fixed seed."""
+def test_point_env_learns_in_thirty_cycles():
+    """CI learning check: success of the deterministic policy rises by a margin with a fixed seed
+    (its wall-clock is the training benchmark's to time, not a test's)."""
     t0 = time.perf_counter()
     trainer = TRAINER
     state = trainer.init(jax.random.PRNGKey(0))
@@ -207,7 +250,6 @@ def test_point_env_learns_within_a_minute():
           f"curve {[(r['env_steps'], r['eval_success']) for r in rows if 'eval_success' in r]}")
     assert before <= 0.15
     assert after >= before + 0.45
-    assert elapsed < 60
 
 
 # The point env: the env API of mpchgg_jax.envs.env, SPEC §3 reward, collisions ------------------------------------
@@ -226,15 +268,18 @@ def test_point_env_follows_the_env_api_and_reward():
     s_goal = reset(keys, goals)
     np.testing.assert_array_equal(s_goal.obs.observation, s.obs.observation)  # start independent of goal
     np.testing.assert_array_equal(s_goal.obs.desired_goal, goals)
-    collided = 0
+    collided, rewards = 0, set()
     for t in range(env.spec.episode_steps):  # drive straight through the obstacles' lane
         s = step(s, jnp.tile(jnp.asarray([[0.0, -1.0, 0.0, 0.0]]), (64, 1)))
-        expect = compute_reward(s.obs.achieved_goal, s.obs.desired_goal, s.info.collision, env.eta,
-                                env.spec.distance_threshold)
-        np.testing.assert_array_equal(s.reward, expect)
+        # the reward written out: η on a collided step (whether or not at the goal), else 0 within
+        # the threshold of the goal, else −1
+        dist = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1)
+        expect = np.where(np.asarray(s.info.collision), env.eta, np.where(dist < env.spec.distance_threshold, 0.0, -1.0))
+        np.testing.assert_array_equal(s.reward, expect.astype(np.float32))
+        rewards.update(np.unique(expect).tolist())
         collided += int(jnp.sum(s.info.collision))
         assert bool(jnp.all(jnp.isfinite(s.obs.observation)))
-    assert collided > 0  # some episodes hit a moving cube
+    assert collided > 0 and {env.eta, -1.0} <= rewards  # some episodes hit a moving cube
     assert bool(jnp.all(s.truncated)) and int(s.step[0]) == env.spec.episode_steps
     nan = step(s, jnp.full((64, 4), jnp.nan))
     assert bool(jnp.all(nan.info.nonfinite_action)) and bool(jnp.all(jnp.isfinite(nan.obs.observation)))
@@ -339,7 +384,7 @@ def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
                           "--hgg.pool-size", "16", "--hgg.num-targets", "4", "--no-progress", "--out", str(tmp_path)])
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 3 and all("goal_distance" in r and "goal_pool_count" in r for r in rows)
-    assert rows[0].get("goal_num_fallback", 4) == 4  # the empty pool falls back for every target
+    assert rows[0]["goal_num_fallback"] == 4  # the empty pool falls back for every target
 
 
 def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path):
