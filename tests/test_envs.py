@@ -56,6 +56,34 @@ def test_mjx_contact_cap(name):
         spec.replace(mjx_max_contacts=0)
 
 
+@pytest.mark.heavy
+def test_mjx_contact_cap_keeps_the_collisions(square_env):
+    """Driven at full speed through both obstacle rows, the capped MJX env (16 contacts per
+    dimension) flags the same collisions as one with every candidate contact: the same first
+    colliding step in each env, and the same flags up to it (after a hit, contact dynamics may
+    differ)."""
+    ce = square_env
+    assert ce.env.spec.max_contacts == 16
+    env = M.make_env("DynamicSquareObstacles", physics="mjx", mjx_max_contacts=-1)
+    assert env.spec.max_contacts == -1
+    full = (jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)))
+    keys, steps = ce.keys(11), 12
+    action = jnp.tile(jnp.asarray([0.0, -1.0, 0.0, 0.0]), (ce.batch, 1))
+    flags = []
+    for reset, step in ((ce.reset, ce.step), full):
+        s, hits = reset(keys), []
+        for _ in range(steps):
+            s = step(s, action)
+            hits.append(np.asarray(s.info.collision))
+        flags.append(np.stack(hits, 1))
+    capped, every = flags
+    assert every.any(1).sum() >= 2, "the probe should collide in several envs"
+    first = lambda c: np.where(c.any(1), c.argmax(1), steps)  # noqa: E731
+    np.testing.assert_array_equal(first(capped), first(every))
+    upto = np.arange(steps)[None] <= first(every)[:, None]
+    np.testing.assert_array_equal(capped[upto], every[upto])
+
+
 def test_unknown_task_lists_valid_names():
     with pytest.raises(ValueError, match="DynamicSquareObstacles"):
         M.make_env("NoSuchTask")
@@ -280,12 +308,23 @@ def test_wrong_action_shape_is_a_trace_time_error(square_env):
         jax.eval_shape(env.step, state, jnp.zeros((3,)))
 
 
-def test_observation_is_the_same_at_25_and_100_hz(square_env):
-    ce = square_env
-    s = ce.step(ce.reset(ce.keys(6)), jnp.tile(jnp.array([1.0, -1.0, 0.0, 0.0]), (ce.batch, 1)))
-    fast = M.make_env("DynamicSquareObstacles", physics="mjx", substeps=5, episode_steps=240)
-    obs_fast = jax.vmap(fast._observe)(s.data, s.obstacles, s.time, s.obs.desired_goal)
-    np.testing.assert_allclose(obs_fast.observation, s.obs.observation, atol=1e-6)
+def test_observation_is_the_same_at_25_and_100_hz():
+    """One 40 ms control step at 25 Hz (20 substeps) and four 10 ms steps at 100 Hz (5 substeps)
+    with the same command (the first step moves the target, the others hold it) from the same reset
+    end in the same observation: positions, velocities in m/s, obstacles, time."""
+    slow = M.make_env("DynamicSquareObstacles", physics="native")
+    fast = M.make_env("DynamicSquareObstacles", physics="native", substeps=5, episode_steps=240)
+    assert slow.spec.control_dt == pytest.approx(0.04) and fast.spec.control_dt == pytest.approx(0.01)
+    keys = jax.random.split(jax.random.key(6), 8)
+    move = jnp.tile(jnp.array([1.0, -1.0, 0.0, 0.0]), (8, 1))
+    s = jax.jit(jax.vmap(slow.step))(jax.jit(jax.vmap(slow.reset))(keys), move)
+    step_fast = jax.jit(jax.vmap(fast.step))
+    f = jax.jit(jax.vmap(fast.reset))(keys)
+    for a in (move, 0 * move, 0 * move, 0 * move):
+        f = step_fast(f, a)
+    np.testing.assert_allclose(np.asarray(f.time), np.asarray(s.time), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f.target), np.asarray(s.target), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(f.obs.observation), np.asarray(s.obs.observation), atol=1e-5)
     assert float(jnp.max(jnp.abs(s.obs.observation[:, 20:22]))) > 0.1  # it does move (m/s)
 
 
