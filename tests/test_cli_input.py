@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import types
@@ -58,13 +59,24 @@ def test_evaluate_checks_out_before_any_rollout(afile, monkeypatch, sub, words):
     assert str(out) in str(e.value)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into any folder")
-def test_evaluate_refuses_an_unwritable_out(tmp_path, monkeypatch):
+@pytest.mark.parametrize("where", [
+    # a folder of the kernel's that takes no new file, root included (EACCES; EROFS where /sys is
+    # mounted read-only, as in most containers)
+    pytest.param("/sys", marks=pytest.mark.skipif(not os.path.isdir("/sys"), reason="no /sys here")),
+    pytest.param("locked", marks=pytest.mark.skipif(os.geteuid() == 0, reason="root writes into any folder")),
+])
+def test_evaluate_refuses_an_unwritable_out(tmp_path, monkeypatch, where):
     monkeypatch.setattr(evaluate_cli, "evaluate", _never("the evaluation"))
-    locked = tmp_path / "locked"
-    locked.mkdir(mode=0o500)
-    with pytest.raises(SystemExit, match="cannot write there"):
-        evaluate_cli.main(["--methods", "mpc", "--tasks", TASK, "--out", str(locked)])
+    out = Path(where)
+    if where == "locked":
+        out = tmp_path / "locked"
+        out.mkdir(mode=0o500)
+    with pytest.raises(SystemExit) as e:
+        evaluate_cli.main(["--methods", "mpc", "--tasks", TASK, "--out", str(out)])
+    # one line naming the folder and the reason: SystemExit with a message (exit status 1)
+    assert isinstance(e.value.code, str), e.value.code
+    assert re.fullmatch(rf"error: --out {re.escape(str(out))}: cannot write there "
+                        r"\((Permission denied|Read-only file system)\)", e.value.code), e.value.code
 
 
 def _summary(nonfinite):
@@ -158,10 +170,13 @@ def test_reproduce_refuses_a_planner_or_evaluation_made_with_other_settings(tmp_
         reproduce_cli.check_settings(args, [TASK])
 
 
-def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path):
+def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path, capsys):
     args = reproduce_cli.Args(tasks=(TASK,), preset="cpu", episodes=0, precompile="on", out=tmp_path)
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         reproduce_cli.start_precompile(args, TASK, -4.0, first=True)
+    assert e.value.code == 2  # the argument parser's usage error, with the setting's own message
+    err = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().err).split())
+    assert "episodes and runs must be >= 1, got 0, 3" in err, err
 
 
 @pytest.mark.parametrize("task", sorted(reproduce_cli.GPU_FAST_CYCLES))

@@ -59,10 +59,17 @@ def test_array_keys_share_a_compile_and_shape_keys_do_not(env, base):
     assert len(groups) == 2 and [len(g.settings) for g in groups] == [16, 16]
     assert set(groups[0].vmapped) == {"mpc.w_slack", "mpc.cube_radius", "actor.lead", "method", "predictor"}
     assert {g.actor.mpc.horizon for g in groups} == {4, 8} and groups[0].actor.mpc.inner_iterations == 2
-    # mpc.dt is probed: static (with its reason logged) where the actor turns it into a Python number.
-    assert "mpc.dt" in groups[0].vmapped or any("mpc.dt" in m and "static" in m for m in logs), logs
+    # mpc.dt is probed and found static (the actor turns it into a Python number), with its reason
+    # logged; its one value goes into every group's config.
+    assert all("mpc.dt" not in g.vmapped and g.static["mpc.dt"] == 0.01 for g in groups)
+    assert all(g.actor.mpc.dt == pytest.approx(0.01) for g in groups)
+    assert [m.split(":")[0] for m in logs if "static" in m] == ["mpc.dt"], logs
+    settings = es.grid_settings(grid)
     vals, mode = groups[0].arrays()
-    assert vals["mpc.w_slack"].shape == (16,) and mode.constant_velocity.shape == (16,)
+    for k in ("mpc.w_slack", "mpc.cube_radius", "actor.lead"):  # each setting's value, in the group's order
+        np.testing.assert_allclose(vals[k], [settings[i][k] for i in groups[0].settings], rtol=1e-6)
+    np.testing.assert_array_equal(mode.constant_velocity,
+                                  [settings[i]["predictor"] == "constant_velocity" for i in groups[0].settings])
     assert all(len(g.settings) == 1 for g in es.plan(base, es.grid_settings(grid), env, vmap=False))
 
 
@@ -124,13 +131,25 @@ def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
     assert [r["overrides"]["mpc.horizon"] for r in rows] == [4, 8, 4, 8]
     assert "injected" in rows[0]["error"] and "injected" in rows[2]["error"]
     for r in (rows[1], rows[3]):
-        assert r["runs"] == 1 and 0.0 <= r["mean"]["success@0"] <= r["mean"]["success@2"] <= 1.0
+        assert r["runs"] == 1 and r["mean"]["success@0"] <= r["mean"]["success@1"] <= r["mean"]["success@2"]
         assert np.isfinite(r["mean"]["mpc_infeasible"]) and r["latency"]["step_ms"] > 0
     good = [g for g in res["groups"] if "error" not in g]
     assert len(good) == 1 and set(good[0]["vmapped"]) >= {"mpc.w_slack", "method"}
-    json.loads((tmp_path / "results.json").read_text())
+    # The file holds what the call returned; the table shows the returned numbers, row by row.
+    np.testing.assert_equal(json.loads((tmp_path / "results.json").read_text()), json.loads(json.dumps(res)))
     table = (tmp_path / "table.md").read_text()
-    assert "failed" in table and "success N=0" in table and "step ms" in table
+    assert "success N=0" in table and "step ms" in table
+    lines = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()[2:]}
+    assert sorted(lines) == ["0", "1", "2", "3"]
+    for r in rows:
+        cells = [c.strip() for c in lines[str(r["setting"])].strip("|").split("|")]
+        if r.get("error"):
+            assert cells[3:6] == ["failed"] * 3, cells
+        else:
+            m = r["mean"]
+            assert cells[3:8] == [f"{m['success@0']:.3f}", f"{m['success@1']:.3f}", f"{m['success@2']:.3f}",
+                                  f"{m['collision_events']:.2f}", f"{m['mpc_infeasible']:.3f}"], cells
+            assert cells[8] == f"{r['latency']['step_ms']:.2f}"
 
 
 def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch):

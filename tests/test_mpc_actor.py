@@ -259,8 +259,9 @@ def test_warm_start_shifts_by_one_control_step():
 
 
 # Closed loop in the env (MPC-only controller, sub-goal = final goal) -----------------------
-def _closed_loop(batch: int, steps: int, seed: int, predictor: str = "true"):
-    env = mpchgg_jax.make_env("DynamicSquareObstacles", substeps=5, episode_steps=240, action_mode="position")
+def _closed_loop(batch: int, steps: int, seed: int, predictor: str = "true", physics: str = "mjx"):
+    env = mpchgg_jax.make_env("DynamicSquareObstacles", substeps=5, episode_steps=240, action_mode="position",
+                              physics=physics)
     mpc = MPCConfig.from_task(env.spec)
     cfg = ActorConfig(mpc=mpc, control_dt=env.spec.control_dt)
 
@@ -289,11 +290,17 @@ def _closed_loop(batch: int, steps: int, seed: int, predictor: str = "true"):
     return rollout(jax.random.split(jax.random.key(seed), batch))
 
 
+@pytest.mark.heavy
 def test_mpc_only_closed_loop_short():
-    hit, won, final, actions, feas = _closed_loop(batch=2, steps=40, seed=0)
-    assert actions.shape == (40, 2, 4)
+    """MPC alone, 1.2 s of 8 Square episodes at 100 Hz (native physics): every episode reaches and
+    holds its goal, at most half collide (measured: all 8 at the goal within 0.3 cm, 3 collided,
+    73 % of the solves feasible)."""
+    hit, won, final, actions, feas = _closed_loop(batch=8, steps=120, seed=0, physics="native")
+    assert actions.shape == (120, 8, 4)
     assert bool(jnp.all(jnp.isfinite(actions)))
     assert float(jnp.mean(feas)) > 0.5
+    assert bool(jnp.all(won)) and bool(jnp.all(final))
+    assert float(jnp.mean(hit)) <= 0.5
 
 
 @pytest.mark.slow

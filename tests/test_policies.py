@@ -169,7 +169,15 @@ def test_soft_no_plan_rule_moves_out():
     assert r.decelerate.all() and np.all(np.isfinite(r.action))
     lo, hi = np.asarray(cfg.mpc.workspace_low), np.asarray(cfg.mpc.workspace_high)
     assert np.all(r.action[..., :3] >= lo - 1e-6) and np.all(r.action[..., :3] <= hi + 1e-6)
-    assert np.abs(r.action[..., :2] - r.grip[:, :-1, :2]).max() > 1e-3
+    # It moves out of the keep-out: the slack its plans need falls, and the grip ends farther from
+    # the obstacles, by more than their own motion could give (≤ 0.9 m/s · 0.1 s = 0.09 m).
+    # Measured: slack 0.95 -> 0.89 / 0.77 (lowest 0.73 / 0.69); clearance 0.21 / 0.20 m -> 0.39 /
+    # 0.47 m. Algorithm 2's rule (stand still) on these episodes: slack 0.95 -> 0.96 / 0.94,
+    # clearance -> 0.20 / 0.23 m.
+    clearance = np.linalg.norm(r.grip[:, :, None, :2] - r.obstacle_pos[..., :2], axis=-1).min(-1)  # (E, T+1), m
+    assert np.all(r.max_slack[:, -1] < r.max_slack[:, 0] - 0.05)
+    assert np.all(r.max_slack[:, 1:].min(1) < r.max_slack[:, 0] - 0.15)
+    assert np.all(clearance[:, -1] > clearance[:, 0] + 0.15)
     with pytest.raises(ValueError, match="no_plan"):
         P.make_policy("mpc", env.spec, no_plan="stop")
 

@@ -50,14 +50,15 @@ SCRIPT = textwrap.dedent("""
     cfg = TrainConfig(num_envs=8, batch_size=64, utd=2.0, num_cycles=2, warmup_steps=0, eval_every=2,
                       eval_episodes=8, replay=ReplayConfig(size=2000), ddpg=DDPGConfig(hidden=(16, 16)))
     rows = {}
-    for name, m in (("sharded", mesh),):
+    for name, m in (("sharded", mesh), ("single", None)):
         tr = make_train(env, cfg, mesh=m)
         st = tr.init(jax.random.PRNGKey(1))
         for _ in range(2):
             st, met, _ = tr.cycle(st, tr.default_starts(st))
         ev = tr.evaluate(st)
         rows[name] = {"critic_loss": float(met.critic_loss), "finite": bool(met.finite),
-                      "success": float(ev.success), "updates": int(st.agent.updates),
+                      "success": float(ev.success), "final_distance": float(ev.final_distance),
+                      "train_success": float(met.success), "updates": int(st.agent.updates),
                       "buffer_devices": len(st.buffer.obs.sharding.device_set),
                       "compiles": tr.cycle._cache_size()}
     out["train"] = rows
@@ -91,6 +92,10 @@ def test_one_update_on_two_devices_matches_one_device(two_devices):
 
 
 def test_short_sharded_training_run(two_devices):
-    sharded = two_devices["train"]["sharded"]
+    sharded, single = two_devices["train"]["sharded"], two_devices["train"]["single"]
     assert sharded["finite"] and sharded["buffer_devices"] == 2 and sharded["compiles"] == 1
-    assert sharded["updates"] == 2 * 2 and 0.0 <= sharded["success"] <= 1.0
+    assert sharded["updates"] == single["updates"] == 2 * 2
+    # The same run on one device: the same episodes and losses (up to the gradient's summation order).
+    assert sharded["train_success"] == single["train_success"] and sharded["success"] == single["success"]
+    assert sharded["critic_loss"] == pytest.approx(single["critic_loss"], rel=1e-4, abs=1e-6)
+    assert sharded["final_distance"] == pytest.approx(single["final_distance"], rel=1e-4, abs=1e-6)

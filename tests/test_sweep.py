@@ -77,6 +77,12 @@ def test_random_search_draws_typed_values_in_range():
     assert all(1e-4 <= s["ddpg.actor_lr"] <= 1e-2 and s["num_envs"] in (8, 16) and 5 <= s["ddpg.polyak_span"] <= 10
                and isinstance(s["ddpg.polyak_span"], int) for s in settings)
     assert settings == sw.random_settings(jax.random.PRNGKey(0), space, 20)
+    # Drawn, not pinned: the 20 draws spread over each range (log-uniform: over the decades).
+    lr = np.log10([s["ddpg.actor_lr"] for s in settings])
+    assert lr.max() - lr.min() > 1.0 and len(set(lr)) == 20
+    assert {s["num_envs"] for s in settings} == {8, 16}
+    assert len({s["ddpg.polyak_span"] for s in settings}) >= 4
+    assert settings != sw.random_settings(jax.random.PRNGKey(1), space, 20)
     with pytest.raises(sw.SweepSpecError, match="num_envs"):
         sw.parse_random(["num_envs=log:1:4"])
 
@@ -110,8 +116,15 @@ def test_cli_sweep_table_json_plots_failures_and_restart(tmp_path, monkeypatch):
     assert len(by[0, 0]["eval_success"]) == 1 and len(by[0, 0]["train_success"]) == 2
     for name in ("results.json", "table.md", "final_success.png", "curves.png"):
         assert (tmp_path / name).stat().st_size > 0, name
-    json.loads((tmp_path / "results.json").read_text())
-    assert "± " in (tmp_path / "table.md").read_text()
+    # The file holds what the call returned; the table shows each setting's mean ± std of it.
+    np.testing.assert_equal(json.loads((tmp_path / "results.json").read_text()), json.loads(json.dumps(res)))
+    ok = [t["final_success"] for t in res["trials"] if t["setting"] == 0]
+    assert summary[0]["mean"] == pytest.approx(np.mean(ok)) and summary[0]["std"] == pytest.approx(np.std(ok))
+    table = (tmp_path / "table.md").read_text().splitlines()[2:]
+    assert len(table) == 4 and table[0].endswith(f"| {summary[0]['mean']:.3f} ± {summary[0]['std']:.3f} | 2/2 |")
+    for line, r in zip(table, res["summary"]):
+        assert line.startswith(f"| {r['setting']} |") and line.endswith(f"| {r['ok']}/{r['runs']} |"), line
+        assert ("failed" in line) == (r["mean"] is None), line
     assert len(list((tmp_path / "groups").glob("*.json"))) == 1  # the failed group is not recorded as done
 
     calls.clear()
