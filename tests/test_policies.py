@@ -308,7 +308,7 @@ def test_untrained_planner_of_the_training_config_lowers_to_the_checkpoints_prog
     assert text(wider) != text(loaded)
 
 
-def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir, tmp_path):
+def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir, tmp_path, caplog):
     """evaluate.precompile (reproduce.py's background compile) lowers with an untrained planner; the
     evaluation must then run the checkpoint's weights on those programs, not the template's."""
     import sys  # noqa: PLC0415
@@ -330,12 +330,25 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     template = P.ParametricPlanner(params=jax.tree.map(lambda x: jnp.full_like(x, 3.0), template.params),
                                    apply=template.apply)
     args = args_for(["mpc_hgg"])
-    plain, plain_eps = E.evaluate(args)
+
+    def compiles(fn):  # fn's result and the names of the XLA compiles it ran
+        jax.config.update("jax_log_compiles", True)
+        try:
+            with caplog.at_level("WARNING"):
+                caplog.clear()
+                out = fn()
+        finally:
+            jax.config.update("jax_log_compiles", False)
+        return out, [r.getMessage().split(" ")[1] for r in caplog.records if r.getMessage().startswith("Compiling ")]
+
+    (plain, plain_eps), plain_compiles = compiles(lambda: E.evaluate(args))
     spent = E.precompile(args, {TASK: template}, {TASK: cfg})
     assert set(spent) == {f"{TASK}/mpc"}
-    pre, pre_eps = E.evaluate(args)
+    (pre, pre_eps), pre_compiles = compiles(lambda: E.evaluate(args))
     assert not E._PRECOMPILED  # the program was taken
-    assert pre["entries"][0]["compile_s"] < 0.5 * spent[f"{TASK}/mpc"]
+    # the episode runner, compiled by the plain evaluation, is not compiled again: the evaluation
+    # runs the precompiled one (a count of compiles, not a wall-clock ratio that load can upset)
+    assert plain_compiles and not set(pre_compiles) & set(plain_compiles), (plain_compiles, pre_compiles)
     a, b = plain_eps[TASK][1], pre_eps[TASK][1]  # the records behind the episode figure
     np.testing.assert_allclose(b.rl_action, a.rl_action, atol=1e-6)
     assert not np.all(b.rl_action[..., :3] == 1.0)  # not the template's actions
