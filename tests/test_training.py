@@ -283,6 +283,18 @@ def test_point_env_follows_the_env_api_and_reward():
     assert bool(jnp.all(s.truncated)) and int(s.step[0]) == env.spec.episode_steps
     nan = step(s, jnp.full((64, 4), jnp.nan))
     assert bool(jnp.all(nan.info.nonfinite_action)) and bool(jnp.all(jnp.isfinite(nan.obs.observation)))
+    # Goals on an obstacle's row, within a wide threshold: steps at the goal that collide get η.
+    near = make_point_env("DynamicSquareObstacles", episode_steps=10, distance_threshold=0.15)
+    step = jax.jit(jax.vmap(near.step))
+    s = jax.jit(jax.vmap(near.reset))(keys, jnp.tile(jnp.asarray([[1.3, 0.8, 0.427]]), (64, 1)))
+    kinds = set()
+    for t in range(near.spec.episode_steps):
+        s = step(s, jnp.tile(jnp.asarray([[0.0, -1.0, 0.0, 0.0]]), (64, 1)))
+        hit = np.asarray(s.info.collision)
+        at_goal = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1) < 0.15
+        np.testing.assert_array_equal(s.reward, np.where(hit, near.eta, np.where(at_goal, 0.0, -1.0)).astype(np.float32))
+        kinds |= set(zip(hit.tolist(), at_goal.tolist()))
+    assert kinds == {(False, False), (False, True), (True, False), (True, True)}
 
 
 def test_observation_noise_moves_object_position_and_relative_together():
