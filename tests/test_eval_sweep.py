@@ -141,15 +141,17 @@ def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
     assert "success N=0" in table and "step ms" in table
     lines = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()[2:]}
     assert sorted(lines) == ["0", "1", "2", "3"]
+    first = 1 + len(rows[0]["overrides"])  # the cells after the setting's number and its values
     for r in rows:
         cells = [c.strip() for c in lines[str(r["setting"])].strip("|").split("|")]
         if r.get("error"):
-            assert cells[3:6] == ["failed"] * 3, cells
+            assert cells[first:first + 3] == ["failed"] * 3, cells
         else:
             m = r["mean"]
-            assert cells[3:8] == [f"{m['success@0']:.3f}", f"{m['success@1']:.3f}", f"{m['success@2']:.3f}",
-                                  f"{m['collision_events']:.2f}", f"{m['mpc_infeasible']:.3f}"], cells
-            assert cells[8] == f"{r['latency']['step_ms']:.2f}"
+            assert cells[first:first + 5] == [f"{m['success@0']:.3f}", f"{m['success@1']:.3f}",
+                                              f"{m['success@2']:.3f}", f"{m['collision_events']:.2f}",
+                                              f"{m['mpc_infeasible']:.3f}"], cells
+            assert cells[first + 5] == f"{r['latency']['step_ms']:.2f}"
 
 
 def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch):

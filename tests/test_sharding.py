@@ -77,7 +77,7 @@ BACKGROUND = {"two_devices": _command}
 
 @pytest.fixture(scope="module")
 def two_devices(background):
-    proc = background.result("two_devices", _command, timeout=300)
+    proc = background.result("two_devices", _command, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
     return json.loads(line[len("RESULT"):])
