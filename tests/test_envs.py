@@ -440,7 +440,8 @@ def test_scripted_controller_reaches_the_goal_mostly(name, seed, bound):
         s = step(s, pol(s.obs.observation, s.obs.desired_goal))
         success |= np.asarray(s.info.is_success)
     print(f"{name}: scripted success {success.mean():.3f} over {n} episodes")
-    assert success.mean() >= bound, f"the scripted controller reached the goal in {success.mean():.2f} of {name}'s episodes"
+    assert success.mean() >= bound, \
+        f"the scripted controller reached the goal in {success.mean():.2f} of {name}'s episodes"
 
 
 @pytest.mark.parametrize("name", ["Push", "DynamicSquareObstacles-pushed"])

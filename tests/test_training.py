@@ -274,7 +274,8 @@ def test_point_env_follows_the_env_api_and_reward():
         # the reward written out: η on a collided step (whether or not at the goal), else 0 within
         # the threshold of the goal, else −1
         dist = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1)
-        expect = np.where(np.asarray(s.info.collision), env.eta, np.where(dist < env.spec.distance_threshold, 0.0, -1.0))
+        expect = np.where(np.asarray(s.info.collision), env.eta,
+                          np.where(dist < env.spec.distance_threshold, 0.0, -1.0))
         np.testing.assert_array_equal(s.reward, expect.astype(np.float32))
         rewards.update(np.unique(expect).tolist())
         collided += int(jnp.sum(s.info.collision))
@@ -292,7 +293,8 @@ def test_point_env_follows_the_env_api_and_reward():
         s = step(s, jnp.tile(jnp.asarray([[0.0, -1.0, 0.0, 0.0]]), (64, 1)))
         hit = np.asarray(s.info.collision)
         at_goal = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1) < 0.15
-        np.testing.assert_array_equal(s.reward, np.where(hit, near.eta, np.where(at_goal, 0.0, -1.0)).astype(np.float32))
+        expect = np.where(hit, near.eta, np.where(at_goal, 0.0, -1.0)).astype(np.float32)
+        np.testing.assert_array_equal(s.reward, expect)
         kinds |= set(zip(hit.tolist(), at_goal.tolist()))
     assert kinds == {(False, False), (False, True), (True, False), (True, True)}
 
