@@ -11,7 +11,6 @@ import pytest
 import mpchgg_jax as M
 from mpchgg_jax.envs import obstacles as O
 from mpchgg_jax.envs import scene
-from mpchgg_jax.envs.reward import compute_reward
 from mpchgg_jax.envs.scripted import bar_crossing_contacts, scripted_policy
 from mpchgg_jax.envs.tasks import ObstacleSpec, TaskSpec, get_task
 from mpchgg_jax.envs.wrappers import AutoReset
@@ -55,6 +54,34 @@ def test_mjx_contact_cap(name):
     assert contacts(spec.replace(mjx_max_contacts=4))[3] == 4
     with pytest.raises(ValueError, match="mjx_max_contacts"):
         spec.replace(mjx_max_contacts=0)
+
+
+@pytest.mark.heavy
+def test_mjx_contact_cap_keeps_the_collisions(square_env):
+    """Driven at full speed through both obstacle rows, the capped MJX env (16 contacts per
+    dimension) flags the same collisions as one with every candidate contact: the same first
+    colliding step in each env, and the same flags up to it (after a hit, contact dynamics may
+    differ)."""
+    ce = square_env
+    assert ce.env.spec.max_contacts == 16
+    env = M.make_env("DynamicSquareObstacles", physics="mjx", mjx_max_contacts=-1)
+    assert env.spec.max_contacts == -1
+    full = (jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)))
+    keys, steps = ce.keys(11), 12
+    action = jnp.tile(jnp.asarray([0.0, -1.0, 0.0, 0.0]), (ce.batch, 1))
+    flags = []
+    for reset, step in ((ce.reset, ce.step), full):
+        s, hits = reset(keys), []
+        for _ in range(steps):
+            s = step(s, action)
+            hits.append(np.asarray(s.info.collision))
+        flags.append(np.stack(hits, 1))
+    capped, every = flags
+    assert every.any(1).sum() >= 2, "the probe should collide in several envs"
+    first = lambda c: np.where(c.any(1), c.argmax(1), steps)  # noqa: E731
+    np.testing.assert_array_equal(first(capped), first(every))
+    upto = np.arange(steps)[None] <= first(every)[:, None]
+    np.testing.assert_array_equal(capped[upto], every[upto])
 
 
 def test_unknown_task_lists_valid_names():
@@ -228,7 +255,11 @@ def test_reset_step_shapes_no_nan_and_reward_definition(square_env):
                   spec.episode_steps)
     for s in states:
         assert bool(jnp.all(jnp.isfinite(s.obs.observation)))
-        expect = compute_reward(s.obs.achieved_goal, s.obs.desired_goal, s.info.collision, ce.env.eta)
+        # the reward written out: η on a collided step (at the goal or not), else 0 within the
+        # threshold of the goal, else −1
+        dist = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1)
+        expect = np.where(np.asarray(s.info.collision), ce.env.eta,
+                          np.where(dist < spec.distance_threshold, 0.0, -1.0)).astype(np.float32)
         np.testing.assert_array_equal(s.reward, expect)
     last = states[-1]
     assert bool(jnp.all(last.done)) and not bool(jnp.any(states[-2].done))
@@ -277,12 +308,23 @@ def test_wrong_action_shape_is_a_trace_time_error(square_env):
         jax.eval_shape(env.step, state, jnp.zeros((3,)))
 
 
-def test_observation_is_the_same_at_25_and_100_hz(square_env):
-    ce = square_env
-    s = ce.step(ce.reset(ce.keys(6)), jnp.tile(jnp.array([1.0, -1.0, 0.0, 0.0]), (ce.batch, 1)))
-    fast = M.make_env("DynamicSquareObstacles", physics="mjx", substeps=5, episode_steps=240)
-    obs_fast = jax.vmap(fast._observe)(s.data, s.obstacles, s.time, s.obs.desired_goal)
-    np.testing.assert_allclose(obs_fast.observation, s.obs.observation, atol=1e-6)
+def test_observation_is_the_same_at_25_and_100_hz():
+    """One 40 ms control step at 25 Hz (20 substeps) and four 10 ms steps at 100 Hz (5 substeps)
+    with the same command (the first step moves the target, the others hold it) from the same reset
+    end in the same observation: positions, velocities in m/s, obstacles, time."""
+    slow = M.make_env("DynamicSquareObstacles", physics="native")
+    fast = M.make_env("DynamicSquareObstacles", physics="native", substeps=5, episode_steps=240)
+    assert slow.spec.control_dt == pytest.approx(0.04) and fast.spec.control_dt == pytest.approx(0.01)
+    keys = jax.random.split(jax.random.key(6), 8)
+    move = jnp.tile(jnp.array([1.0, -1.0, 0.0, 0.0]), (8, 1))
+    s = jax.jit(jax.vmap(slow.step))(jax.jit(jax.vmap(slow.reset))(keys), move)
+    step_fast = jax.jit(jax.vmap(fast.step))
+    f = jax.jit(jax.vmap(fast.reset))(keys)
+    for a in (move, 0 * move, 0 * move, 0 * move):
+        f = step_fast(f, a)
+    np.testing.assert_allclose(np.asarray(f.time), np.asarray(s.time), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f.target), np.asarray(s.target), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(f.obs.observation), np.asarray(s.obs.observation), atol=1e-5)
     assert float(jnp.max(jnp.abs(s.obs.observation[:, 20:22]))) > 0.1  # it does move (m/s)
 
 
@@ -383,17 +425,23 @@ def test_autoreset_fresh_goal_and_terminal_observation_kept(square_native):
     assert not bool(jnp.any(s2.extras["episode_done"]))
 
 
-@pytest.mark.parametrize("fixture, seed", [("square_env", 10), ("push_env", 11)])
-def test_scripted_controller_reaches_the_goal_sometimes(fixture, seed, request):
-    """The tasks are solvable: carry past the moving cubes (Square, MJX) and push (Push, native)."""
-    ce = request.getfixturevalue(fixture)
-    pol = jax.jit(jax.vmap(scripted_policy(ce.env.spec)))
-    s = ce.reset(ce.keys(seed))
-    success = np.zeros(ce.batch, bool)
-    for _ in range(ce.env.spec.episode_steps):
-        s = ce.step(s, pol(s.obs.observation, s.obs.desired_goal))
+@pytest.mark.parametrize("name, seed, bound", [("DynamicSquareObstacles", 10, 0.9), ("Push", 11, 0.65)])
+def test_scripted_controller_reaches_the_goal_mostly(name, seed, bound):
+    """The tasks are solvable: carry past the moving cubes (Square) and push (Push), on native
+    physics (the engines agree; see test_native). Measured over these 64 episodes: Square 1.00
+    (0.97 over another 64), Push 0.80."""
+    env = M.make_env(name, physics="native")
+    n = 64
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    pol = jax.jit(jax.vmap(scripted_policy(env.spec)))
+    s = reset(jax.random.split(jax.random.key(seed), n))
+    success = np.zeros(n, bool)
+    for _ in range(env.spec.episode_steps):
+        s = step(s, pol(s.obs.observation, s.obs.desired_goal))
         success |= np.asarray(s.info.is_success)
-    assert success.any(), f"the scripted controller never reached the goal in {ce.env.spec.name}"
+    print(f"{name}: scripted success {success.mean():.3f} over {n} episodes")
+    assert success.mean() >= bound, \
+        f"the scripted controller reached the goal in {success.mean():.2f} of {name}'s episodes"
 
 
 @pytest.mark.parametrize("name", ["Push", "DynamicSquareObstacles-pushed"])
