@@ -19,12 +19,22 @@ twice: HGG and the MPC family; and every run of every method of one of these two
 vmapped batch (up to ``--max-batch`` episodes per call). The MPC methods run with each ``--predictor``; HGG has no predictor.
 ``--checkpoint`` is a policy export or a run folder holding best_policy/; ``{task}`` in it is
 replaced by the task name (':' → '-').
+
+Each task's results are saved in ``--out``/tasks/ as soon as it finishes. A rerun with the same
+settings into the same ``--out`` resumes: the finished tasks are read back, not run again. A
+folder that holds an evaluation with other settings (another protocol or actor, or a planner whose
+weights have changed since) is refused, naming the differences: pass another ``--out``, or
+``--overwrite`` to replace it. results.json's meta records, per task, a SHA-256 of the planner's
+weights file and of the settings that shape the results (``fingerprint``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
+import os
 import platform
 import sys
 import time
@@ -105,6 +115,8 @@ class Args:
     max_batch: int = 2400
     """Episodes per batched call: every run of every method of a group (HGG; the MPC family) is one
     batch up to this size (a GPU runs 2400 about as fast as 200); lower it if memory runs short."""
+    overwrite: bool = False
+    """Replace an evaluation of other settings already in --out (without it, such a folder is refused)."""
 
     def __post_init__(self):
         if self.episodes < 1 or self.runs < 1:
@@ -178,6 +190,150 @@ def _planners(args: Args, tasks: list[str]) -> tuple[dict, dict]:
     return planners, configs
 
 
+def _actor_config(env, actor_kw: dict, mpc_kw: dict):
+    """The MPC actor of an env at its control rate, with the command line's overrides."""
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+    try:
+        return P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides=actor_kw, **mpc_kw)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
+
+
+# Settings that do not change a result: where it goes, the pictures, how episodes are batched, and
+# where the planner is read from (its weights are hashed instead).
+_NOT_IN_FINGERPRINT = ("out", "figures", "max_batch", "overwrite", "checkpoint")
+
+
+def _sha256(*blobs: bytes) -> str:
+    h = hashlib.sha256()
+    for b in blobs:
+        h.update(hashlib.sha256(b).digest())
+    return h.hexdigest()
+
+
+def fingerprint(args: Args) -> dict:
+    """What an evaluation of ``args`` computes, as JSON values: ``{"settings": ..., "tasks": {task:
+    {"planner_sha256", "settings_sha256", "physics"}}}``. ``planner_sha256`` hashes the bytes of
+    the planner export that will be evaluated (weights and their policy.json; None without a planner
+    method); ``settings_sha256`` hashes the protocol settings with the task's resolved MPC actor
+    (library defaults included) and physics. Builds each task's env (no compile) and reads the
+    checkpoints; raises SystemExit for a missing or bad one, as the evaluation would."""
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+    settings = {k: v for k, v in dataclasses.asdict(args).items() if k not in _NOT_IN_FINGERPRINT}
+    settings = json.loads(json.dumps(settings, default=str))
+    actor_kw, mpc_kw = actor_overrides(args)
+    mpc_family = [m for m in args.methods if m != "hgg"]
+    tasks = {}
+    for task in expand_tasks(args.tasks):
+        env = P.make_eval_env(task, (mpc_family or ["hgg"])[0], clock_s=args.clock_s, physics=args.physics)
+        actor = dataclasses.asdict(_actor_config(env, actor_kw, mpc_kw)) if mpc_family else None
+        planner = None
+        if any(m in ("hgg", "mpc_hgg") for m in args.methods):
+            if args.checkpoint is None:
+                raise SystemExit(f"error: methods {args.methods} need a trained planner: pass --checkpoint")
+            try:
+                directory = P.resolve_policy_dir(args.checkpoint, task)
+                planner = _sha256(*(p.read_bytes() for p in sorted(directory.iterdir())
+                                    if p.is_file() and not p.name.endswith(".tmp")))
+            except (FileNotFoundError, OSError) as e:
+                raise SystemExit(f"error: {e}") from e
+        physics = getattr(env, "physics_name", None)
+        blob = json.dumps({"settings": settings, "actor": actor, "physics": physics}, sort_keys=True, default=str)
+        tasks[task] = {"planner_sha256": planner, "settings_sha256": _sha256(blob.encode()), "physics": physics}
+    return {"settings": settings, "tasks": tasks}
+
+
+def _task_file(out: Path, task: str) -> Path:
+    return out / "tasks" / (task.replace(":", "-") + ".json")
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` through a temporary file in the same folder (fsync, then rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _differences(saved: dict, now: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(saved) | set(now)):
+        a, b = saved.get(k, "(unset)"), now.get(k, "(unset)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} there, {b!r} here")
+    return out
+
+
+def check_out(args: Args, fp: dict) -> dict[str, dict]:
+    """The tasks of ``args.out`` that an earlier run of this same evaluation finished (task -> its
+    saved results), to be read back instead of run. Raises SystemExit with an ``error:`` line when
+    ``args.out`` holds an evaluation of other settings (or one without its per-task results), unless
+    ``args.overwrite``, which drops them."""
+    out = Path(args.out)
+    saved = sorted((out / "tasks").glob("*.json")) if (out / "tasks").is_dir() else []
+    if args.overwrite:
+        for p in saved:
+            p.unlink()
+            p.with_suffix(".npz").unlink(missing_ok=True)
+        return {}
+    done, diffs = {}, []
+    for p in saved:
+        try:
+            rec = json.loads(p.read_text())
+            task = rec["task"]
+            there = {"settings": rec["settings"], "task": rec["fingerprint"]}
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"error: --out {out} holds an unreadable task result {p} ({type(e).__name__}: {e}); "
+                             "pass --overwrite to replace it, or another --out") from None
+        here = {"settings": fp["settings"], "task": fp["tasks"].get(task, "(not evaluated here)")}
+        diff = _differences(there, here)
+        if diff:
+            diffs.append(f"{task}: {'; '.join(diff)}")
+        else:
+            done[task] = rec
+    if diffs:
+        raise SystemExit(f"error: --out {out} holds an evaluation with other settings ({' | '.join(diffs)}); "
+                         "pass --overwrite to replace it, or another --out")
+    if (out / "results.json").exists() and set(done) != set(fp["tasks"]):
+        raise SystemExit(f"error: --out {out} holds the results of another evaluation (results.json without "
+                         "this evaluation's per-task results); pass --overwrite to replace it, or another --out")
+    return done
+
+
+def _save_task(out: Path, task: str, fp: dict, entries: list, actor, wall_s: float, figure) -> None:
+    """One finished task's results (and its figure's episodes), each file written atomically; the
+    JSON last, so that its presence means the task is complete."""
+    import numpy as np  # noqa: PLC0415
+    path = _task_file(out, task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    title = None
+    if figure is not None:
+        import io  # noqa: PLC0415
+        _, record, title = figure
+        buf = io.BytesIO()
+        np.savez(buf, **{f.name: np.asarray(getattr(record, f.name)) for f in dataclasses.fields(record)
+                         if getattr(record, f.name) is not None})
+        _write_atomic(path.with_suffix(".npz"), buf.getvalue())
+    rec = {"task": task, "settings": fp["settings"], "fingerprint": fp["tasks"][task], "entries": entries,
+           "actor": actor, "wall_s": wall_s, "figure_title": title}
+    _write_atomic(path, json.dumps(rec).encode())
+
+
+def _load_figure(out: Path, task: str, rec: dict, spec):
+    import numpy as np  # noqa: PLC0415
+
+    from mpchgg_jax.policies import EpisodeRecord  # noqa: PLC0415
+    path = _task_file(out, task).with_suffix(".npz")
+    if rec.get("figure_title") is None or not path.is_file():
+        return None
+    with np.load(path) as z:
+        return spec, EpisodeRecord(**{k: z[k] for k in z.files}), rec["figure_title"]
+
+
 # Programs compiled ahead by precompile(), for evaluate() in the same process. Keyed by everything
 # that shapes a group's program: the task, the group, the settings and the planner's architecture
 # (its DDPGConfig; the weights are an argument). JAX's persistent cache cannot stand in for this
@@ -211,11 +367,7 @@ def _groups(args: Args, task: str, planners: dict, actor_kw: dict, mpc_kw: dict)
         if group == "hgg":
             policy = P.make_policy("hgg", env.spec, planner=planners[task], control_dt=env.spec.control_dt)
         else:
-            try:
-                actor_config = P.default_actor_config(env.spec, env.spec.control_dt,
-                                                      actor_overrides=actor_kw, **mpc_kw)
-            except ValueError as e:
-                raise SystemExit(f"error: {e}") from e
+            actor_config = _actor_config(env, actor_kw, mpc_kw)
             summary = P.actor_summary(actor_config)
             policy = P.make_mpc_family(env.spec, planner=planners.get(task), control_dt=env.spec.control_dt,
                                        actor_config=actor_config)
@@ -262,11 +414,28 @@ def evaluate(args: Args) -> tuple[dict, dict]:
     tasks = expand_tasks(args.tasks)
     planners, configs = _planners(args, tasks)
     actor_kw, mpc_kw = actor_overrides(args)
+    fp = fingerprint(args)
+    done = check_out(args, fp)  # before any rollout
     actor_settings = {}
     entries, episodes, timing = [], {}, {}
     for task in tasks:
+        if task in done:
+            rec = done[task]
+            entries += rec["entries"]
+            timing[task] = rec["wall_s"]
+            if rec.get("actor") is not None:
+                actor_settings[task] = rec["actor"]
+            if args.figures:
+                from mpchgg_jax import policies as P  # noqa: PLC0415
+                spec = P.make_eval_env(task, "mpc", clock_s=args.clock_s, physics=args.physics).spec
+                figure = _load_figure(args.out, task, rec, spec)
+                if figure is not None:
+                    episodes[task] = figure
+            print(f"{task:28s} finished earlier: read back from {_task_file(args.out, task)}", flush=True)
+            continue
         t_task = time.perf_counter()
         figure_rec = None
+        first_entry = len(entries)
         for group, jobs, env, run, per_call, cells, inputs, summary in _groups(args, task, planners, actor_kw,
                                                                                 mpc_kw):
             if summary is not None:
@@ -310,20 +479,21 @@ def evaluate(args: Args) -> tuple[dict, dict]:
         if figure_rec is not None:
             episodes[task] = figure_rec
         timing[task] = time.perf_counter() - t_task
+        _save_task(args.out, task, fp, entries[first_entry:], actor_settings.get(task), timing[task], figure_rec)
     meta = {"clock_s": args.clock_s, "episodes": args.episodes, "runs": args.runs, "seed": args.seed,
             "checkpoint": args.checkpoint, "variant": args.variant, "methods": list(args.methods),
             "predictors": list(args.predictor), "actor_overrides": actor_kw, "mpc_overrides": mpc_kw,
             "actor": actor_settings, "physics": args.physics, "task_wall_s": timing,
             "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
             "jax": jax.__version__, "mujoco": mujoco.__version__, "python": platform.python_version(),
-            "argv": sys.argv[1:]}
+            "argv": sys.argv[1:], "fingerprint": fp}
     return R.make_results(entries, args.tolerances, meta), episodes
 
 
 def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv, description=__doc__)
     expand_tasks(args.tasks)  # a bad task name is reported before the folder is made
-    # Checked before the rollouts: the full protocol takes hours, and nothing is saved until the end.
+    # Checked before the rollouts: the full protocol takes hours.
     output_folder(args.out)
     from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
     enable_compile_cache()

@@ -5,8 +5,8 @@ and every success rate that differs from the paper's by more than a threshold.
     python experiments/report.py 'runs/final/*/results.json' --out benchmarks/results/paper_table_cpu
 
 Each input is a ``results.json`` written by ``experiments/evaluate.py`` (or a folder holding one; shell
-patterns are expanded). Entries with the same (task, method, predictor, planner variant) are taken
-from the later file. Episode pictures (``episode_*.png``) next to the inputs are copied into the report.
+patterns are expanded). Two entries of the same (task, method, predictor, planner variant) stop the
+merge with an error naming both files. Episode pictures (``episode_*.png``) next to the inputs are copied into the report.
 Writes ``--out``/results.json, results.md (the table, then the differences) and the figures.
 """
 
@@ -56,9 +56,10 @@ def main(argv: list[str] | None = None) -> dict:
 
     paths = _inputs(args.results)
     try:
-        merged = R.merge_results([R.load_results(p) for p in paths])  # ValueError: wrong format or tolerances
+        # ValueError: wrong format, other tolerances, or an entry in two files
+        merged = R.merge_results([R.load_results(p) for p in paths], sources=[str(p) for p in paths])
     except ValueError as e:
-        raise SystemExit(f"cannot merge {', '.join(map(str, paths))}: {e}") from e
+        raise SystemExit(f"error: cannot merge {', '.join(map(str, paths))}: {e}") from e
     merged["meta"]["merged_from"] = [str(p) for p in paths]
     diffs = R.paper_differences(merged, args.threshold)
     notes = "\n".join([f"## Success rates differing from the paper's by more than {args.threshold:g} "

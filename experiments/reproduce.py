@@ -12,9 +12,13 @@ reward η (default −4 and −1) it trains a planner with the ``--preset`` sche
 checkpoint by test success, SPEC §7), then evaluates into ``out/eval/<task>/eta<η>``: all methods
 for the first η, the planner methods (hgg, mpc_hgg) for the others (MPC alone has no planner).
 Everything is resumable per task: a finished training (``final_policy/``) or evaluation
-(``results.json``) is skipped, an interrupted training is resumed from its checkpoint. One made with
-other settings (another --seed, schedule or evaluation protocol) stops the study before any work,
-naming the differences: pass another ``--out`` for another study. At the end
+(``results.json``) is skipped, an interrupted training is resumed from its checkpoint (its
+``wall.json`` adds up the wall-clock of every segment), an interrupted evaluation from its finished
+tasks. One made with other settings (another --seed, schedule or evaluation protocol) stops the
+study before any work, naming the differences: pass another ``--out`` for another study. An
+evaluation is tied to the planner's weights and the MPC actor's settings (their hashes are in its
+results.json): one whose planner has changed since, or whose actor settings differ (new library
+defaults), is run again. At the end
 the results of every task are merged into ``out/report`` (table next to the paper, bar charts,
 Fig.-7-like pictures, wall-clock per task) and packed into ``out/reproduce.tar.gz``.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shlex
 import sys
 import tarfile
@@ -117,16 +122,43 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
     argv = argv + (["--resume"] if resume else [])
     print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
     t0 = time.perf_counter()
+    finished = False
     try:
         train_cli.main(argv)
+        finished = True
     except SystemExit as e:
         if e.code == 130:  # Ctrl-C: train.py names --resume, which this study passes by itself
             print("[reproduce] to continue, run the same reproduce.py command again (finished steps are "
                   "skipped, this training resumes)", file=sys.stderr)
         raise
-    wall = time.perf_counter() - t0
-    (run_dir / "wall.json").write_text(json.dumps({"train_s": wall, "resumed": resume}))
+    finally:
+        wall = time.perf_counter() - t0
+        if run_dir.is_dir():
+            _add_segment(run_dir / "wall.json", wall, resume, finished)
     return run_dir, wall
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _add_segment(path: Path, wall: float, resumed: bool, finished: bool) -> None:
+    """Record one training segment in wall.json: ``segments`` (each one's wall-clock, whether it
+    resumed and whether it ran to its end) and ``train_s``, their total. A fresh start begins a new
+    list; a resume adds to the one there."""
+    segments = []
+    if resumed:
+        try:
+            segments = list(json.loads(path.read_text())["segments"])
+        except (OSError, ValueError, KeyError, TypeError):
+            segments = []  # none recorded (or an older file): this segment starts the list
+    segments.append({"train_s": wall, "resumed": resumed, "finished": finished})
+    _write_atomic(path, json.dumps({"train_s": sum(s["train_s"] for s in segments), "segments": segments}))
 
 
 def _eval_dir(args: Args, task: str, eta: float) -> Path:
@@ -221,7 +253,8 @@ def check_existing_planner(name: str, run_dir: Path, wanted) -> None:
 def check_existing_evaluation(name: str, eval_dir: Path, wanted) -> None:
     """An evaluation already in the study folder (to be skipped) must have run this study's protocol
     (episodes, runs, seed, clock, physics, methods, predictors, tolerances); raises SystemExit naming
-    each difference. The actor's settings are not compared: the table names them on every row."""
+    each difference. The planner's weights and the actor's settings are compared once the planner
+    is trained (:func:`evaluate_task`): an evaluation of other ones is run again."""
     path = eval_dir / "results.json"
     if not path.is_file():
         return
@@ -248,6 +281,9 @@ def check_settings(args: Args, tasks: list[str]) -> None:
     before the first training: a bad η, --train-args or evaluation setting then fails at once
     instead of after hours of training; so does a planner or evaluation already in ``--out`` that
     was made with other settings (it would be skipped). Raises SystemExit naming the planner."""
+    tags = [_eta_tag(eta) for eta in args.etas]
+    if len(set(tags)) != len(tags):
+        raise SystemExit(f"error: --etas {' '.join(f'{e:g}' for e in args.etas)} names a planner twice")
     for task in tasks:
         for i, eta in enumerate(args.etas):
             name, train_argv = _train_argv(args, task, eta)
@@ -270,14 +306,35 @@ def check_settings(args: Args, tasks: list[str]) -> None:
                     check_existing_evaluation(name, _eval_dir(args, task, eta), parsed)
 
 
+def _saved_fingerprint(path: Path):
+    try:
+        return json.loads(path.read_text())["meta"]["fingerprint"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> tuple[Path, float]:
+    """Evaluate one planner, or skip an evaluation of these very weights and settings; one of other
+    weights or actor settings (a retrained planner, new library defaults) is run again."""
     eval_dir = _eval_dir(args, task, eta)
-    if (eval_dir / "results.json").is_file():
-        print(f"[reproduce] {eval_dir}: evaluated already, skipping", flush=True)
-        return eval_dir, 0.0
     argv = _eval_argv(args, task, eta, run_dir, first)
     if not argv:
         return eval_dir, 0.0
+    eval_args = tyro.cli(evaluate_cli.Args, args=argv)
+    if (eval_dir / "results.json").is_file() or (eval_dir / "tasks").is_dir():
+        fp = evaluate_cli.fingerprint(eval_args)
+        try:
+            evaluate_cli.check_out(eval_args, fp)  # an interrupted evaluation of the same: resumed
+            resumable, why = True, "made with other planner weights or actor settings"
+        except SystemExit as e:
+            resumable, why = False, str(e.code).removeprefix("error: ")
+        finished = (eval_dir / "results.json").is_file()
+        if finished and resumable and _saved_fingerprint(eval_dir / "results.json") == fp:
+            print(f"[reproduce] {eval_dir}: evaluated already, skipping", flush=True)
+            return eval_dir, 0.0
+        if finished or not resumable:
+            print(f"[reproduce] {eval_dir}: {why}; evaluating again", flush=True)
+            argv = argv + ["--overwrite"]
     print(f"[reproduce] evaluate: {' '.join(argv)}", flush=True)
     t0 = time.perf_counter()
     evaluate_cli.main(argv)
@@ -312,18 +369,22 @@ def main(argv: list[str] | None = None) -> Path:
                 thread.join()  # its compiles are the evaluation's; waiting costs what compiling would
             eval_dir, t_eval = evaluate_task(args, task, eta, run_dir, first=i == 0)
             if t_eval:
-                (eval_dir / "wall.json").write_text(json.dumps({"eval_s": t_eval}))
+                _write_atomic(eval_dir / "wall.json", json.dumps({"eval_s": t_eval}))
             walls[f"{task} η={eta:g}"] = {"train_s": _wall(run_dir / "wall.json", "train_s"),
                                           "eval_s": _wall(eval_dir / "wall.json", "eval_s")}
-    results, figures = [], []
+    results, sources, figures = [], [], []
     for task in tasks:
         for eta in args.etas:
             d = _eval_dir(args, task, eta)
             if (d / "results.json").is_file():
                 results.append(R.load_results(d / "results.json"))
+                sources.append(str(d / "results.json"))
                 # every planner's episode picture, named with its η (evaluate.py names it by task only)
                 figures += [(p, f"{p.stem}_{_eta_tag(eta)}{p.suffix}") for p in sorted(d.glob("episode_*.png"))]
-    merged = R.merge_results(results)
+    try:
+        merged = R.merge_results(results, sources=sources)
+    except ValueError as e:
+        raise SystemExit(f"error: cannot merge the evaluations: {e}") from None
     merged["meta"].update({"study": dataclasses.asdict(args) | {"out": str(args.out)}, "wall_clock": walls})
     diffs = R.paper_differences(merged)
     rows = ["| task / planner | train (s) | evaluate (s) |", "|---|---|---|"]

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -132,6 +133,17 @@ def _plots(out: Path, summary: list[dict], trials: list[dict], cfg: TrainConfig)
     plt.close(fig)
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """``text`` into ``path`` through a temporary file in the same folder: a crash leaves the old file
+    or the new one, never a half-written one that a restart would take for a finished group."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 def run_sweep(args: Args, log=print) -> dict:
     """The sweep of ``args``; returns the results.json content."""
     if args.seeds < 1:
@@ -152,8 +164,11 @@ def run_sweep(args: Args, log=print) -> dict:
     done: dict[int, dict] = {}  # trial index -> its record (finished now or earlier)
     failed: dict[int, dict] = {}
     pending = []
+    # A group's id keys on everything that alters its result, the task and physics included, so a
+    # rerun into the same --out with other settings computes its own groups.
+    gids = [g.fingerprint(seeds, settings, env=factory.identity(g.env_overrides)) for g in groups]
     for gi, group in enumerate(groups):
-        gid = group.fingerprint(seeds, settings)
+        gid = gids[gi]
         path = out / "groups" / f"{gid}.json"
         if path.exists():
             done[gi] = json.loads(path.read_text())
@@ -163,14 +178,15 @@ def run_sweep(args: Args, log=print) -> dict:
 
     def finish(gi: int, result: dict | None, error: str | None) -> None:
         group = groups[gi]
-        gid = group.fingerprint(seeds, settings)
+        gid = gids[gi]
         if error is not None:  # a failing group is reported; the others go on
             log(f"group {gi} ({gid}) FAILED: {error}")
             failed[gi] = {"group": gid, "static": group.static, "error": error,
                           "trials": sw.failed_records(group, seeds, error)}
             return  # not written: a restart tries the failed group again
-        record = {"group": gid, "static": group.static, **result}
-        (out / "groups" / f"{gid}.json").write_text(json.dumps(record, indent=1))
+        record = {"group": gid, "static": group.static, "task": args.task,
+                  "physics": factory.identity(group.env_overrides)["physics"], **result}
+        _write_atomic(out / "groups" / f"{gid}.json", json.dumps(record, indent=1))
         done[gi] = record
         log(f"group {gi} ({gid}): {len(group.settings)}×{len(seeds)} runs, compile {record['compile_s']:.1f}s, "
             f"run {record['run_s']:.1f}s")

@@ -44,17 +44,33 @@ def make_results(entries: list[dict], tolerances=(0, 1, 2), meta: dict | None = 
             "entries": list(entries)}
 
 
-def merge_results(results: list[dict]) -> dict:
-    """Concatenate the entries of several results (same tolerances), later ones replacing equal keys."""
+def merge_results(results: list[dict], sources: list[str] | None = None) -> dict:
+    """Concatenate the entries of several results (same tolerances).
+
+    Two entries of the same (task, method, predictor, planner variant) raise ValueError naming the
+    entry and both of its sources (``sources[i]`` names ``results[i]``, e.g. its file; default
+    'result i'): the table has one row per key, and which one to keep is the caller's choice.
+    """
     if not results:
         raise ValueError("merge_results needs at least one result")
+    if sources is None:
+        sources = [f"result {i}" for i in range(len(results))]
+    if len(sources) != len(results):
+        raise ValueError(f"merge_results: {len(sources)} sources for {len(results)} results")
     tol = results[0]["tolerances"]
     rows: dict[tuple, dict] = {}
-    for r in results:
+    where: dict[tuple, str] = {}
+    for r, source in zip(results, sources):
         if r["tolerances"] != tol:
             raise ValueError(f"cannot merge results with tolerances {r['tolerances']} and {tol}")
         for e in r["entries"]:
-            rows[(e["task"], e["method"], e["predictor"], e.get("variant", ""))] = e
+            key = (e["task"], e["method"], e["predictor"], e.get("variant", ""))
+            if key in rows:
+                task, method, predictor, variant = key
+                raise ValueError(f"duplicate entry task={task!r} method={method!r} predictor={predictor!r} "
+                                 f"variant={variant!r}: in {where[key]} and in {source}")
+            rows[key] = e
+            where[key] = source
     meta = {}
     for r in results:
         meta.update(r.get("meta", {}))

@@ -244,10 +244,13 @@ class Group:
     def env_overrides(self) -> dict:
         return {k.split(".", 1)[1]: v for k, v in self.static.items() if k.startswith("env.")}
 
-    def fingerprint(self, seeds: list[int], settings: list[dict]) -> str:
-        """A stable id of what the group computes (its resume key)."""
+    def fingerprint(self, seeds: list[int], settings: list[dict], env: dict | None = None) -> str:
+        """A stable id of what the group computes (its resume key): every setting's full config, the
+        seeds, the settings' places in the sweep and ``env``, the description of the env the group
+        runs on (:meth:`EnvFactory.identity`: task, physics and the whole task spec)."""
         blob = json.dumps({"cfg": dataclasses.asdict(self.cfg), "static": self.static, "seeds": list(seeds),
-                           "settings": [settings[i] for i in self.settings], "indices": list(self.settings)},
+                           "settings": [settings[i] for i in self.settings], "indices": list(self.settings),
+                           "configs": [dataclasses.asdict(c) for c in self.configs], "env": env},
                           sort_keys=True, default=str)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
@@ -395,6 +398,20 @@ class EnvFactory:
         if self.physics not in PHYSICS:
             raise ValueError(f"physics must be one of {PHYSICS}, got {self.physics!r}")
         return get_task(self.task, **overrides)
+
+    def identity(self, env_overrides: dict | None = None) -> dict:
+        """What the env of ``env_overrides`` is, as JSON values: the task, the physics it runs on
+        ('auto' resolved as the env resolves it on this machine; None for the point env, which has
+        one) and every field of its task spec. Part of a sweep group's resume key."""
+        point = self.task == "Point" or self.task.startswith("Point:")
+        physics = None
+        if not point:
+            physics = self.physics
+            if physics == "auto":
+                from mpchgg_jax.envs.env import _native_available  # noqa: PLC0415
+                physics = "native" if jax.default_backend() == "cpu" and _native_available() else "mjx"
+        spec = json.loads(json.dumps(dataclasses.asdict(self.spec(env_overrides)), default=str))
+        return {"task": self.task, "physics": physics, "spec": spec}
 
     def __call__(self, env_overrides: dict, cfg: TrainConfig):
         eta = cfg.ddpg.eta
