@@ -275,10 +275,12 @@ def check_out(args: Args, fp: dict) -> dict[str, dict]:
     ``args.overwrite``, which drops them."""
     out = Path(args.out)
     saved = sorted((out / "tasks").glob("*.json")) if (out / "tasks").is_dir() else []
-    if args.overwrite:
+    if args.overwrite:  # the old results go now, so that an interrupted new run resumes cleanly
         for p in saved:
             p.unlink()
             p.with_suffix(".npz").unlink(missing_ok=True)
+        for name in ("results.json", "results.md"):
+            (out / name).unlink(missing_ok=True)
         return {}
     done, diffs = {}, []
     for p in saved:

@@ -256,10 +256,15 @@ def check_existing_evaluation(name: str, eval_dir: Path, wanted) -> None:
     each difference. The planner's weights and the actor's settings are compared once the planner
     is trained (:func:`evaluate_task`): an evaluation of other ones is run again."""
     path = eval_dir / "results.json"
-    if not path.is_file():
-        return
+    if not path.is_file():  # an interrupted evaluation: its finished tasks hold its settings
+        path = next(iter(sorted((eval_dir / "tasks").glob("*.json"))), None) if (eval_dir / "tasks").is_dir() else None
+        if path is None:
+            return
     try:
         done = json.loads(path.read_text())
+        if "settings" in done and "meta" not in done:
+            done = {"meta": done["settings"] | {"predictors": done["settings"]["predictor"]},
+                    "tolerances": done["settings"]["tolerances"]}
         meta = done["meta"]
         there = {"episodes": meta["episodes"], "runs": meta["runs"], "seed": meta["seed"],
                  "clock_s": meta["clock_s"], "physics": meta["physics"], "methods": sorted(meta["methods"]),

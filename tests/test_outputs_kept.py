@@ -119,6 +119,7 @@ def test_merge_refuses_two_entries_of_one_key_naming_both_sources():
     assert sorted(e["mean"]["success@0"] for e in merged["entries"]) == [0.5, 0.7, 0.9]
 
 
+@pytest.mark.heavy
 def test_report_cli_refuses_a_duplicate_entry_and_writes_nothing(tmp_path):
     for name, s0 in (("a", 0.5), ("b", 0.9)):
         (tmp_path / name).mkdir()
@@ -133,6 +134,7 @@ def test_report_cli_refuses_a_duplicate_entry_and_writes_nothing(tmp_path):
 
 # evaluate.py: an existing --out is not replaced unasked; each task is saved as it finishes -----------
 
+@pytest.mark.heavy
 def test_evaluate_refuses_to_replace_another_evaluation(tmp_path):
     """--out holding results.json (and figures) of another evaluation: refused with one error line
     before any rollout, every file left as it was."""
@@ -144,6 +146,34 @@ def test_evaluate_refuses_to_replace_another_evaluation(tmp_path):
     line = _error_line(done)
     assert str(out) in line and "--overwrite" in line
     assert _tree(out) == before
+
+
+def test_evaluate_main_refuses_an_out_of_other_results_before_any_rollout(tmp_path, monkeypatch):
+    """The same refusal through evaluate.py's main in this process (no subprocess): a rollout or a
+    write would fail the test."""
+    sys.path.insert(0, str(EXPERIMENTS))
+    import evaluate as evaluate_cli  # noqa: PLC0415
+
+    from mpchgg_jax import policies as P  # noqa: PLC0415
+
+    def never(*a, **k):
+        raise AssertionError("an episode runner was built: the folder should have been refused before")
+
+    monkeypatch.setattr(P, "make_episode_runner", never)
+    monkeypatch.setattr(R, "write_report", never)
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps(_results(0.5)))
+    before = _tree(out)
+    with pytest.raises(SystemExit) as e:
+        evaluate_cli.main([*EVAL_TINY, "--tasks", TASK, "--out", str(out)])
+    assert str(e.value.code).startswith("error:") and "--overwrite" in str(e.value.code)
+    assert _tree(out) == before
+
+
+def _nan_as_none(runs: list[dict]) -> list[dict]:
+    """Run summaries as results.json writes them (strict JSON: NaN as null)."""
+    return [{k: None if v is None or v != v else v for k, v in r.items()} for r in runs]
 
 
 def _wait_for(path: Path, proc: subprocess.Popen, timeout: float) -> bool:
@@ -185,7 +215,7 @@ def test_evaluate_keeps_finished_tasks_through_a_kill_and_resumes(tmp_path):
     assert f"{OTHER_TASK:28s} finished earlier" not in resumed.stdout
     results = json.loads((out / "results.json").read_text())
     assert [e["task"] for e in results["entries"]] == [TASK, OTHER_TASK]
-    assert results["entries"][0]["runs"] == saved["entries"][0]["runs"]
+    assert _nan_as_none(results["entries"][0]["runs"]) == _nan_as_none(saved["entries"][0]["runs"])
     kept = _tree(out)
 
     line = _error_line(_cli("evaluate.py", *argv, "--seed", "1"))
