@@ -6,7 +6,8 @@ and every success rate that differs from the paper's by more than a threshold.
 
 Each input is a ``results.json`` written by ``experiments/evaluate.py`` (or a folder holding one; shell
 patterns are expanded). Two entries of the same (task, method, predictor, planner variant) stop the
-merge with an error naming both files. Episode pictures (``episode_*.png``) next to the inputs are copied into the report.
+merge with an error naming both files. Episode pictures (``episode_*.png``) next to the inputs are
+copied into the report.
 Writes ``--out``/results.json, results.md (the table, then the differences) and the figures.
 """
 

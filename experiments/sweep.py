@@ -11,7 +11,8 @@ share a compile; every other combination is its own compiled group. Unknown keys
 the wrong type stop the sweep before anything compiles.
 
 The output folder holds groups/<id>.json (written as each group finishes: a restarted sweep skips
-them), results.json (every trial and the per-setting summary), table.md and the plots
+them; the id keys on every setting, the seeds, the task, its physics and its task spec, so a rerun
+with other ones computes its own groups), results.json (every trial and the per-setting summary), table.md and the plots
 final_success.png (mean ± std per setting) and curves.png (test success per setting over cycles).
 A group that raises is recorded as failed and the sweep goes on; a diverged run is marked as such.
 

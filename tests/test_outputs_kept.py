@@ -253,7 +253,8 @@ def test_reproduce_one_task_one_eta_end_to_end(study):
     wall = json.loads((out / "train" / PLANNER / "wall.json").read_text())
     assert len(wall["segments"]) == 1 and wall["train_s"] == wall["segments"][0]["train_s"] > 0
     assert wall["segments"][0]["finished"] is True
-    fp = json.loads((out / "eval" / TASK.replace(":", "-") / "eta-4" / "results.json").read_text())["meta"]["fingerprint"]
+    evaluation = json.loads((out / "eval" / TASK.replace(":", "-") / "eta-4" / "results.json").read_text())
+    fp = evaluation["meta"]["fingerprint"]
     assert len(fp["tasks"][TASK]["planner_sha256"]) == 64 and len(fp["tasks"][TASK]["settings_sha256"]) == 64
     md = (out / "report" / "results.md").read_text()
     assert "## Wall-clock per task" in md and f"| {TASK} η=-4 |" in md
@@ -273,9 +274,9 @@ def test_reproduce_rerun_skips_every_step_and_keeps_the_results(study, tmp_path)
 
 
 @pytest.mark.heavy
-def test_reproduce_adds_up_resumed_training_and_reevaluates_a_changed_planner(study, tmp_path):
-    """A training resumed from its checkpoint adds a segment to wall.json (the total is their sum);
-    an evaluation whose planner weights have changed since is run again, not reused."""
+def test_reproduce_reevaluates_a_changed_planner_and_adds_up_resumed_training(study, tmp_path):
+    """An evaluation whose planner weights have changed since is run again, not reused; a training
+    resumed from its checkpoint adds a segment to wall.json (the total is their sum)."""
     import flax.serialization
     import jax
 
@@ -285,23 +286,24 @@ def test_reproduce_adds_up_resumed_training_and_reevaluates_a_changed_planner(st
     shutil.copytree(study[0], out)
     run = out / "train" / PLANNER
     eval_file = out / "eval" / TASK.replace(":", "-") / "eta-4" / "results.json"
-    one = json.loads((run / "wall.json").read_text())
-    # As if the training had stopped after its last checkpoint: the rerun resumes it.
-    shutil.rmtree(run / "final_policy")
-    resumed = _ok(_cli("reproduce.py", *STUDY, "--out", str(out)))
-    assert "--resume" in resumed.stdout
-    assert "evaluated already, skipping" in resumed.stdout  # the same best_policy: reused
-    two = json.loads((run / "wall.json").read_text())
-    assert len(two["segments"]) == 2 and two["segments"][0] == one["segments"][0]
-    assert two["segments"][1]["resumed"] is True
-    assert two["train_s"] == pytest.approx(sum(s["train_s"] for s in two["segments"]))
 
     # Other weights in the planner's export: the evaluation of the old ones is not reused.
     old = json.loads(eval_file.read_text())["meta"]["fingerprint"]["tasks"][TASK]["planner_sha256"]
     loaded = load_policy(run / "best_policy")
     moved = jax.tree.map(lambda x: x + 0.05, loaded.policy)
     (run / "best_policy" / "policy.msgpack").write_bytes(flax.serialization.to_bytes(jax.device_get(moved)))
-    third = _ok(_cli("reproduce.py", *STUDY, "--out", str(out)))
-    assert "evaluating again" in third.stdout and "evaluated already" not in third.stdout
+    again = _ok(_cli("reproduce.py", *STUDY, "--out", str(out)))
+    assert "evaluating again" in again.stdout and "evaluated already" not in again.stdout
     new = json.loads(eval_file.read_text())["meta"]["fingerprint"]["tasks"][TASK]["planner_sha256"]
     assert new != old
+
+    # As if the training had stopped after its last checkpoint: the rerun resumes it.
+    one = json.loads((run / "wall.json").read_text())
+    shutil.rmtree(run / "final_policy")
+    resumed = _ok(_cli("reproduce.py", *STUDY, "--out", str(out)))
+    assert "--resume" in resumed.stdout
+    assert "evaluated already, skipping" in resumed.stdout  # the same best_policy as evaluated: reused
+    two = json.loads((run / "wall.json").read_text())
+    assert len(two["segments"]) == 2 and two["segments"][0] == one["segments"][0]
+    assert two["segments"][1]["resumed"] is True
+    assert two["train_s"] == pytest.approx(sum(s["train_s"] for s in two["segments"]))
