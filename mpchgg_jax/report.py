@@ -44,17 +44,33 @@ def make_results(entries: list[dict], tolerances=(0, 1, 2), meta: dict | None = 
             "entries": list(entries)}
 
 
-def merge_results(results: list[dict]) -> dict:
-    """Concatenate the entries of several results (same tolerances), later ones replacing equal keys."""
+def merge_results(results: list[dict], sources: list[str] | None = None) -> dict:
+    """Concatenate the entries of several results (same tolerances).
+
+    Two entries of the same (task, method, predictor, planner variant) raise ValueError naming the
+    entry and both of its sources (``sources[i]`` names ``results[i]``, e.g. its file; default
+    'result i'): the table has one row per key, and which one to keep is the caller's choice.
+    """
     if not results:
         raise ValueError("merge_results needs at least one result")
+    if sources is None:
+        sources = [f"result {i}" for i in range(len(results))]
+    if len(sources) != len(results):
+        raise ValueError(f"merge_results: {len(sources)} sources for {len(results)} results")
     tol = results[0]["tolerances"]
     rows: dict[tuple, dict] = {}
-    for r in results:
+    where: dict[tuple, str] = {}
+    for r, source in zip(results, sources):
         if r["tolerances"] != tol:
             raise ValueError(f"cannot merge results with tolerances {r['tolerances']} and {tol}")
         for e in r["entries"]:
-            rows[(e["task"], e["method"], e["predictor"], e.get("variant", ""))] = e
+            key = (e["task"], e["method"], e["predictor"], e.get("variant", ""))
+            if key in rows:
+                task, method, predictor, variant = key
+                raise ValueError(f"duplicate entry task={task!r} method={method!r} predictor={predictor!r} "
+                                 f"variant={variant!r}: in {where[key]} and in {source}")
+            rows[key] = e
+            where[key] = source
     meta = {}
     for r in results:
         meta.update(r.get("meta", {}))
@@ -251,6 +267,18 @@ def _slug(name: str) -> str:
     return out
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """``text`` into ``path`` through a temporary file in the same folder: a crash leaves the old
+    file or the new one, never half of one."""
+    import os  # noqa: PLC0415
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120,
                  extra_figures=(), notes: str = "", figures: bool = True) -> dict:
     """Write results.json, results.md, success_<task>[_cv].png and episode_<task>.png into ``folder``.
@@ -288,7 +316,7 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
             shutil.copyfile(src, dst)
         figures.append(dst)
     json_path = folder / "results.json"
-    json_path.write_text(json.dumps(_clean(results), indent=1, allow_nan=False))
+    _write_atomic(json_path, json.dumps(_clean(results), indent=1, allow_nan=False))
     md = ["# Evaluation results (SPEC §7)", "",
           "Success rate with collision tolerance N (an episode fails once its collision *events* exceed N; "
           "it succeeds at its first step within the goal threshold), mean ± std over runs, next to the paper's "
@@ -301,5 +329,5 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
         md += [notes, ""]
     md += [f"![{p.stem}]({p.name})" for p in figures]
     md_path = folder / "results.md"
-    md_path.write_text("\n".join(md) + "\n")
+    _write_atomic(md_path, "\n".join(md) + "\n")
     return {"json": json_path, "markdown": md_path, "figures": figures}
