@@ -185,11 +185,98 @@ HAVE_BRAX = importlib.util.find_spec("brax") is not None
 needs_brax = pytest.mark.skipif(not HAVE_BRAX, reason='brax is not installed (pip install ".[brax]")')
 
 
-def _train_sac(env, num_timesteps, num_envs):
+@pytest.fixture
+def brax_compat():
+    """Brax 0.14.2's trainers on jax >= 0.10 (see ensure_jax_compat_for_brax); undone after."""
+    from mpchgg_jax.envs import ensure_jax_compat_for_brax  # noqa: PLC0415
+    defined = ensure_jax_compat_for_brax()
+    yield
+    if defined:
+        del jax.device_put_replicated
+
+
+@needs_brax
+def test_view_has_every_member_of_brax_env_interface():
+    from brax.envs.base import Env  # noqa: PLC0415
+    view = BraxView(make_point_env())
+    missing = [name for name in Env.__abstractmethods__ | {"unwrapped"} if not hasattr(view, name)]
+    assert not missing
+    assert isinstance(view.backend, str) and isinstance(view.observation_size, int)
+
+
+@pytest.mark.heavy
+@needs_brax
+def test_brax_own_auto_reset_repeats_the_first_goal_and_ours_does_not():
+    """The reason for ResamplingAutoReset: Brax's training wrap returns each lane to its cached
+    first state (the same goal every episode); wrap_for_training draws a new one."""
+    from brax.envs import training  # noqa: PLC0415
+    view = BraxView(make_point_env("Point", episode_steps=3))
+    goals = {}
+    for name, wrap in (("brax", training.wrap), ("ours", wrap_for_training)):
+        wrapped = wrap(view, episode_length=3)
+
+        @jax.jit
+        def run(key, wrapped=wrapped):
+            first = wrapped.reset(jax.random.split(key, 2))
+            def one(s, _):
+                s = wrapped.step(s, jnp.zeros((2, 4)))
+                return s, s.obs[:, -3:]
+            return first.obs[:, -3:], jax.lax.scan(one, first, None, length=9)[1]
+
+        first, seq = run(jax.random.PRNGKey(0))
+        goals[name] = np.concatenate([np.asarray(first)[None], np.asarray(seq)[2::3]])  # at each episode's start
+    brax_goals, our_goals = goals["brax"], goals["ours"]
+    np.testing.assert_array_equal(brax_goals, np.broadcast_to(brax_goals[0], brax_goals.shape))
+    assert len(np.unique(our_goals.reshape(-1, 3).round(6), axis=0)) == our_goals.size // 3
+
+
+class _GoalRecorder:
+    """Training-env wrapper of the test: records, host side, the goal of every lane at every step
+    of the batch of ``num_envs`` lanes (the evaluation's batch is another size and is not recorded)."""
+
+    def __init__(self, env, num_envs, log):
+        self.env, self.num_envs, self.log = env, num_envs, log
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    def reset(self, rng):
+        return self.env.reset(rng)
+
+    def step(self, state, action):
+        state = self.env.step(state, action)
+        if state.obs.shape[0] == self.num_envs:
+            jax.debug.callback(lambda g: self.log.append(np.asarray(g).reshape(-1, 3)), state.obs[..., -3:])
+        return state
+
+
+@pytest.mark.heavy
+@needs_brax
+@pytest.mark.parametrize("task", ["Push", "DynamicSquareObstacles"])
+def test_brax_sac_trains_on_the_view(task, brax_compat):
+    """Brax's SAC for 400 env steps (4 lanes, 50-step episodes) on C MuJoCo: it runs, its metrics
+    are finite, and the lanes' goals changed at their episode ends."""
     from brax.training.agents.sac import train as sac  # noqa: PLC0415
-    progress = []
-    _, params, metrics = sac.train(
-        env, num_timesteps=num_timesteps, episode_length=env.episode_length, wrap_env_fn=wrap_for_training,
-        num_envs=num_envs, num_eval_envs=2, batch_size=32, min_replay_size=64, max_replay_size=4096,
-        grad_updates_per_step=1, num_evals=2, seed=0, progress_fn=lambda step, m: progress.append((step, m)))
-    return params, metrics, progress
+    num_envs, log, progress = 4, [], []
+    view = BraxView(M.make_env(task, physics="native"))
+
+    def wrap(env, **kw):
+        return _GoalRecorder(wrap_for_training(env, **kw), num_envs, log)
+
+    make_policy, params, metrics = sac.train(
+        view, num_timesteps=400, episode_length=view.episode_length, wrap_env_fn=wrap, num_envs=num_envs,
+        num_eval_envs=2, batch_size=32, min_replay_size=64, max_replay_size=1024, num_evals=1, seed=0,
+        progress_fn=lambda step, m: progress.append((step, m)))
+    print(task, {k: round(float(v), 4) for k, v in metrics.items()})
+    assert progress and progress[-1][0] >= 400
+    for key in ("training/critic_loss", "training/actor_loss", "eval/episode_reward", "eval/episode_distance"):
+        assert key in metrics and np.isfinite(float(metrics[key])), (key, metrics.get(key))
+    assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
+    # Rewards are 0, -1 or eta (-4) per step: an episode's sum lies in [-4 * 50, 0].
+    assert -200.0 <= float(metrics["eval/episode_reward"]) <= 0.0
+    goals = np.concatenate(log)
+    assert len(goals) >= 100 * num_envs  # every training step of every lane was recorded
+    # 100 steps per lane: each lane ran two 50-step episodes and began a third, each with its own goal.
+    assert len(np.unique(goals.round(6), axis=0)) >= 3 * num_envs
