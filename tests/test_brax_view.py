@@ -280,3 +280,21 @@ def test_brax_sac_trains_on_the_view(task, brax_compat):
     assert len(goals) >= 100 * num_envs  # every training step of every lane was recorded
     # 100 steps per lane: each lane ran two 50-step episodes and began a third, each with its own goal.
     assert len(np.unique(goals.round(6), axis=0)) >= 3 * num_envs
+
+
+@pytest.mark.heavy
+@needs_brax
+def test_brax_ppo_trains_on_the_playground_dict_view(brax_compat):
+    """Brax's PPO on Playground's dict observation ({"state": ...}, read by its networks' default
+    obs key) of the obstacle task's point env: it runs and its metrics are finite."""
+    from brax.training.agents.ppo import train as ppo  # noqa: PLC0415
+    view = BraxView(make_point_env("DynamicSquareObstacles"), obs_mode="playground_dict")
+    assert view.observation_size == {"state": (25 + 9 * 2 + 3,)}
+    _, _, metrics = ppo.train(
+        view, num_timesteps=400, episode_length=view.episode_length, wrap_env_fn=wrap_for_training, num_envs=4,
+        num_eval_envs=2, batch_size=4, num_minibatches=1, unroll_length=10, num_updates_per_batch=1, num_evals=1,
+        seed=0)
+    print({k: round(float(v), 4) for k, v in metrics.items()})
+    for key in ("training/v_loss", "training/policy_loss", "eval/episode_reward", "eval/avg_episode_length"):
+        assert key in metrics and np.isfinite(float(metrics[key])), (key, metrics.get(key))
+    assert float(metrics["eval/avg_episode_length"]) == view.episode_length
