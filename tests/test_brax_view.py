@@ -155,6 +155,7 @@ def test_auto_reset_draws_new_goals_and_obstacle_phases():
     assert len(np.unique(phases.round(6), axis=0)) == len(phases), phases
 
 
+@pytest.mark.heavy
 def test_auto_reset_on_native_physics_resamples_and_is_deterministic():
     """Push on C MuJoCo under jit(vmap): new goals after the time limit, the object back at its
     start, and the same seed giving the same run."""
@@ -265,7 +266,7 @@ def test_brax_sac_trains_on_the_view(task, brax_compat):
     def wrap(env, **kw):
         return _GoalRecorder(wrap_for_training(env, **kw), num_envs, log)
 
-    make_policy, params, metrics = sac.train(
+    _, _, metrics = sac.train(
         view, num_timesteps=400, episode_length=view.episode_length, wrap_env_fn=wrap, num_envs=num_envs,
         num_eval_envs=2, batch_size=32, min_replay_size=64, max_replay_size=1024, num_evals=1, seed=0,
         progress_fn=lambda step, m: progress.append((step, m)))
