@@ -179,6 +179,7 @@ def test_update_moves_targets_by_polyak_per_update():
     assert int(new.updates) == 1 and np.isfinite(float(metrics.critic_loss))
 
 
+@pytest.mark.heavy
 def test_critic_learns_a_constant_return():
     # With r = −1 everywhere the fixed point is −1/(1−γ)·(1−γ^∞) ≈ −50: the critic must move towards it.
     state = INIT(jax.random.PRNGKey(0))

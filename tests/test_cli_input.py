@@ -319,6 +319,7 @@ def test_sweep_plan_builds_each_groups_task_spec():
     assert sw.EnvFactory("Point:DynamicSquareObstacles").spec({"episode_steps": 7}).episode_steps == 7
 
 
+@pytest.mark.heavy
 def test_sweep_exits_non_zero_when_a_group_failed(tmp_path):
     """The script itself (its __main__), with the group's compile replaced by a failure."""
     code = ("import runpy, sys\n"

@@ -73,6 +73,7 @@ def test_array_keys_share_a_compile_and_shape_keys_do_not(env, base):
     assert all(len(g.settings) == 1 for g in es.plan(base, es.grid_settings(grid), env, vmap=False))
 
 
+@pytest.mark.heavy
 def test_traced_settings_reach_the_actor_as_the_concrete_config_does(env, base):
     """One MPC-family step from E reset states: vmapped over (radius, slack weight, lead) = each config built alone."""
     values = {"mpc.cube_radius": np.asarray([0.05, 0.15], np.float32), "mpc.w_slack": np.asarray([300.0, 30.0], np.float32),
@@ -112,6 +113,7 @@ def test_vmapped_group_matches_the_settings_compiled_alone(env, base):
     assert batched[0]["mpc_infeasible"] != batched[1]["mpc_infeasible"]
 
 
+@pytest.mark.heavy
 def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="mpc.w_slak"):
         eval_cli.main(["--grid", "mpc.w_slak=1", "--task", TASK, "--out", str(tmp_path / "bad")])
@@ -154,6 +156,7 @@ def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
             assert cells[first + 5] == f"{r['latency']['step_ms']:.2f}"
 
 
+@pytest.mark.heavy
 def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch):
     """Interrupted in its second group, the sweep keeps the first in partial.json; run again with the
     same arguments it runs only the second; other arguments are refused unless --no-resume."""

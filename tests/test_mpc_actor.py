@@ -87,6 +87,7 @@ def test_feasible_then_fallback_then_decelerate():
     assert bool(info.feasible) and int(state.since_feasible) == 0
 
 
+@pytest.mark.heavy
 def test_first_step_infeasible_decelerates_and_vmaps():
     half = jnp.full((2, 3), 0.03)
     on_top = jnp.broadcast_to(jnp.array([[1.3, 0.9, 0.435], [1.5, 0.6, 0.435]]), (8, 2, 3))
@@ -123,6 +124,7 @@ def test_plan_state_is_the_double_integrator_at_any_time():
     np.testing.assert_allclose(acc, a[3])
 
 
+@pytest.mark.heavy
 def test_servo_command_is_the_servo_inverse():
     """'servo': target = p(Δt/2) + (kv/kp)·v(Δt/2) + (m/kp)·a_0, so kp(target − p) − kv·v = m·a."""
     from mpchgg_jax.mpc.actor import plan_state, servo_inertia
@@ -199,6 +201,7 @@ def test_longer_stage_plan_is_played_by_time():
             assert bool(info.decelerate)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("no_plan, restarts", [("soft", ()), ("decelerate", ()), ("soft", ("zero", "escape", "brake"))])
 def test_nonfinite_grip_plays_the_plan_then_holds_the_last_command(no_plan, restarts):
     """A NaN grip reading: never a jump (the soft rule once planned from the solver's stand-in
@@ -314,6 +317,7 @@ def test_mpc_only_closed_loop_square(predictor):
     assert free >= 0.5
 
 
+@pytest.mark.heavy
 def test_checked_fallback_replays_only_a_stored_plan_that_is_still_clear():
     """fallback_check: an infeasible solve replays the stored plan while this step's prediction
     leaves it clear, and goes to the no-plan rule once the prediction puts an obstacle on it."""
@@ -374,6 +378,7 @@ def test_restart_guesses_escape_the_obstacle_ahead_and_brake():
     np.testing.assert_array_equal(np.asarray(still), 0.0)
 
 
+@pytest.mark.heavy
 def test_restarts_keep_the_best_of_the_solves():
     """With restarts an infeasible warm-started step plays the best of the warm solve and the
     restart solves: a feasible one if any (the cheapest), else the cheapest; feasible steps are
@@ -425,6 +430,7 @@ def test_restarts_keep_the_best_of_the_solves():
     assert rescued >= max(1, 0.15 * (~b_feas).sum())
 
 
+@pytest.mark.heavy
 def test_batched_restarts_solve_the_infeasible_lanes_apart():
     """Under vmap the restarts run on the infeasible lanes only, a chunk at a time: the plans are
     those of restarting every lane and keeping the warm solve where it was feasible (the select a

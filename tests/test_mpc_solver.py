@@ -117,7 +117,8 @@ def _ipopt_check(name: str, n: int, seed: int):
     return s
 
 
-@pytest.mark.parametrize("name", LAYOUTS)
+@pytest.mark.parametrize("name", [n if n == "DynamicSquareObstacles" else pytest.param(n, marks=pytest.mark.heavy)
+                                  for n in LAYOUTS])
 def test_matches_ipopt_small(name):
     s = _ipopt_check(name, n=24, seed=7)
     assert s["gap_median"] <= 0.02
@@ -134,6 +135,7 @@ def test_matches_ipopt_full(name):
 
 
 # Warm start, batching ----------------------------------------------------------------------
+@pytest.mark.heavy
 def test_warm_start_needs_fewer_iterations():
     spec = get_task("DynamicSquareObstacles")
     full = MPCConfig.from_task(spec)
@@ -177,7 +179,8 @@ def _grad_case(dtype):
     return x0, goal, c[None] + t[:, None, None] * vel[None], jnp.full((2, 3), 0.03, dtype)
 
 
-@pytest.mark.parametrize("gradient,outer,inner", [("unrolled", 2, 3), ("implicit", 4, 4)])
+@pytest.mark.parametrize("gradient,outer,inner", [pytest.param("unrolled", 2, 3, marks=pytest.mark.heavy),
+                                                  ("implicit", 4, 4)])
 def test_grad_matches_finite_differences_x64(gradient, outer, inner):
     # 'unrolled' differentiates the finite-iteration solver, so it matches the finite differences of
     # that same solver at any iteration count; 'implicit' is the sensitivity of the optimum, so it
@@ -210,7 +213,7 @@ def test_grad_matches_finite_differences_x64(gradient, outer, inner):
         assert float(jnp.abs(jnp.sum(g_cen[:, 0, 0]))) > 0  # the active obstacle does move the plan
 
 
-@pytest.mark.parametrize("gradient", ["implicit", "unrolled"])
+@pytest.mark.parametrize("gradient", ["implicit", pytest.param("unrolled", marks=pytest.mark.heavy)])
 def test_weight_gradients_finite_in_float32_and_match_float64(gradient):
     """The weight-tuning gradient (d cost and d first input / d log-weights) in f32 is finite and
     equals the x64 one. (The earlier solver's reverse pass through an unrolled conjugate-gradient

@@ -14,6 +14,8 @@ from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
 from mpchgg_jax.training import make_train, train
 
+pytestmark = pytest.mark.heavy  # closed-loop episode runners
+
 TASK = "Point:DynamicSquareObstacles"
 E, T = 4, 60  # episodes, 100 Hz steps (0.6 s) of the shared MPC-HGG run
 

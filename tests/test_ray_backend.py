@@ -16,6 +16,8 @@ from mpchgg_jax import tune_backend  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import sweep as sweep_cli  # noqa: E402
 
+pytestmark = pytest.mark.heavy  # Ray start-up and sweeps through the command line
+
 TINY = ["--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1", "--train.num-cycles", "2",
         "--train.warmup-steps", "0", "--train.eval-every", "2", "--train.eval-episodes", "8",
         "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8", "--seeds", "2", "--no-plots"]

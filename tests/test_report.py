@@ -34,6 +34,7 @@ def cli_run(tmp_path_factory):
     return out, results
 
 
+@pytest.mark.heavy
 def test_cli_writes_table_json_and_figures(cli_run):
     out, results = cli_run
     names = {p.name for p in out.iterdir()}
@@ -57,6 +58,7 @@ def test_cli_writes_table_json_and_figures(cli_run):
     assert entry["group_calls"] == 1 and entry["episodes_per_call"] == 4
 
 
+@pytest.mark.heavy
 def test_cli_splits_runs_into_calls_of_max_batch(tmp_path):
     """--max-batch 2 with 3 runs of 2 episodes: one run per call, three calls, three run entries."""
     results = evaluate.main(["--methods", "mpc", "--tasks", TASK, "--episodes", "2", "--runs", "3",

@@ -93,6 +93,7 @@ def test_cli_spec_error_exits_before_compiling(tmp_path):
     assert not (tmp_path / "groups").exists()
 
 
+@pytest.mark.heavy
 def test_cli_sweep_table_json_plots_failures_and_restart(tmp_path, monkeypatch):
     real = sw.make_group_run
     calls = []

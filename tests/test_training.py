@@ -148,6 +148,7 @@ def test_episodes_hold_the_terminal_observation_and_given_goals():
     np.testing.assert_array_equal(eps.obs[:, -1, 0:3], eps.achieved[:, -1])
 
 
+@pytest.mark.heavy
 def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     key = jax.random.PRNGKey(4)
     full, _ = train(SHORT, key, run_dir=tmp_path / "full", progress=False)
@@ -176,6 +177,7 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     np.testing.assert_array_equal(loaded.action(obs, goal), TRAINER.ddpg.policy_action(full.agent.policy, obs, goal))
 
 
+@pytest.mark.heavy
 def test_nan_loss_stops_naming_the_cycle_and_keeps_last_checkpoint(tmp_path):
     trainer = SHORT
 
@@ -236,6 +238,7 @@ def test_mismatched_and_corrupt_checkpoints_give_clear_errors(tmp_path):
         ckpt.load_policy(tmp_path / "neg")
 
 
+@pytest.mark.heavy
 def test_point_env_learns_in_thirty_cycles():
     """CI learning check: success of the deterministic policy rises by a margin with a fixed seed
     (its wall-clock is the training benchmark's to time, not a test's)."""
@@ -336,6 +339,7 @@ def _hgg_hook(env, num_envs):
     return GoalHook(init=init, select=select, observe=observe)
 
 
+@pytest.mark.heavy
 def test_hgg_goal_hook_runs_inside_the_cycle_and_is_checkpointed(tmp_path):
     env = make_point_env("Point", episode_steps=10)
     cfg = TrainConfig(num_envs=8, batch_size=64, utd=2.0, num_cycles=4, warmup_steps=0, eval_every=2,
@@ -383,6 +387,7 @@ def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(tmp_path):
     assert _rows(tmp_path / "clean") == _rows(tmp_path / "killed")
 
 
+@pytest.mark.heavy
 def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
     """experiments/train.py --algo hgg: the HGG hook runs in the cycle and its metrics are logged."""
     import json
@@ -401,6 +406,7 @@ def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
     assert rows[0]["goal_num_fallback"] == 4  # the empty pool falls back for every target
 
 
+@pytest.mark.heavy
 def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path):
     """--resume with only the run folder named: the saved args.json supplies every setting (here a
     non-default task, algo and network), a given --num-cycles extends the run, args.json keeps the
@@ -434,6 +440,7 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     assert (run / "args.json").read_text() == started
 
 
+@pytest.mark.heavy
 def test_compile_ahead_compiles_cycle_and_evaluation_once_and_changes_nothing(caplog):
     """compile_ahead compiles the cycle and the test evaluation before the first cycle, in two
     threads; the loop's calls then find those executables (no second compile), and the run is the
