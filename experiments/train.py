@@ -8,8 +8,14 @@
     python experiments/train.py gpu --task DynamicSquareObstacles --algo hgg --hgg.c 3 --hgg.lipschitz 5
 
 --resume takes every setting from the run folder's args.json (the arguments the run was started
-with); flags given with --resume override them (a longer --num-cycles extends the run; a setting
-the checkpoint cannot take, such as another task, is refused with the differences named).
+with); flags given with --resume override them. Only the schedule may change on resume
+(--num-cycles, --eval-every, --eval-episodes, --checkpoint-every; config.json's "resumes" records
+each change and the first cycle it applied to): any other change, such as another task, seed, HGG
+or learner setting, or another physics engine (--physics auto picks native MuJoCo on a CPU and MJX
+on a GPU), is refused with the differences named.
+
+A new run never replaces an earlier run's files in its folder: continue that run with --resume, or
+pass --overwrite to delete them and start afresh.
 
 The run folder holds args.json, config.json, metrics.jsonl/.csv, tb/ (TensorBoard), checkpoints/ (full state,
 for --resume), best_policy/ (best test success) and final_policy/.
@@ -48,6 +54,9 @@ class Args:
     resume: bool = False
     """Continue the run folder (--out/--run-name) from its latest checkpoint with the settings saved
     in its args.json, overridden by the flags given (bit-identical to an uninterrupted run)."""
+    overwrite: bool = False
+    """Start a new run in a run folder that holds an earlier run's files (logs, policies,
+    checkpoints): delete them first. Without it such a folder is refused."""
     physics: Literal["auto", "mjx", "native"] = "auto"
     """MJX env physics backend ('auto': native MuJoCo on CPU when available, else MJX)."""
     episode_steps: int | None = None
@@ -152,13 +161,25 @@ def parse_args(argv: list[str]) -> Args:
                          "given and without that file") from e
     # the flags given on this command line, parsed over the saved settings instead of the preset's
     flags = argv[1:] if argv[0] in PRESETS else argv
-    args = _cli(lambda: tyro.cli(Args, default=dataclasses.replace(saved, resume=True), args=flags,
+    args = _cli(lambda: tyro.cli(Args, default=dataclasses.replace(saved, resume=True, overwrite=False), args=flags,
                                  description=__doc__))
     if run_dir_of(args) != saved_file.parent:
         raise SystemExit(f"--resume of {saved_file.parent}: the saved settings name another run folder "
                          f"({run_dir_of(args)}); pass --run-name")
     check_task(args)
     return args
+
+
+# Args fields that do not alter the run (where it is written, how it is shown, what to do with an
+# earlier run), or that the checkpoint fingerprint covers in its own terms: the learner config
+# (less its schedule), HGG's settings (when HGG runs) and the physics engine as resolved.
+_NOT_RUN_SETTINGS = {"out", "run_name", "resume", "overwrite", "progress", "physics", "train", "hgg"}
+
+
+def run_settings(args: Args) -> dict:
+    """Every other Args field (task, seed, algo, ...; a new field is covered as it is added): the
+    settings a resume must keep, for the checkpoint fingerprint."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name not in _NOT_RUN_SETTINGS}
 
 
 def build_trainer(args: Args):
@@ -181,19 +202,30 @@ def main(argv: list[str] | None = None) -> Path:
     from mpchgg_jax.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
 
-    from mpchgg_jax.checkpoint import CheckpointError
-    from mpchgg_jax.training import summarise, train
+    from mpchgg_jax.checkpoint import CheckpointError, write_atomic
+    from mpchgg_jax.training import remove_run_files, run_files, summarise, train
 
     run_dir = run_dir_of(args)
     ckpts = run_dir / "checkpoints"
     has_ckpts = ckpts.is_dir() and any(ckpts.iterdir())
+    if args.resume and args.overwrite:
+        raise SystemExit("error: --resume continues a run, --overwrite replaces it: pass one of them")
     if args.resume and not has_ckpts:
-        raise SystemExit(f"error: nothing to resume: {ckpts} holds no checkpoint (start the run without --resume)")
-    if not args.resume and has_ckpts:
-        raise SystemExit(f"error: {run_dir} already holds a run: continue it with --resume, or pass another "
-                         "--run-name / --out")
+        raise SystemExit(f"error: nothing to resume: {ckpts} holds no checkpoint (start the run without --resume"
+                         + (", with --overwrite to replace the earlier run's files)" if run_dir.is_dir() else ")"))
+    earlier = (["args.json"] if (run_dir / "args.json").exists() else []) + (run_files(run_dir) if run_dir.is_dir() else [])
+    if not args.resume and earlier and not args.overwrite:
+        if has_ckpts:
+            raise SystemExit(f"error: {run_dir} already holds a run: continue it with --resume, pass another "
+                             "--run-name / --out, or --overwrite to replace it")
+        raise SystemExit(f"error: {run_dir} holds an earlier run's files ({', '.join(earlier)}) and no checkpoint "
+                         "to resume: pass --overwrite to replace them, or another --run-name / --out")
 
     output_folder(run_dir, "--out/--run-name")  # before the compile, which takes minutes
+    if not args.resume and earlier:
+        remove_run_files(run_dir)
+        (run_dir / "args.json").unlink(missing_ok=True)
+        print(f"--overwrite: removed the earlier run's {', '.join(earlier)} from {run_dir}", file=sys.stderr)
     try:
         trainer = build_trainer(args)
         print(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
@@ -201,10 +233,12 @@ def main(argv: list[str] | None = None) -> Path:
               f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")
         if not (args.resume and (run_dir / "args.json").exists()):
             # the arguments the run was started with (kept on resume: config.json records what ran last)
-            (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2, default=str))
+            saved = dataclasses.asdict(dataclasses.replace(args, overwrite=False))
+            write_atomic(run_dir / "args.json", json.dumps(saved, indent=2, default=str))
         t0 = time.perf_counter()
         _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
-                        progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo})
+                        progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo},
+                        settings=run_settings(args))
     except CheckpointError as e:
         raise SystemExit(f"error: {e}") from e
     except KeyboardInterrupt:

@@ -2,18 +2,27 @@
 
 A checkpoint is the whole :class:`~mpchgg_jax.training.TrainState` — actor, critic, targets, Adam
 states, normalisers, the replay buffer, the RNG keys and the counters — plus a JSON fingerprint of
-what the state's shapes and meaning depend on (learner config, env, sizes). Restoring into a
-different setting, or from a damaged or non-finite checkpoint, raises :class:`CheckpointError`
-with the reason. Saves are synchronous: the training cycle donates its state, so an asynchronous
-save could read buffers the next cycle has already overwritten.
+everything the run depends on: every field of the learner config but the schedule ones that may
+change on resume (:data:`RESUMABLE`), the goal hook's settings (HGG's), the env, its physics
+engine as resolved, the sizes, and the caller's own settings (``train.py``'s task, seed, ...).
+Restoring into a different setting, or from a damaged or non-finite checkpoint, raises
+:class:`CheckpointError` with the reason (each changed setting named, old → new). Saves are
+synchronous: the training cycle donates its state, so an asynchronous save could read buffers the
+next cycle has already overwritten. A save that fails (a full disk) leaves the earlier
+checkpoints as they were.
 
 The policy export is a folder with ``policy.msgpack`` (actor + normalisers, flax serialisation)
-and ``policy.json`` (format, sizes, the learner config, free metadata such as the task).
+and ``policy.json`` (format, sizes, the learner config, free metadata such as the task, and the
+SHA-256 of ``policy.msgpack``). Both files are replaced atomically, the weights first; the
+loader checks the hash, so a reader never pairs weights with another export's metadata (after a
+crash between the two replacements it takes the new metadata from ``policy.json.tmp``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -27,9 +36,10 @@ from mpchgg_jax.agents.ddpg import DDPGConfig, Policy, make_ddpg
 from mpchgg_jax.configs import config_to_dict
 
 POLICY_FORMAT = "mpchgg_jax.policy/1"
-CHECKPOINT_FORMAT = "mpchgg_jax.train_state/1"
-# Settings that may change between a run and its resumption (they do not touch the state).
-_RESUMABLE = ("num_cycles", "eval_every", "eval_episodes", "checkpoint_every")
+CHECKPOINT_FORMAT = "mpchgg_jax.train_state/2"
+RESUMABLE = ("num_cycles", "eval_every", "eval_episodes", "checkpoint_every")
+"""TrainConfig fields that may change between a run and its resumption (the schedule: they never
+enter the state or the compiled cycle); :func:`mpchgg_jax.training.train` records each change."""
 
 
 class CheckpointError(ValueError):
@@ -64,22 +74,66 @@ def _bad_statistics(tree) -> list[str]:
     return [jax.tree_util.keystr(path) for (path, _), ok in zip(norms, flags) if not ok]
 
 
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # a platform without directory handles
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> Path:
+    """Write ``data`` to ``path`` so that a reader (or a crash) sees the old file or the whole new
+    one, never a part: a temporary file in the same folder, fsync, ``os.replace``, fsync of the
+    folder. A failed write (a full disk) leaves the old file and removes the temporary one."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        _write_synced(tmp, data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
 def env_name(env) -> str:
     """The task name of an env with the env API of mpchgg_jax.envs.env."""
     spec = getattr(env, "spec", None)
     return getattr(spec, "name", None) or getattr(env, "name", type(env).__name__)
 
 
-def fingerprint(trainer) -> dict:
+def physics_name(env) -> str:
+    """The physics engine an env steps with, as resolved ('native' or 'mjx' for the MuJoCo env,
+    whose 'auto' depends on the machine; 'jax' for an env without one, such as the point env)."""
+    return str(getattr(env, "physics_name", None) or "jax")
+
+
+def fingerprint(trainer, settings: dict | None = None) -> dict:
+    """What a checkpoint of ``trainer`` must match to be resumed: every TrainConfig field but the
+    :data:`RESUMABLE` ones, the goal hook's settings, the env, its resolved physics engine, the
+    sizes, and ``settings`` (the caller's own: e.g. train.py's task and seed)."""
     cfg = config_to_dict(trainer.cfg)
-    for k in _RESUMABLE:
+    for k in RESUMABLE:
         cfg.pop(k)
     env = trainer.env
     # Through JSON, so that tuples compare equal to the lists a restored fingerprint holds.
-    return json.loads(json.dumps({"format": CHECKPOINT_FORMAT, "env": env_name(env),
+    return json.loads(json.dumps({"format": CHECKPOINT_FORMAT, "env": env_name(env), "physics": physics_name(env),
             "observation_size": int(env.observation_size), "goal_size": int(env.goal_size),
             "action_size": int(env.action_size), "episode_steps": trainer.episode_steps,
-            "capacity_episodes": trainer.capacity_episodes, "config": cfg}))
+            "capacity_episodes": trainer.capacity_episodes, "train": cfg,
+            "goals": getattr(trainer, "goal_settings", None), "settings": dict(settings or {})}, default=str))
 
 
 def _diff(a, b, prefix="") -> list[str]:
@@ -88,15 +142,17 @@ def _diff(a, b, prefix="") -> list[str]:
         for k in sorted(set(a) | set(b)):
             out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
         return out
-    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r} vs now {b!r}"]
+    return [] if a == b else [f"{prefix[:-1]}: {a!r} → {b!r}"]
 
 
 class CheckpointStore:
-    """The checkpoints of one run folder (the two latest are kept)."""
+    """The checkpoints of one run folder (the two latest are kept); ``settings``: the caller's own
+    settings, part of the fingerprint (see :func:`fingerprint`)."""
 
-    def __init__(self, directory: str | Path, trainer, max_to_keep: int = 2):
+    def __init__(self, directory: str | Path, trainer, max_to_keep: int = 2, settings: dict | None = None):
         self.directory = Path(directory).absolute()
         self.trainer = trainer
+        self.settings = dict(settings or {})
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                                enable_async_checkpointing=False)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
@@ -110,10 +166,22 @@ class CheckpointStore:
         if bad:
             raise CheckpointError(f"refusing to save a state with non-finite values in {bad[:5]}")
         step = int(state.cycle)
-        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                        meta=ocp.args.JsonSave(fingerprint(self.trainer))),
-                          force=True)
-        self.manager.wait_until_finished()
+        try:
+            self.manager.save(step, args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(fingerprint(self.trainer, self.settings))),
+                force=True)
+            self.manager.wait_until_finished()
+        except Exception as e:  # a full disk, a quota, an I/O error: orbax raises many kinds
+            # Orbax writes into a temporary folder and renames it when complete: the earlier
+            # checkpoints are untouched. Forget the failed step so that nothing reads it.
+            try:
+                self.manager.reload()
+            except Exception:  # noqa: BLE001  (the save's error is the one to report)
+                pass
+            kept = [s for s in self.steps() if s != step]
+            raise CheckpointError(f"saving the checkpoint of cycle {step} in {self.directory} failed "
+                                  f"({type(e).__name__}: {e}); the earlier checkpoints (cycles {kept}) are kept: "
+                                  "free space and resume") from e
         return step
 
     def restore(self, step: int | None = None):
@@ -129,11 +197,17 @@ class CheckpointStore:
             meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as e:  # orbax raises many kinds; the caller needs one
             raise CheckpointDamaged(f"checkpoint {where} is damaged (metadata unreadable): {e}") from e
-        if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+        fmt = meta.get("format") if isinstance(meta, dict) else None
+        if isinstance(fmt, str) and fmt.startswith("mpchgg_jax.train_state/") and fmt != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"checkpoint {where} has format {fmt!r}, written by another version of "
+                                  f"mpchgg_jax; this one reads {CHECKPOINT_FORMAT!r}: resume it with that version, "
+                                  "or start a new run")
+        if fmt != CHECKPOINT_FORMAT:
             raise CheckpointDamaged(f"checkpoint {where} is not a {CHECKPOINT_FORMAT} checkpoint")
-        diff = _diff(meta, fingerprint(self.trainer))
+        diff = _diff(meta, fingerprint(self.trainer, self.settings))
         if diff:
-            raise CheckpointError(f"checkpoint {where} was made for another setting: " + "; ".join(diff))
+            raise CheckpointError(f"checkpoint {where} was made for another setting; changed (checkpoint → now): "
+                                  + "; ".join(diff))
         target = jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0))
         try:
             state = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
@@ -190,13 +264,29 @@ def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | N
     info = {"format": POLICY_FORMAT, "observation_size": int(env.observation_size),
             "goal_size": int(env.goal_size), "action_size": int(env.action_size),
             "ddpg": config_to_dict(trainer.cfg.ddpg), "meta": meta or {}}
-    # Write then rename, so a crash mid-write never leaves a half policy behind.
     blob = flax.serialization.to_bytes(jax.device_get(policy))
-    tmp = directory / "policy.msgpack.tmp"
-    tmp.write_bytes(blob)
-    tmp.replace(directory / "policy.msgpack")
-    (directory / "policy.json").write_text(json.dumps(info, indent=2))
+    info["weights_sha256"] = hashlib.sha256(blob).hexdigest()
+    # The new metadata lands in policy.json.tmp first (synced), then the weights replace the old
+    # ones, then the metadata does: a crash at any point leaves either the old pair, or the new
+    # weights with their metadata in policy.json.tmp, which load_policy recognises by the hash.
+    meta_tmp = directory / "policy.json.tmp"
+    try:
+        _write_synced(meta_tmp, json.dumps(info, indent=2).encode())
+        write_atomic(directory / "policy.msgpack", blob)
+        os.replace(meta_tmp, directory / "policy.json")
+    except BaseException:
+        meta_tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(directory)
     return directory
+
+
+def _read_info(path: Path) -> dict | None:
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return info if isinstance(info, dict) else None
 
 
 def load_policy(directory: str | Path) -> LoadedPolicy:
@@ -207,6 +297,18 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
         blob = (directory / "policy.msgpack").read_bytes()
     except (OSError, json.JSONDecodeError) as e:
         raise CheckpointError(f"policy export {directory} is missing or damaged: {e}") from e
+    digest = hashlib.sha256(blob).hexdigest()
+    if not (isinstance(info, dict) and info.get("weights_sha256") == digest):
+        # An export interrupted between its two replacements: the new weights are in place, their
+        # metadata still in policy.json.tmp.
+        pending = _read_info(directory / "policy.json.tmp")
+        if pending is not None and pending.get("weights_sha256") == digest:
+            info = pending
+        elif isinstance(info, dict) and "weights_sha256" in info:
+            raise CheckpointError(f"policy export {directory}: policy.msgpack (SHA-256 {digest[:12]}…) is not the "
+                                  f"one policy.json describes ({str(info['weights_sha256'])[:12]}…): the export "
+                                  "was replaced while being read, or is damaged")
+        # else: an export written before exports recorded the hash, taken as it is
     if not isinstance(info, dict) or info.get("format") != POLICY_FORMAT:
         got = info.get("format") if isinstance(info, dict) else type(info).__name__
         raise CheckpointError(f"{directory} is not a {POLICY_FORMAT} export (format {got!r})")

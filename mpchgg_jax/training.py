@@ -34,8 +34,12 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import io
 import json
+import shutil
 import time
+import warnings
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -59,14 +63,50 @@ class EpisodeStarts:
 
 
 @struct.dataclass
+class StepCount:
+    """A count no run can overflow (up to 2**64): two uint32 words, as JAX runs without 64-bit
+    integers by default. ``int(count)`` reads it on the host; :meth:`of` makes one."""
+
+    high: jax.Array  # () u32: the count // 2**32
+    low: jax.Array  # () u32: the count % 2**32
+
+    @classmethod
+    def of(cls, n: int) -> "StepCount":
+        n = int(n)
+        if not 0 <= n < 2 ** 64:
+            raise ValueError(f"a step count must lie in [0, 2**64), got {n}")
+        return cls(high=jnp.asarray(n >> 32, jnp.uint32), low=jnp.asarray(n & 0xFFFFFFFF, jnp.uint32))
+
+    def add(self, n: int) -> "StepCount":
+        """The count plus ``n`` (a Python int in [0, 2**32)), carrying into the high word."""
+        if not 0 <= n < 2 ** 32:
+            raise ValueError(f"StepCount.add takes 0 <= n < 2**32, got {n}")
+        low = self.low + jnp.uint32(n)
+        return StepCount(high=self.high + (low < self.low).astype(jnp.uint32), low=low)
+
+    def less_than(self, n: int) -> jax.Array:
+        """Whether the count is below ``n`` (a Python int >= 0), as a bool array."""
+        high, low = divmod(int(n), 2 ** 32)
+        if high >= 2 ** 32:
+            return jnp.ones_like(self.low, bool)
+        high, low = jnp.uint32(high), jnp.uint32(low)
+        return (self.high < high) | ((self.high == high) & (self.low < low))
+
+    def __int__(self) -> int:
+        return (int(self.high) << 32) | int(self.low)
+
+
+@struct.dataclass
 class TrainState:
     agent: DDPGState
     buffer: EpisodeBuffer
     key: jax.Array  # (2,) u32: consumed by cycles
     eval_key: jax.Array  # (2,) u32: fixed; evaluation c uses fold_in(eval_key, c)
     cycle: jax.Array  # () i32: cycles done
-    env_steps: jax.Array  # () i32: training env steps done
-    best_success: jax.Array  # () f32: best selection score so far (test success + a tie-break; -1 before any)
+    env_steps: StepCount  # training env steps done (int(state.env_steps) on the host)
+    # (3,) i32: the best evaluation so far as counts: (successes, collision-free successes, test
+    # episodes); (-1, -1, 1) before any. Counts, so that equal scores compare equal (see train()).
+    best_score: jax.Array
     goals: Any = None  # the GoalHook's state (e.g. HGG's trajectory pool), None without a hook
 
 
@@ -79,11 +119,14 @@ class GoalHook(NamedTuple):
         the actor's action (HGG's ValueFn); ``info`` is a dict of scalars, logged as goal_<name>;
     observe(hook_state, episodes) -> hook_state: see the cycle's episodes (e.g. pool insertion).
     All three are traced into the cycle, so they must be jittable with static shapes.
+    settings: a JSON-ready dict of the hook's settings (e.g. HGG's config), part of a checkpoint's
+        fingerprint, so that a run is never resumed with other ones; None if it has none.
     """
 
     init: Callable[[jax.Array], Any]
     select: Callable[[jax.Array, Any, Callable, "EpisodeStarts"], tuple[Any, "EpisodeStarts", dict]]
     observe: Callable[[Any, Episodes], Any]
+    settings: dict | None = None
 
 
 @struct.dataclass
@@ -121,6 +164,7 @@ class Trainer(NamedTuple):
     cycle: Callable[[TrainState, EpisodeStarts], tuple[TrainState, CycleMetrics, Episodes]]
     evaluate: Callable[[TrainState], EvalMetrics]
     initial_states: Callable[[jax.Array, jax.Array | None], Any]
+    goal_settings: dict | None = None  # the goal hook's settings (GoalHook.settings)
 
     def with_schedule(self, **fields) -> "Trainer":
         """The same compiled functions with other host-loop settings (num_cycles, eval_every,
@@ -184,6 +228,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
     if cfg.batch_size > capacity * steps:
         raise ValueError(f"batch_size {cfg.batch_size} exceeds the replay buffer ({capacity * steps} transitions)")
     n_updates = cfg.updates_per_cycle(steps)
+    if b * steps >= 2 ** 32:
+        raise ValueError(f"num_envs × episode_steps = {b * steps} env steps per cycle must be below 2**32")
     prioritise = cfg.replay.priority == "energy"
     eta = cfg.ddpg.eta
     env_eta = getattr(env, "eta", None)
@@ -205,7 +251,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
         return pin(TrainState(agent=ddpg.init(key_agent, hyper),
                           buffer=init_buffer(capacity, steps, obs_size, goal_size, action_size),
                           key=key_train, eval_key=key_eval, cycle=jnp.zeros((), jnp.int32),
-                          env_steps=jnp.zeros((), jnp.int32), best_success=jnp.full((), -1.0, jnp.float32),
+                          env_steps=StepCount.of(0), best_score=jnp.asarray([-1, -1, 1], jnp.int32),
                           goals=None if goal_hook is None else goal_hook.init(jax.random.fold_in(key, 0x60A1))))
 
     def default_starts(state: TrainState) -> EpisodeStarts:
@@ -218,7 +264,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
     def collect(state: TrainState, starts: EpisodeStarts, key: jax.Array):
         key_act, key_noise = jax.random.split(key)
         states0 = along(initial_states(along(starts.keys), starts.goals))
-        warm = state.env_steps < cfg.warmup_steps
+        warm = state.env_steps.less_than(cfg.warmup_steps)
         hp = state.agent.hyper
         random_eps = jnp.where(warm, 1.0, hp.random_eps)
         policy = state.agent.policy
@@ -273,7 +319,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
                                q_mean=jnp.mean(um.q_mean), target_mean=jnp.mean(um.target_mean),
                                finite=finite, goal_info=dict(goal_info), **stats)
         new = state.replace(agent=agent, buffer=buffer, key=key, cycle=state.cycle + 1,
-                            env_steps=state.env_steps + b * steps, goals=goals)
+                            env_steps=state.env_steps.add(b * steps), goals=goals)
         return pin(new), metrics, episodes
 
     def evaluate(state: TrainState) -> EvalMetrics:
@@ -296,7 +342,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
     return Trainer(env=env, cfg=cfg, ddpg=ddpg, episode_steps=steps, updates_per_cycle=n_updates,
                    capacity_episodes=capacity, init=jax.jit(init), default_starts=jax.jit(default_starts),
                    cycle=jax.jit(cycle, donate_argnums=0), evaluate=jax.jit(evaluate),
-                   initial_states=jax.jit(initial_states))
+                   initial_states=jax.jit(initial_states),
+                   goal_settings=None if goal_hook is None else goal_hook.settings)
 
 
 # Host loop -----------------------------------------------------------------------------------
@@ -311,10 +358,32 @@ _COLUMNS = ("cycle", "env_steps", "updates", "wall_s", "env_steps_per_s", "updat
             "eval_episode_return", "eval_collision_free_success")
 
 
+def read_metrics(path: str | Path) -> list[dict]:
+    """The rows of a metrics.jsonl. A torn last line (the writing process was killed mid-line) is
+    dropped with a warning; a damaged line before the last raises ValueError naming it."""
+    path = Path(path)
+    lines = path.read_text().split("\n")
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:  # no newline after it: the write was cut short
+                warnings.warn(f"{path}: dropped its torn last line ({len(line)} characters; the process "
+                              "writing it was interrupted)", stacklevel=2)
+                continue
+            raise ValueError(f"{path}: line {i + 1} is not a JSON row ({e})") from e
+    return rows
+
+
 class RunLog:
     """metrics.jsonl, metrics.csv and TensorBoard events in a run folder (rows keyed by cycle)."""
 
     def __init__(self, run_dir: Path, resume_cycle: int | None = None):
+        from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.jsonl = self.dir / "metrics.jsonl"
@@ -322,12 +391,14 @@ class RunLog:
         rows = []
         if resume_cycle is not None and self.jsonl.exists():
             # Rows past the checkpoint were lost with the killed process' state: drop them.
-            rows = [r for r in map(json.loads, self.jsonl.read_text().splitlines()) if r["cycle"] <= resume_cycle]
-        self.jsonl.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        with self.csv.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=_COLUMNS, restval="", extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
+            rows = [r for r in read_metrics(self.jsonl) if r["cycle"] <= resume_cycle]
+        # Rewritten whole and atomically: a kill now leaves the old logs.
+        write_atomic(self.jsonl, "".join(json.dumps(r) + "\n" for r in rows))
+        text = io.StringIO(newline="")
+        w = csv.DictWriter(text, fieldnames=_COLUMNS, restval="", extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+        write_atomic(self.csv, text.getvalue())
         from tensorboardX import SummaryWriter
         self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=resume_cycle)
 
@@ -344,6 +415,60 @@ class RunLog:
         self.tb.close()
 
 
+RUN_FILES = ("config.json", "metrics.jsonl", "metrics.csv", "tb", "checkpoints", "best_policy", "final_policy")
+"""What :func:`train` writes into a run folder."""
+
+
+def run_files(run_dir: str | Path) -> list[str]:
+    """The names of :data:`RUN_FILES` present in ``run_dir`` (an empty checkpoints/ aside): an earlier
+    run's, which a new run there would replace."""
+    run_dir = Path(run_dir)
+    found = []
+    for name in RUN_FILES:
+        p = run_dir / name
+        if p.is_dir() and name == "checkpoints" and not any(p.iterdir()):
+            continue
+        if p.exists() or p.is_symlink():
+            found.append(name)
+    return found
+
+
+def remove_run_files(run_dir: str | Path) -> list[str]:
+    """Delete the :data:`RUN_FILES` of an earlier run in ``run_dir`` (nothing else there); returns
+    the names removed."""
+    run_dir = Path(run_dir)
+    gone = []
+    for name in RUN_FILES:
+        p = run_dir / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+        else:
+            continue
+        gone.append(name)
+    return gone
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return out if isinstance(out, dict) else None
+
+
+def _is_better_or_equal(score: tuple[int, int, int], best: tuple[int, int, int]) -> bool:
+    """Whether the evaluation ``(successes, collision-free successes, episodes)`` ranks at or above
+    ``best``: test success first, ties to the higher collision-free success. The rank is the exact
+    rational s/N + c/(2N²) (the tie-break below one episode's share of the success, so it never
+    reorders success itself); exact, so that an equal later evaluation ties."""
+    if best[0] < 0:
+        return True
+    rank = lambda k, j, n: Fraction(2 * n * k + j, 2 * n * n)  # noqa: E731
+    return rank(*score) >= rank(*best)
+
+
 def _scalars(prefix: str, metrics) -> dict:
     return {f"{prefix}{f.name}": float(getattr(metrics, f.name)) for f in dataclasses.fields(metrics)
             if f.name not in ("finite", "goal_info")}
@@ -352,7 +477,8 @@ def _scalars(prefix: str, metrics) -> dict:
 def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None, resume: bool = False,
           goal_fn: Callable[[TrainState, EpisodeStarts], EpisodeStarts] | None = None,
           progress: bool = True, stop_after: int | None = None, meta: dict | None = None,
-          state: TrainState | None = None, compile_ahead: bool | None = None) -> tuple[TrainState, list[dict]]:
+          state: TrainState | None = None, compile_ahead: bool | None = None, overwrite: bool = False,
+          settings: dict | None = None) -> tuple[TrainState, list[dict]]:
     """Run ``cfg.num_cycles`` cycles with evaluations, logs, checkpoints and the best policy kept.
 
     Args:
@@ -361,7 +487,10 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
       run_dir: run folder (config.json, metrics.*, tb/, checkpoints/, best_policy/, final_policy/);
         None keeps everything in memory.
       resume: continue from the latest checkpoint in ``run_dir`` (bit-identical to an
-        uninterrupted run on the same machine).
+        uninterrupted run on the same machine). The checkpoint must have been made with the same
+        settings but the schedule ones (:data:`mpchgg_jax.checkpoint.RESUMABLE`, such as
+        ``num_cycles``); config.json's ``resumes`` records each resumption, the first cycle it ran
+        and the schedule settings it changed (old, new).
       goal_fn: optional hook ``fn(state, starts) -> starts`` run before every cycle (HGG).
       progress: show a tqdm bar.
       stop_after: stop after this cycle (as a kill would; for tests).
@@ -371,6 +500,10 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         two threads (otherwise the evaluation compiles at the first test, after the cycle's
         compile). None: on with an accelerator, whose host has cores to spare; off on the CPU,
         where both compiles share the cores the run uses.
+      overwrite: a new run (not ``resume``) in a ``run_dir`` holding an earlier run's files deletes
+        them first; without it, that is a ValueError naming them.
+      settings: the caller's own settings (JSON-ready), part of the checkpoints' fingerprint, so
+        that a resume with other ones is refused (e.g. train.py's task and seed).
     Returns:
       The final state and the logged rows.
     Raises:
@@ -382,16 +515,23 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
     run_dir = Path(run_dir) if run_dir is not None else None
     meta = dict(meta or {})
     meta.setdefault("env", ckpt.env_name(trainer.env))
-    store = ckpt.CheckpointStore(run_dir / "checkpoints", trainer) if run_dir is not None else None
+    if resume and run_dir is None:
+        raise ValueError("resume needs a run_dir")
+    if run_dir is not None and not resume and run_files(run_dir):
+        if overwrite:
+            remove_run_files(run_dir)
+        else:
+            earlier = run_files(run_dir)
+            probe = ckpt.CheckpointStore(run_dir / "checkpoints", trainer) if "checkpoints" in earlier else None
+            steps = probe.steps() if probe is not None else []
+            if probe is not None:
+                probe.close()
+            held = f"checkpoints (cycles {steps})" if steps else "an earlier run's files"
+            raise ValueError(f"{run_dir} already holds {held}: {', '.join(earlier)}; resume it, start the new "
+                             "run in another folder, or pass overwrite=True to replace it")
+    store = ckpt.CheckpointStore(run_dir / "checkpoints", trainer, settings=settings) if run_dir is not None else None
     if resume:
-        if store is None:
-            raise ValueError("resume needs a run_dir")
         state = store.restore_latest()
-    elif store is not None and store.steps():
-        steps = store.steps()
-        store.close()
-        raise ValueError(f"{run_dir} already holds checkpoints (cycles {steps}): resume it, or "
-                         "start the new run in another folder")
     if state is None:
         state = trainer.init(key)
     start_cycle = int(state.cycle)
@@ -400,8 +540,17 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         run_dir.mkdir(parents=True, exist_ok=True)
         config = {"train": config_to_dict(cfg), "meta": meta, "episode_steps": trainer.episode_steps,
                   "updates_per_cycle": trainer.updates_per_cycle, "utd": trainer.utd,
-                  "capacity_episodes": trainer.capacity_episodes}
-        (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+                  "capacity_episodes": trainer.capacity_episodes, "resumes": []}
+        if resume:
+            before = _read_json(run_dir / "config.json")
+            changed = None  # unknown without the earlier config.json
+            if before is not None:
+                config["resumes"] = list(before.get("resumes") or [])
+                was = before.get("train") or {}
+                changed = {k: {"old": was.get(k), "new": getattr(cfg, k)} for k in ckpt.RESUMABLE
+                           if was.get(k) != getattr(cfg, k)}
+            config["resumes"].append({"first_cycle": start_cycle + 1, "changed": changed})
+        ckpt.write_atomic(run_dir / "config.json", json.dumps(config, indent=2))
         log = RunLog(run_dir, resume_cycle=start_cycle if resume else None)
 
     rows: list[dict] = []
@@ -440,11 +589,12 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
                 row.update(_scalars("eval_", e))
                 # Best = highest test success; ties go to the higher collision-free success, then to
                 # the later checkpoint (measured: on Mixed the first checkpoint at 1.0 (352k steps) gave
-                # MPC-HGG 0.93, a later one at 1.0 (616k) 0.99). The tie-break term is below one
-                # episode's share of the success (1/episodes), so it never reorders success itself.
-                score = row["eval_success"] + 0.5 / cfg.eval_episodes * row["eval_collision_free_success"]
-                if score >= float(state.best_success):
-                    state = state.replace(best_success=jnp.asarray(score, jnp.float32))
+                # MPC-HGG 0.93, a later one at 1.0 (616k) 0.99). Compared as exact counts (the
+                # fractions are k/N in float32, exact to round back for N < 2**23).
+                n = cfg.eval_episodes
+                score = (round(row["eval_success"] * n), round(row["eval_collision_free_success"] * n), n)
+                if _is_better_or_equal(score, tuple(int(x) for x in jax.device_get(state.best_score))):
+                    state = state.replace(best_score=jnp.asarray(score, jnp.int32))
                     if run_dir is not None:
                         ckpt.export_policy(run_dir / "best_policy", state.agent.policy, trainer,
                                            {**meta, "cycle": cycle_no, "eval_success": row["eval_success"]})

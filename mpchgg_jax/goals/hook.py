@@ -9,6 +9,8 @@ the object). Everything is traced into the compiled cycle and the pool is checkp
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 
 from mpchgg_jax.goals.hgg import HGGConfig, Targets, select_goals, selection_metrics
@@ -42,4 +44,5 @@ def hgg_goal_hook(env, cfg: HGGConfig, num_envs: int, gamma: float | None = None
         return insert(pool, episodes.obs[:, 0], episodes.achieved[:, 0], episodes.achieved,
                       min_displacement=cfg.min_displacement)[0]
 
-    return GoalHook(init=init, select=select, observe=observe)
+    # The settings as resolved (max_dist, gamma filled in): a checkpoint's fingerprint holds them.
+    return GoalHook(init=init, select=select, observe=observe, settings=dataclasses.asdict(cfg))
