@@ -273,10 +273,11 @@ def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | N
     try:
         _write_synced(meta_tmp, json.dumps(info, indent=2).encode())
         write_atomic(directory / "policy.msgpack", blob)
-        os.replace(meta_tmp, directory / "policy.json")
-    except BaseException:
+    except BaseException:  # the old pair is intact
         meta_tmp.unlink(missing_ok=True)
         raise
+    # From here on policy.json.tmp is the metadata of the weights in place: kept if this fails.
+    os.replace(meta_tmp, directory / "policy.json")
     _fsync_dir(directory)
     return directory
 
