@@ -256,8 +256,10 @@ def test_policy_export_interrupted_anywhere_loads_a_matching_pair(tmp_path):
     assert not bad, bad
 
 
-def _train_proc(args, **kw):
+def _train_proc(args, cache=None, **kw):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    if cache is not None:
+        env["MPCHGG_JAX_CACHE"] = cache
     return subprocess.Popen([sys.executable, str(TRAIN_PY), *args], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env, **kw)
 
@@ -269,7 +271,7 @@ def _checkpoint_steps(run):
 
 @pytest.mark.heavy
 def test_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path):
-    """train.py whose files may not grow past 64 kB (RLIMIT_FSIZE, as on a full disk) fails to
+    """train.py whose files may not grow past a few kB (RLIMIT_FSIZE, as on a full disk) fails to
     write its next checkpoint: one `error:` line, the earlier checkpoints kept, and a resume with
     room again loads the previous one and ends with the rows of an uninterrupted run."""
     import resource
@@ -281,15 +283,17 @@ def test_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path):
     first = _train_proc(common + ["--run-name", "full", "--num-cycles", "2"])
     assert first.wait(timeout=600) == 0, first.stdout.read()[-3000:]
     assert _checkpoint_steps(run) == [1, 2]
-    limit = 64_000
-    assert max(p.stat().st_size for p in (run / "checkpoints").rglob("*") if p.is_file()) > limit
+    # Room for the logs and policy exports, not for the checkpoint's largest file.
+    sizes = {p: p.stat().st_size for p in run.rglob("*") if p.is_file()}
+    limit = max(n for p, n in sizes.items() if "checkpoints" not in p.parts) + 2000
+    assert max(n for p, n in sizes.items() if "checkpoints" in p.parts) > limit
 
     def small_disk():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of a kill
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     full = _train_proc(["--resume", "--num-cycles", "4", "--out", str(tmp_path), "--run-name", "full"],
-                       preexec_fn=small_disk)
+                       preexec_fn=small_disk, cache="off")  # the compile cache's files are larger
     out = full.stdout.read()
     assert full.wait(timeout=600) != 0
     assert "error: saving the checkpoint of cycle 3" in out and "are kept" in out, out[-3000:]
