@@ -122,6 +122,29 @@ def test_resume_on_another_physics_engine_is_refused(tmp_path):
         ckpt.CheckpointStore(tmp_path, mjx).restore_latest()
 
 
+def test_resume_with_other_hgg_settings_is_refused(tmp_path):
+    """HGG's c, L, γ and target count shape the run though not the state: a checkpoint made with
+    one value does not resume with another, and the message names each change."""
+    from mpchgg_jax.goals import HGGConfig
+    from mpchgg_jax.goals.hook import hgg_goal_hook
+
+    env = ENV._env
+
+    def trainer(**hgg):
+        return training.make_train(env, CFG, goal_hook=hgg_goal_hook(env, HGGConfig(**({"pool_size": 8, "num_targets": 2} | hgg)),
+                                                                     CFG.num_envs, gamma=CFG.ddpg.gamma))
+
+    base = trainer()
+    store = ckpt.CheckpointStore(tmp_path, base)
+    store.save(base.init(jax.random.PRNGKey(4)))
+    store.close()
+    ckpt.CheckpointStore(tmp_path, trainer()).restore_latest()  # the same settings resume
+    for hgg, words in (({"c": 4.0}, "goals.c: 3.0 → 4.0"), ({"lipschitz": 2.0}, "goals.lipschitz: 5.0 → 2.0"),
+                       ({"gamma": 0.9}, "goals.gamma: 0.98 → 0.9"), ({"num_targets": 4}, "goals.num_targets: 2 → 4")):
+        with pytest.raises(ckpt.CheckpointError, match=words):
+            ckpt.CheckpointStore(tmp_path, trainer(**hgg)).restore_latest()
+
+
 CLI = ["cpu", "--task", "Point:DynamicSquareObstacles", "--episode-steps", "10", "--num-envs", "4",
        "--batch-size", "32", "--utd", "1", "--warmup-steps", "40", "--eval-episodes", "4",
        "--ddpg.hidden", "16", "--replay.size", "400", "--replay.min-cycles", "2", "--no-progress"]
