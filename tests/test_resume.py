@@ -345,7 +345,7 @@ def test_kill_9_at_random_moments_resumes_to_the_uninterrupted_run(tmp_path):
         if _checkpoint_steps(run):
             proc = _train_proc(["--resume", "--out", str(tmp_path), "--run-name", "killed"])
         else:  # killed before its first checkpoint: start again
-            proc = _train_proc(common + ["--run-name", "killed", "--overwrite"])
+            proc = _train_proc(common + ["--run-name", "killed"] + (["--overwrite"] if run.exists() else []))
         rows_before = (run / "metrics.jsonl").stat().st_size if (run / "metrics.jsonl").exists() else -1
         ckpt_dir = run / "checkpoints"
         deadline = time.time() + 300
@@ -373,7 +373,7 @@ def test_kill_9_at_random_moments_resumes_to_the_uninterrupted_run(tmp_path):
     if _checkpoint_steps(run):
         final = _train_proc(["--resume", "--out", str(tmp_path), "--run-name", "killed"])
     else:
-        final = _train_proc(common + ["--run-name", "killed", "--overwrite"])
+        final = _train_proc(common + ["--run-name", "killed"] + (["--overwrite"] if run.exists() else []))
     assert final.wait(timeout=600) == 0, final.stdout.read()[-3000:]
     assert _rows(run) == _rows(tmp_path / "clean")
     for name in ("best_policy/policy.msgpack", "best_policy/policy.json", "final_policy/policy.msgpack"):
