@@ -119,7 +119,10 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
         print(f"[reproduce] {name}: trained already, skipping", flush=True)
         return run_dir, 0.0
     resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
-    argv = argv + (["--resume"] if resume else [])
+    # a planner folder of this study's own that holds files but no checkpoint yet (its training
+    # stopped before the first one) starts again from scratch
+    restart = not resume and run_dir.is_dir() and any(run_dir.iterdir())
+    argv = argv + (["--resume"] if resume else ["--overwrite"] if restart else [])
     print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
     t0 = time.perf_counter()
     finished = False
@@ -214,7 +217,7 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
 
 
 # Keys of a planner's saved args.json that may differ from this study's without changing the planner.
-_IGNORED_KEYS = {"out", "run_name", "resume", "progress"}
+_IGNORED_KEYS = {"out", "run_name", "resume", "overwrite", "progress"}
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
