@@ -243,6 +243,7 @@ class GroupArrays(NamedTuple):
     decelerate: jax.Array  # (S, E, T) bool
     nonfinite: jax.Array  # (S, E, T) bool
     final_distance: jax.Array  # (S, E) f32: ‖achieved − goal‖ after the last step, m
+    nonfinite_physics: jax.Array  # (S, E, T) bool: the physics broke down in the step
 
 
 def make_group_eval(env, planner, group: EvalGroup, num_episodes: int,
@@ -263,7 +264,8 @@ def make_group_eval(env, planner, group: EvalGroup, num_episodes: int,
         rec = P.make_episode_runner(env, policy, num_episodes, num_steps)(key, mode)
         return GroupArrays(collision=rec.collision, success=rec.success, feasible=rec.feasible,
                            fallback=rec.fallback, decelerate=rec.decelerate, nonfinite=rec.nonfinite,
-                           final_distance=jnp.linalg.norm(rec.achieved[:, -1] - rec.goal, axis=-1))
+                           final_distance=jnp.linalg.norm(rec.achieved[:, -1] - rec.goal, axis=-1),
+                           nonfinite_physics=rec.nonfinite_physics)
 
     batched = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
 

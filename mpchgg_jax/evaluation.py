@@ -39,7 +39,8 @@ def collision_onsets(collision: jax.Array) -> jax.Array:
     return collision & ~prev
 
 
-def score(collision: jax.Array, success: jax.Array, tolerances=(0, 1, 2), control_dt: float = 1.0) -> dict:
+def score(collision: jax.Array, success: jax.Array, tolerances=(0, 1, 2), control_dt: float = 1.0,
+          broken: jax.Array | None = None) -> dict:
     """Score episodes under each collision tolerance.
 
     Args:
@@ -47,23 +48,33 @@ def score(collision: jax.Array, success: jax.Array, tolerances=(0, 1, 2), contro
       success: (E, T) bool, the goal is reached after step t.
       tolerances: collision-event tolerances N.
       control_dt: seconds per step (for time to goal).
+      broken: (E, T) bool or None, the physics broke down in step t (``StepInfo.nonfinite_physics``).
+        An episode with such a step failed: it is neither a success (at any N) nor collision-free,
+        since what it recorded after the breakdown is not the task's physics.
     Returns:
       dict with, per N, ``success@N`` (E,) bool; and per episode ``events`` (E,) i32, ``collision_steps``
-      (E,) i32, ``first_success`` (E,) i32 step index (T if never), ``time_to_goal`` (E,) f32 s (nan if never).
+      (E,) i32, ``first_success`` (E,) i32 step index (T if never), ``time_to_goal`` (E,) f32 s (nan if never),
+      ``broken`` (E,) bool.
     """
     collision = jnp.asarray(collision, bool)
     success = jnp.asarray(success, bool)
     if collision.shape != success.shape or collision.ndim != 2:
         raise ValueError(f"collision and success must both be (E, T), got {collision.shape} and {success.shape}")
+    broken = jnp.zeros_like(collision) if broken is None else jnp.asarray(broken, bool)
+    if broken.shape != collision.shape:
+        raise ValueError(f"broken must be (E, T) like collision, got {broken.shape} and {collision.shape}")
+    episode_broken = jnp.any(broken, axis=1)
     steps = collision.shape[1]
     events_so_far = jnp.cumsum(collision_onsets(collision), axis=1)
     first = jnp.where(jnp.any(success, axis=1), jnp.argmax(success, axis=1), steps)
+    first = jnp.where(episode_broken, steps, first)
     at_first = jnp.take_along_axis(events_so_far, jnp.minimum(first, steps - 1)[:, None], axis=1)[:, 0]
     out = {}
     for n in tolerances:
         if int(n) < 0:
             raise ValueError(f"collision tolerances must be >= 0, got {n}")
         out[f"success@{int(n)}"] = (first < steps) & (at_first <= int(n))
+    out["broken"] = episode_broken
     out["events"] = events_so_far[:, -1]
     out["collision_steps"] = jnp.sum(collision, axis=1)
     out["first_success"] = first
@@ -76,7 +87,9 @@ def summarise(scores: dict, tolerances=(0, 1, 2)) -> dict[str, float]:
     out = {f"success@{n}": float(jnp.mean(scores[f"success@{n}"])) for n in tolerances}
     out["collision_events"] = float(jnp.mean(scores["events"]))
     out["collision_steps"] = float(jnp.mean(scores["collision_steps"]))
-    out["collision_free"] = float(jnp.mean(scores["events"] == 0))
+    broken = scores.get("broken", jnp.zeros_like(scores["events"], bool))
+    out["collision_free"] = float(jnp.mean((scores["events"] == 0) & ~broken))
+    out["nonfinite_physics_episodes"] = float(jnp.sum(broken))
     ttg = scores["time_to_goal"]
     out["time_to_goal"] = float(jnp.nanmean(ttg)) if bool(jnp.any(jnp.isfinite(ttg))) else float("nan")
     return out
@@ -88,10 +101,13 @@ def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0, uses
     Adds ``mpc_infeasible`` (fraction of steps whose solve was infeasible), ``mpc_fallback`` (played
     an older plan), ``mpc_decelerate`` (no plan left), ``events_feasible`` / ``events_fallback`` /
     ``events_no_plan`` (collision events per episode by the branch of Algorithm 2 that played the
-    onset step), ``nonfinite_actions`` (steps), ``episodes`` and ``steps``. The MPC numbers are NaN
-    for a method without MPC.
+    onset step), ``nonfinite_actions`` (steps), ``nonfinite_physics`` (steps whose physics broke
+    down) and ``nonfinite_physics_episodes`` (episodes with such a step: scored as failed, neither
+    a success nor collision-free), ``episodes`` and ``steps``. The MPC numbers are NaN for a method
+    without MPC.
     """
-    out = summarise(score(record.collision, record.success, tolerances, control_dt), tolerances)
+    broken = getattr(record, "nonfinite_physics", None)
+    out = summarise(score(record.collision, record.success, tolerances, control_dt, broken), tolerances)
     nan = float("nan")
     out["mpc_infeasible"] = float(jnp.mean(~record.feasible)) if uses_mpc else nan
     out["mpc_fallback"] = float(jnp.mean(record.fallback)) if uses_mpc else nan
@@ -105,6 +121,7 @@ def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0, uses
     else:
         out["events_feasible"] = out["events_fallback"] = out["events_no_plan"] = nan
     out["nonfinite_actions"] = float(jnp.sum(record.nonfinite))
+    out["nonfinite_physics"] = float(jnp.sum(broken)) if broken is not None else 0.0
     out["episodes"] = float(record.collision.shape[0])
     out["steps"] = float(record.collision.shape[1])
     return out

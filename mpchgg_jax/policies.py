@@ -398,6 +398,7 @@ class EpisodeRecord:
     obstacle_pos: jax.Array  # (E, T+1, O, 3) f32, m
     goal: jax.Array  # (E, 3) f32, m
     qpos: Any = None  # (E, T+1, nq) physics positions (for rendering), None for an env without physics
+    nonfinite_physics: Any = None  # (E, T) bool: the physics broke down in step t (StepInfo.nonfinite_physics)
 
 
 def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
@@ -457,13 +458,14 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             s, pc = c
             action, pc, info = jax.vmap(lambda c, e: policy.step(c, e, params))(pc, s)
             s = jax.vmap(env.step)(s, action)
+            bad = getattr(s.info, "nonfinite_physics", jnp.zeros_like(s.info.collision))
             rec = (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
                    s.obs.observation[:, 0:3], s.obs.achieved_goal,
-                   jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation), qpos(s))
+                   jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation), qpos(s), bad)
             return (s, pc), rec
 
-        _, (coll, succ, nonfin, action, info, grip, ach, opos, qp) = jax.lax.scan(body, (states, carry), None,
-                                                                              length=steps)
+        _, (coll, succ, nonfin, action, info, grip, ach, opos, qp, bad) = jax.lax.scan(
+            body, (states, carry), None, length=steps)
         tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, E, ...) -> (E, T, ...)
         cat = lambda first, rest: jnp.concatenate([first[:, None], tb(rest)], axis=1)  # noqa: E731
         o0 = states.obs.observation
@@ -474,7 +476,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, 0:3], grip),
             achieved=cat(states.obs.achieved_goal, ach),
             obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
-            qpos=None if qp is None else cat(qpos(states), qp))
+            qpos=None if qp is None else cat(qpos(states), qp), nonfinite_physics=tb(bad))
 
     def grouped(keys: jax.Array, options, params) -> EpisodeRecord:
         """len(keys) groups of E episodes; ``options`` stacked along the same leading axis (or None)."""

@@ -92,6 +92,7 @@ class CycleMetrics:
     final_distance: jax.Array  # () f32: mean final ‖achieved − goal‖, m
     collision_rate: jax.Array  # () f32: fraction of steps that collided
     episode_return: jax.Array  # () f32: mean undiscounted env reward per episode
+    nonfinite_physics: jax.Array  # () f32: collected steps whose physics broke down (StepInfo.nonfinite_physics)
     critic_loss: jax.Array  # () f32: mean over the cycle's updates
     actor_loss: jax.Array  # () f32
     q_mean: jax.Array  # () f32
@@ -153,14 +154,15 @@ def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
     """Run B envs for ``steps`` steps with ``action_fn(key, obs) -> (actions (B,A), seen obs (B,obs))``.
 
     Returns the final states and the per-step (obs seen, achieved, action, collision, reward,
-    success) stacked as (T, B, ...). ``env_states`` is batched (B leading).
+    success, physics breakdown) stacked as (T, B, ...). ``env_states`` is batched (B leading).
     """
     step = jax.vmap(env.step)
 
     def body(states, k):
         actions, seen = action_fn(k, states.obs)
         nxt = step(states, actions)
-        out = (seen, states.obs.achieved_goal, actions, nxt.info.collision, nxt.reward, nxt.info.is_success)
+        out = (seen, states.obs.achieved_goal, actions, nxt.info.collision, nxt.reward, nxt.info.is_success,
+               nxt.info.nonfinite_physics)
         return nxt, out
 
     return jax.lax.scan(body, env_states, jax.random.split(key, steps))
@@ -230,7 +232,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
             act = jax.vmap(lambda o, g, kk: ddpg.act(policy, o, g, kk, True, random_eps, hp.noise_std))
             return act(seen, obs.desired_goal, keys), seen
 
-        final, (seen, achieved, actions, collision, reward, success) = rollout(env, states0, action_fn, key_act, steps)
+        final, (seen, achieved, actions, collision, reward, success, broken) = rollout(env, states0, action_fn,
+                                                                                      key_act, steps)
         last_seen = _noisy_observation(key_noise, final.obs.observation, cfg.obs_noise_std)
         tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, B, ...) -> (B, T, ...)
         achieved = jnp.concatenate([tb(achieved), final.obs.achieved_goal[:, None]], axis=1)
@@ -240,7 +243,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
         final_dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
         stats = dict(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(final_dist),
                      collision_rate=jnp.mean(collision.astype(jnp.float32)),
-                     episode_return=jnp.mean(jnp.sum(reward, axis=0)))
+                     episode_return=jnp.mean(jnp.sum(reward, axis=0)),
+                     nonfinite_physics=jnp.sum(broken.astype(jnp.float32)))
         return episodes, stats
 
     def cycle(state: TrainState, starts: EpisodeStarts):
@@ -285,7 +289,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
         def action_fn(k, obs):
             return ddpg.policy_action(policy, obs.observation, obs.desired_goal), obs.observation
 
-        final, (_, _, _, collision, reward, success) = rollout(env, states0, action_fn, key_run, steps)
+        final, (_, _, _, collision, reward, success, _) = rollout(env, states0, action_fn, key_run, steps)
         dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
         clean = ~jnp.any(collision, axis=0)
         return EvalMetrics(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(dist),

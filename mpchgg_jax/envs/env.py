@@ -47,6 +47,9 @@ class StepInfo:
     object_lost: jax.Array  # () bool: held object farther than object_lost_distance from the grip
     is_success: jax.Array  # () bool: ‖object − goal‖ < threshold
     nonfinite_action: jax.Array  # () bool: the action had NaN/inf and was replaced by "hold"
+    # () bool: the physics broke down in this step: a non-finite state (MJX), or C MuJoCo's automatic
+    # reset to the initial pose on a non-finite or huge position/velocity/acceleration (native)
+    nonfinite_physics: jax.Array
 
 
 @struct.dataclass
@@ -153,11 +156,14 @@ class Env:
         return Observation(observation=jnp.concatenate(parts).astype(jnp.float32),
                            achieved_goal=obj.astype(jnp.float32), desired_goal=goal.astype(jnp.float32))
 
-    def _info(self, obs: Observation, collided: jax.Array, nonfinite: jax.Array) -> StepInfo:
+    def _info(self, obs: Observation, collided: jax.Array, nonfinite: jax.Array,
+              bad_physics: jax.Array) -> StepInfo:
         lost = jnp.linalg.norm(obs.observation[6:9]) > self.spec.object_lost_distance
+        # A broken-down step is never a success (a NaN distance would read as "not reached" anyway;
+        # a reset state could sit at the goal).
         success = goal_distance(obs.achieved_goal, obs.desired_goal) < self.spec.distance_threshold
-        return StepInfo(collision=collided, object_lost=lost & self.spec.held, is_success=success,
-                        nonfinite_action=nonfinite)
+        return StepInfo(collision=collided, object_lost=lost & self.spec.held, is_success=success & ~bad_physics,
+                        nonfinite_action=nonfinite, nonfinite_physics=bad_physics)
 
     def _finger_ctrl(self, command: jax.Array) -> jax.Array:
         if self.spec.blocked_gripper:
@@ -191,7 +197,7 @@ class Env:
         false = jnp.zeros((), bool)
         return State(data=data, obs=obs, reward=jnp.zeros((), jnp.float32), done=false, truncated=false,
                      step=jnp.zeros((), jnp.int32), time=t0, target=self._grip0, obstacles=obstacles,
-                     key=key_next, info=self._info(obs, false, false))
+                     key=key_next, info=self._info(obs, false, false, false))
 
     def _target(self, state: State, action: jax.Array) -> jax.Array:
         grip = state.obs.observation[0:3]
@@ -226,7 +232,7 @@ class Env:
         else:
             obst_seq = jnp.zeros((self.spec.substeps, 0, 3), jnp.float32)
         mocap_seq = jax.vmap(lambda p: self._mocap(p, goal))(obst_seq)
-        data, collided = self.physics.step(state.data, ctrl, mocap_seq)
+        data, collided, bad = self.physics.step(state.data, ctrl, mocap_seq)
         collided = jnp.any(collided)
         t = state.time + self.spec.control_dt
         obs = self._observe(data, state.obstacles, t, goal)
@@ -234,7 +240,7 @@ class Env:
         step = state.step + 1
         done = step >= self.spec.episode_steps
         return state.replace(data=data, obs=obs, reward=reward, done=done, truncated=done, step=step,
-                             time=t, target=target, info=self._info(obs, collided, nonfinite))
+                             time=t, target=target, info=self._info(obs, collided, nonfinite, bad))
 
     def compute_reward(self, achieved, goal, collided):
         """SPEC §3 reward with this env's η and threshold (vmappable)."""

@@ -16,6 +16,10 @@ The native model is the env's MJCF plus sensors (they change no dynamics), compi
   contacts with object, pads and palm; a substep collides if some obstacle has a contact with
   ``dist < 0``, computed from the pre-integration pose with that substep's obstacle poses, as in
   MJX's ``mjx.step`` (its contacts come from the forward pass before integration).
+- **Breakdown**: on a non-finite or huge position, velocity or acceleration C MuJoCo resets the
+  data to the model's initial pose (its automatic reset) and rollout stops there; the step reports
+  it (``bad``, the env's ``StepInfo.nonfinite_physics``), found from the state's time, which the
+  reset sets back.
 - **Warm start**: rollout takes an initial ``qacc_warmstart`` but does not return the final one
   (``qacc`` of the last substep). It is rebuilt from ``framelinacc`` / ``frameangacc`` (and, for
   free joints, ``framequat``) sensors of the jointed bodies: slide joints in non-rotating chains
@@ -371,6 +375,14 @@ class NativePhysics:
         else:
             next_warm = np.zeros_like(warm)
         L = self.layout
+        # C MuJoCo resets the data (time 0, qpos0) on a non-finite or huge position, velocity or
+        # acceleration, and rollout then stops, filling the rest with the reset state: its time is
+        # off the step's end time. A bad start (which the reset would hide at time 0) counts too.
+        dt = self.model.opt.timestep
+        reset = ~(np.abs(final[:, 0] - (state[:, 0] + s * dt)) <= 0.5 * dt)
+        start = state[:, 1:L.qvel.stop]
+        bad = reset | ~np.all(np.abs(start) <= mujoco.mjMAXVAL, axis=-1) \
+            | ~np.all(np.isfinite(final[:, 1:L.qvel.stop]), axis=-1)
         if len(L.contact_found):
             collided = np.any((sens[:, :, L.contact_found] > 0) & (sens[:, :, L.contact_dist] < 0), axis=-1)
         else:
@@ -381,7 +393,7 @@ class NativePhysics:
                 final[:, L.qpos].astype(f).reshape(*lead, -1),
                 final[:, L.qvel].astype(f).reshape(*lead, -1),
                 final[:, 0].astype(f).reshape(lead),
-                collided.reshape(*lead, s))
+                collided.reshape(*lead, s), bad.reshape(lead))
 
     # JAX side -----------------------------------------------------------------------------
     def _make_step(self):
@@ -391,7 +403,8 @@ class NativePhysics:
         def shapes(s):
             return (jax.ShapeDtypeStruct((2 * nstate,), jnp.uint32), jax.ShapeDtypeStruct((2 * nv,), jnp.uint32),
                     jax.ShapeDtypeStruct((nq,), f), jax.ShapeDtypeStruct((nv,), f),
-                    jax.ShapeDtypeStruct((), f), jax.ShapeDtypeStruct((s,), jnp.bool_))
+                    jax.ShapeDtypeStruct((), f), jax.ShapeDtypeStruct((s,), jnp.bool_),
+                    jax.ShapeDtypeStruct((), jnp.bool_))
 
         @jax.custom_jvp
         def step(state, warm, ctrl, mocap_seq):
@@ -425,8 +438,8 @@ class NativePhysics:
             raise ValueError(f"mocap_seq must have shape (S, {self.model.nmocap}, 3), got {mocap_seq.shape}")
         if ctrl.shape != (self.model.nu,):
             raise ValueError(f"ctrl must have shape ({self.model.nu},), got {ctrl.shape}")
-        state, warm, qpos, qvel, time, collided = self._step(data.state, data.warmstart, ctrl, mocap_seq)
-        return NativeData(state=state, warmstart=warm, qpos=qpos, qvel=qvel, time=time), collided
+        state, warm, qpos, qvel, time, collided, bad = self._step(data.state, data.warmstart, ctrl, mocap_seq)
+        return NativeData(state=state, warmstart=warm, qpos=qpos, qvel=qvel, time=time), collided, bad
 
     def qpos(self, data: NativeData):
         return data.qpos

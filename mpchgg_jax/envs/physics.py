@@ -3,17 +3,28 @@
 The environment never touches engine internals except through :class:`Physics`:
 
     data = physics.init(qpos, qvel, mocap_pos)
-    data, collided = physics.step(data, ctrl, mocap_seq)   # mocap_seq: (S, nmocap, 3)
+    data, collided, bad = physics.step(data, ctrl, mocap_seq)   # mocap_seq: (S, nmocap, 3)
     physics.qpos(data), physics.qvel(data), physics.time(data)
 
 so a second backend (batched C MuJoCo for CPUs) slots in without touching observations, rewards
 or obstacles. ``collided`` (S,) bool says, for each substep, whether an obstacle geom had a
 penetrating contact (dist < 0) with anything; obstacles are written as mocap poses before each
-substep, so contacts are evaluated against the obstacle's pose at that substep's time.
+substep, so contacts are evaluated against the obstacle's pose at that substep's time. ``bad`` ()
+bool says that the physics broke down in the step: a non-finite state (MJX), or C MuJoCo's
+automatic reset on a non-finite or huge position, velocity or acceleration (native).
+
+MJX's contact cap (``TaskSpec.max_contacts``) keeps the most penetrating contacts of each contact
+dimension. The collision flag reads the kept contacts where that cannot lose a collision: when the
+cap exceeds the number of candidate contacts of non-obstacle pairs in that dimension, a dropped
+penetrating obstacle contact implies a kept one (every kept contact is at least as deep, and not
+all of them can come from the other pairs). With a smaller cap, the flag is computed from every
+candidate contact of the same state (``mjx.collision`` with the uncapped model), so the cap changes
+the dynamics but never hides a collision.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Protocol
 
 import jax
@@ -25,7 +36,7 @@ from mujoco import mjx
 
 class Physics(Protocol):
     def init(self, qpos: jax.Array, qvel: jax.Array, mocap_pos: jax.Array) -> Any: ...
-    def step(self, data: Any, ctrl: jax.Array, mocap_seq: jax.Array) -> tuple[Any, jax.Array]: ...
+    def step(self, data: Any, ctrl: jax.Array, mocap_seq: jax.Array) -> tuple[Any, jax.Array, jax.Array]: ...
     def qpos(self, data: Any) -> jax.Array: ...
     def qvel(self, data: Any) -> jax.Array: ...
     def time(self, data: Any) -> jax.Array: ...
@@ -35,13 +46,36 @@ def obstacle_geom_ids(model: mujoco.MjModel, names) -> np.ndarray:
     return np.asarray([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names], np.int32)
 
 
+def _uncapped_check_model(model: mujoco.MjModel, obstacle_ids: np.ndarray):
+    """The uncapped MJX model for the collision flag, or None where the capped contacts cannot
+    lose a collision (no cap, no obstacles, or a cap above the other pairs' candidate contacts in
+    every contact dimension that has obstacle contacts)."""
+    cap_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
+    if cap_id < 0 or obstacle_ids.size == 0:
+        return None
+    adr = int(model.numeric_adr[cap_id])
+    cap = int(model.numeric_data[adr])
+    if cap < 0:
+        return None
+    full = copy.deepcopy(model)
+    full.numeric_data[adr] = -1
+    full = mjx.put_model(full, impl="jax")
+    c = mjx.make_data(full, impl="jax")._impl.contact
+    obstacle = np.isin(np.asarray(c.geom1), obstacle_ids) | np.isin(np.asarray(c.geom2), obstacle_ids)
+    dim = np.asarray(c.dim)
+    binding = any(cap <= int(np.sum(~obstacle & (dim == k))) for k in set(dim[obstacle].tolist()))
+    return full if binding else None
+
+
 class MjxPhysics:
     """MuJoCo MJX, JAX implementation (differentiable; Warp is not used)."""
 
     def __init__(self, model: mujoco.MjModel, obstacle_geoms):
         self.mj_model = model
         self.model = mjx.put_model(model, impl="jax")
-        self._obstacle_ids = jnp.asarray(obstacle_geom_ids(model, obstacle_geoms))
+        ids = obstacle_geom_ids(model, obstacle_geoms)
+        self._obstacle_ids = jnp.asarray(ids)
+        self._check_model = _uncapped_check_model(model, ids)
 
     def init(self, qpos, qvel, mocap_pos):
         d = mjx.make_data(self.model, impl="jax")
@@ -51,18 +85,24 @@ class MjxPhysics:
     def _collided(self, d) -> jax.Array:
         if self._obstacle_ids.size == 0:
             return jnp.zeros((), bool)
-        c = d._impl.contact
+        # Contacts of d's (pre-integration) pose; with a binding cap, every candidate's.
+        c = (d if self._check_model is None else mjx.collision(self._check_model, d))._impl.contact
         involved = jnp.isin(c.geom1, self._obstacle_ids) | jnp.isin(c.geom2, self._obstacle_ids)
         return jnp.any(involved & (c.dist < 0))
+
+    @staticmethod
+    def _nonfinite(d) -> jax.Array:
+        return ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)) & jnp.all(jnp.isfinite(d.qacc)))
 
     def step(self, data, ctrl, mocap_seq):
         data = data.replace(ctrl=ctrl)
 
         def substep(d, mocap):
             d = mjx.step(self.model, d.replace(mocap_pos=mocap))
-            return d, self._collided(d)
+            return d, (self._collided(d), self._nonfinite(d))
 
-        return jax.lax.scan(substep, data, mocap_seq)
+        data, (collided, bad) = jax.lax.scan(substep, data, mocap_seq)
+        return data, collided, jnp.any(bad)
 
     def qpos(self, data):
         return data.qpos

@@ -34,7 +34,8 @@ class StepInfo:
     collision: jax.Array  # () bool: the cube overlaps an obstacle after this step
     object_lost: jax.Array  # () bool: always False here (the cube is held)
     is_success: jax.Array  # () bool: ‖achieved − goal‖ < threshold
-    nonfinite_action: jax.Array  # () bool: the action had a NaN/inf (replaced by zeros)
+    nonfinite_action: jax.Array  # () bool: the action had a NaN/inf and was replaced by "hold"
+    nonfinite_physics: jax.Array  # () bool: always False here (no physics engine)
 
 
 @struct.dataclass
@@ -108,14 +109,19 @@ class PointEnv:
         return PointState(obs=self._observe(start, vel, goal, obstacles, t), reward=jnp.zeros((), jnp.float32),
                           done=false, truncated=false, step=jnp.zeros((), jnp.int32), obstacles=obstacles,
                           time=t, target=start, info=StepInfo(collision=false, object_lost=false,
-                                                              is_success=success, nonfinite_action=false),
+                                                              is_success=success, nonfinite_action=false,
+                                                              nonfinite_physics=false),
                           position=start, velocity=vel)
 
     def step(self, state: PointState, action: jax.Array) -> PointState:
         spec = self.spec
         action = jnp.asarray(action, jnp.float32)
         nonfinite = ~jnp.all(jnp.isfinite(action))
-        action = jnp.where(nonfinite, 0.0, action)
+        # "Hold", as in the real env: no move in delta mode, the current position in position mode.
+        hold = jnp.zeros_like(action)
+        if self.action_mode == "position":
+            hold = hold.at[:3].set(state.position)
+        action = jnp.where(nonfinite, hold, action)
         low = jnp.asarray(spec.workspace_low, jnp.float32)
         high = jnp.asarray(spec.workspace_high, jnp.float32)
         if self.action_mode == "delta":
@@ -134,7 +140,8 @@ class PointEnv:
         step = state.step + 1
         reward = compute_reward(pos, goal, collision, self.eta, spec.distance_threshold)
         info = StepInfo(collision=collision, object_lost=jnp.zeros((), bool),
-                        is_success=goal_distance(pos, goal) < spec.distance_threshold, nonfinite_action=nonfinite)
+                        is_success=goal_distance(pos, goal) < spec.distance_threshold, nonfinite_action=nonfinite,
+                        nonfinite_physics=jnp.zeros((), bool))
         return state.replace(obs=self._observe(pos, vel, goal, state.obstacles, t), reward=reward,
                              truncated=step >= spec.episode_steps, step=step, time=t, target=target, info=info,
                              position=pos, velocity=vel)
