@@ -139,6 +139,7 @@ def markdown_table(results: dict) -> str:
                "collision-free eps", "MPC infeasible steps", "time to goal (s)", "MPC actor", "episodes × runs"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     nonfinite = []  # rows whose policy gave NaN/inf actions: listed under the table
+    broken = []  # rows with episodes whose physics broke down (scored as failed): listed too
     for e in sorted(results["entries"], key=_sort_key):
         m, s = e["mean"], e["std"]
         paper = e.get("paper")
@@ -149,6 +150,10 @@ def markdown_table(results: dict) -> str:
         if bad:
             nonfinite.append(f"{e['task']} {method} ({predictor}, planner {e.get('variant') or '—'}): "
                              f"{_num(m['nonfinite_actions']):.0f} per run")
+        if _num(m.get("nonfinite_physics_episodes")) > 0:
+            bad = True
+            broken.append(f"{e['task']} {method} ({predictor}, planner {e.get('variant') or '—'}): "
+                          f"{_num(m['nonfinite_physics_episodes']):.0f} episodes per run")
         row = [e["task"], method + (" ⚠" if bad else ""), predictor, _planner_label(e)]
         row += [_pm(m.get(f"success@{n}", float("nan")), s.get(f"success@{n}", float("nan"))) for n in tol]
         row.append(" / ".join(f"{v:.2f}" for v in paper) if paper else "—")
@@ -166,6 +171,10 @@ def markdown_table(results: dict) -> str:
         lines += ["", "⚠ **Non-finite actions** (NaN/inf; the env held the gripper in place instead, so these rows "
                   "score a broken policy, e.g. a damaged planner checkpoint): "
                   + "; ".join(nonfinite) + "."]
+    if broken:
+        lines += ["", "⚠ **Physics breakdowns** (a non-finite state, or C MuJoCo's reset of one; those "
+                  "episodes are scored as failed, neither successes nor collision-free): "
+                  + "; ".join(broken) + "."]
     return "\n".join(lines)
 
 
