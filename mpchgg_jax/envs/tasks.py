@@ -136,7 +136,9 @@ class TaskSpec:
     per task) at most 17 / 16 / 17 / 19 of the condim-3 contacts (all but the finger pads')
     touched at once on Square / Mixed / Rect / Lifted, 16 at the 99.9th percentile: the cap drops
     a contact only in the heaviest collisions, and then the shallowest (``benchmarks/diagnose.py
-    contacts``). C MuJoCo ignores it."""
+    contacts``). C MuJoCo ignores it. The collision flag never depends on it: it reads every
+    candidate contact wherever the cap could drop all of a collision's (``envs/physics.py``;
+    measured: ``benchmarks/contact_cap.py``)."""
     # MPC defaults (SPEC §6).
     mpc_w_pos: float = 10.0
     """MPC weight on ‖p − sub-goal‖²."""
