@@ -60,7 +60,8 @@ def _uncapped_check_model(model: mujoco.MjModel, obstacle_ids: np.ndarray):
     full = copy.deepcopy(model)
     full.numeric_data[adr] = -1
     full = mjx.put_model(full, impl="jax")
-    c = mjx.make_data(full, impl="jax")._impl.contact
+    # The candidate contacts' geoms (make_data leaves them unset; collision fills them in, whatever the pose).
+    c = mjx.collision(full, mjx.make_data(full, impl="jax"))._impl.contact
     obstacle = np.isin(np.asarray(c.geom1), obstacle_ids) | np.isin(np.asarray(c.geom2), obstacle_ids)
     dim = np.asarray(c.dim)
     binding = any(cap <= int(np.sum(~obstacle & (dim == k))) for k in set(dim[obstacle].tolist()))
