@@ -57,15 +57,23 @@ def _uncapped_check_model(model: mujoco.MjModel, obstacle_ids: np.ndarray):
     cap = int(model.numeric_data[adr])
     if cap < 0:
         return None
+    try:  # candidate contacts per (contact dimension, obstacle pair?) from MJX's static grouping
+        from mujoco.mjx._src import collision_driver as cd  # noqa: PLC0415
+
+        counts: dict[tuple[int, bool], int] = {}
+        for key, pairs in cd._geom_groups(model).items():
+            ncon = cd._COLLISION_FUNC[key.types].ncon
+            for g1, g2, _ in pairs:
+                k = (int(key.condim), bool(g1 in obstacle_ids or g2 in obstacle_ids))
+                counts[k] = counts.get(k, 0) + ncon
+        binding = any(cap <= counts.get((d, False), 0) for d, obst in counts if obst)
+    except (ImportError, AttributeError, KeyError, TypeError):  # another MJX: always check every candidate
+        binding = True
+    if not binding:
+        return None
     full = copy.deepcopy(model)
     full.numeric_data[adr] = -1
-    full = mjx.put_model(full, impl="jax")
-    # The candidate contacts' geoms (make_data leaves them unset; collision fills them in, whatever the pose).
-    c = mjx.collision(full, mjx.make_data(full, impl="jax"))._impl.contact
-    obstacle = np.isin(np.asarray(c.geom1), obstacle_ids) | np.isin(np.asarray(c.geom2), obstacle_ids)
-    dim = np.asarray(c.dim)
-    binding = any(cap <= int(np.sum(~obstacle & (dim == k))) for k in set(dim[obstacle].tolist()))
-    return full if binding else None
+    return mjx.put_model(full, impl="jax")
 
 
 class MjxPhysics:
