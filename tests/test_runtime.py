@@ -1,5 +1,13 @@
 """mpchgg_jax.runtime: the XLA:CPU scheduler workaround, and pinning a process to one CPU core (run
-in a child process, so the test session itself keeps all its cores)."""
+in a child process, so the test session itself keeps all its cores).
+
+The hang the workaround is for has no small version, so its regression test stays in the slow
+tier and is not in the heavy tier: the hang showed only at full size, 600 MJX episodes of the MPC
+methods in one evaluation call (at 400 episodes, or with the process on one core, the run went
+through without the workaround), so a smaller evaluation passes with or without it and checks
+nothing. At full size the test is an MJX compile plus 600 closed-loop MJX episodes, and its stall
+check (under 0.5 s of CPU per 10 s) cannot tell a hang from a child starved by a busy shared
+machine. What CI checks instead is that importing the library sets the flag before JAX starts."""
 
 import os
 import subprocess
