@@ -41,6 +41,10 @@ RESUMABLE = ("num_cycles", "eval_every", "eval_episodes", "checkpoint_every")
 """TrainConfig fields that may change between a run and its resumption (the schedule: they never
 enter the state or the compiled cycle); :func:`mpchgg_jax.training.train` records each change."""
 
+NOT_FINGERPRINTED = ("log",)
+"""TrainConfig fields outside the fingerprint besides :data:`RESUMABLE`: how a run is logged
+(e.g. Weights & Biases on or off), which a resumption may change freely."""
+
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, damaged, non-finite or made for another setting."""
@@ -122,11 +126,11 @@ def physics_name(env) -> str:
 
 def fingerprint(trainer, settings: dict | None = None) -> dict:
     """What a checkpoint of ``trainer`` must match to be resumed: every TrainConfig field but the
-    :data:`RESUMABLE` ones, the goal hook's settings, the env, its resolved physics engine, the
+    :data:`RESUMABLE` and :data:`NOT_FINGERPRINTED` ones, the goal hook's settings, the env, its resolved physics engine, the
     sizes, and ``settings`` (the caller's own: e.g. train.py's task and seed)."""
     cfg = config_to_dict(trainer.cfg)
-    for k in RESUMABLE:
-        cfg.pop(k)
+    for k in RESUMABLE + NOT_FINGERPRINTED:
+        cfg.pop(k, None)
     env = trainer.env
     # Through JSON, so that tuples compare equal to the lists a restored fingerprint holds.
     return json.loads(json.dumps({"format": CHECKPOINT_FORMAT, "env": env_name(env), "physics": physics_name(env),

@@ -8,8 +8,11 @@ where they depend on the environment (episode length T) and the number of envs B
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from mpchgg_jax._checks import as_int, integers
 
@@ -130,6 +133,25 @@ class ReplayConfig:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class LogConfig:
+    """Where a run's scalars go besides metrics.jsonl/csv and TensorBoard (tb/); how a run is
+    shown, never what it computes: a resumed run may change these."""
+
+    wandb: bool = False
+    """Also log the scalars to Weights & Biases (same names as TensorBoard's, against env steps);
+    needs ``pip install wandb``. WANDB_MODE=offline keeps the run on disk (``wandb sync`` later);
+    its files go to WANDB_DIR, else into the run folder."""
+    wandb_project: str = "mpchgg_jax"
+    """The Weights & Biases project of the run."""
+
+    def __post_init__(self):
+        if not isinstance(self.wandb_project, str) or not self.wandb_project.strip():
+            raise ValueError(f"wandb_project must be a non-empty name, got {self.wandb_project!r}")
+        if self.wandb and importlib.util.find_spec("wandb") is None:
+            raise ValueError("Weights & Biases logging (wandb=True, --wandb) needs the wandb package: pip install wandb")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """One training run: B parallel envs, cycles of one episode each, then gradient updates."""
 
@@ -160,6 +182,8 @@ class TrainConfig:
     obs_noise_std: float = 0.0
     """Sim-to-real measure: std of Gaussian noise on the observed object position during training
     (SPEC §2 layout: entries 3:6 and, consistently, 6:9), m. 0 disables it."""
+    log: Annotated[LogConfig, tyro.conf.arg(name="")] = LogConfig()
+    """Logging settings (flags without a prefix: --wandb, --wandb-project)."""
 
     def __post_init__(self):
         integers(self, "num_envs", "batch_size", "num_cycles", "warmup_steps", "eval_every", "eval_episodes",

@@ -115,10 +115,37 @@ def load_results(path: str | Path) -> dict:
     return r
 
 
+NOT_APPLICABLE = "—"
+"""How the tables and the console summary show a figure that does not apply (None, NaN or inf:
+e.g. MPC infeasibility for HGG alone, the time to goal of runs that never reached it)."""
+
+
+def figure(x, digits: int = 2, suffix: str = "") -> str:
+    """``x`` with ``digits`` decimals (and ``suffix``), or :data:`NOT_APPLICABLE` where it is None
+    or not finite: never 'nan'."""
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return NOT_APPLICABLE
+    return f"{v:.{digits}f}{suffix}" if math.isfinite(v) else NOT_APPLICABLE
+
+
 def _pm(mean: float, std: float, digits: int = 2) -> str:
-    if not math.isfinite(mean):
-        return "—"
+    if figure(mean) == NOT_APPLICABLE:
+        return NOT_APPLICABLE
+    if figure(std) == NOT_APPLICABLE:  # one run, or runs that disagree on whether it applies
+        return figure(mean, digits)
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def summary_line(task: str, method: str, predictor: str | None, mean: dict, tolerances=(0, 1, 2)) -> str:
+    """The console line of one evaluated entry: success at each tolerance N, collision events per
+    episode, MPC infeasible steps, time to goal; :data:`NOT_APPLICABLE` for a figure that does not
+    apply (HGG has no MPC infeasibility; runs that never reached the goal have no time to goal)."""
+    return (f"{task:28s} {method:8s} {(predictor if method != 'hgg' else None) or '-':17s} "
+            + " ".join(f"N={n}:{figure(mean.get(f'success@{n}'), 3)}" for n in tolerances)
+            + f"  events/ep {figure(mean.get('collision_events'))}  infeasible {figure(mean.get('mpc_infeasible'), 3)}"
+            + f"  ttg {figure(mean.get('time_to_goal'), 2, 's')}")
 
 
 def _sort_key(e: dict):
@@ -167,7 +194,7 @@ def markdown_table(results: dict) -> str:
                              f"{_num(m['nonfinite_actions']):.0f} per run")
         row = [e["task"], method + (" ⚠" if bad else ""), predictor, _planner_label(e)]
         row += [_pm(m.get(f"success@{n}", float("nan")), s.get(f"success@{n}", float("nan"))) for n in tol]
-        row.append(" / ".join(f"{v:.2f}" for v in paper) if paper else "—")
+        row.append(" / ".join(figure(v) for v in paper) if paper else "—")
         if paper and "success@0" in m and math.isfinite(m["success@0"]):
             row.append(f"{m['success@0'] - paper[0]:+.2f}")
         else:

@@ -378,16 +378,53 @@ def read_metrics(path: str | Path) -> list[dict]:
     return rows
 
 
-class RunLog:
-    """metrics.jsonl, metrics.csv and TensorBoard events in a run folder (rows keyed by cycle)."""
+TAGS = {"cycle": "train/cycle", "updates": "train/updates", "wall_s": "train/wall_s",
+        "env_steps_per_s": "train/env_steps_per_s", "updates_per_s": "train/updates_per_s",
+        "train_success": "train/success", "train_final_distance": "train/final_distance",
+        "train_collision_rate": "train/collision_rate", "train_episode_return": "train/episode_return",
+        "critic_loss": "losses/critic", "actor_loss": "losses/actor", "q_mean": "losses/q_mean",
+        "target_mean": "losses/target_mean", "goal_distance": "hgg/goal_distance"}
+"""TensorBoard / Weights & Biases tag of each metrics column (the columns of metrics.jsonl keep
+their names). Columns not listed go by prefix: ``eval_<x>`` → ``eval/<x>``, ``goal_<x>`` (the goal
+hook's, HGG's) → ``hgg/<x>``, ``mpc_<x>`` → ``mpc/<x>``; any other → ``train/<name>``. The step of
+every scalar is the run's env steps so far (``env_steps``)."""
 
-    def __init__(self, run_dir: Path, resume_cycle: int | None = None):
+_TAG_PREFIXES = (("eval_", "eval/"), ("goal_", "hgg/"), ("mpc_", "mpc/"))
+
+
+def tag_of(column: str) -> str:
+    """The TensorBoard / Weights & Biases tag of a metrics column (see :data:`TAGS`)."""
+    if column in TAGS:
+        return TAGS[column]
+    for prefix, namespace in _TAG_PREFIXES:
+        if column.startswith(prefix):
+            return namespace + column[len(prefix):]
+    return "train/" + column
+
+
+def tagged_scalars(row: dict) -> dict[str, float]:
+    """The scalars of a metrics row under their tags (:func:`tag_of`), ``env_steps`` left out (it
+    is their step)."""
+    return {tag_of(k): v for k, v in row.items()
+            if k != "env_steps" and isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
+class RunLog:
+    """metrics.jsonl, metrics.csv (rows keyed by cycle) and TensorBoard events (tags of
+    :func:`tag_of`, against env steps) in a run folder; with ``wandb`` set, the same scalars in a
+    Weights & Biases run of project ``wandb_project`` (its files under WANDB_DIR, else the run folder)."""
+
+    def __init__(self, run_dir: Path, resume_cycle: int | None = None, *, resume_env_steps: int | None = None,
+                 wandb: bool = False, wandb_project: str = "mpchgg_jax", wandb_config: dict | None = None):
         from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
 
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.jsonl = self.dir / "metrics.jsonl"
         self.csv = self.dir / "metrics.csv"
+        self.wandb = None
+        if wandb:
+            self.wandb = _start_wandb(self.dir, wandb_project, wandb_config, resume_cycle is not None)
         rows = []
         if resume_cycle is not None and self.jsonl.exists():
             # Rows past the checkpoint were lost with the killed process' state: drop them.
@@ -400,22 +437,52 @@ class RunLog:
         w.writerows(rows)
         write_atomic(self.csv, text.getvalue())
         from tensorboardX import SummaryWriter
-        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=resume_cycle)
+        # On resume, TensorBoard drops the events written after the checkpoint (steps past its env steps).
+        purge = None if resume_cycle is None else int(resume_env_steps or 0) + 1
+        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=purge)
 
     def write(self, row: dict) -> None:
         with self.jsonl.open("a") as f:
             f.write(json.dumps(row) + "\n")
         with self.csv.open("a", newline="") as f:
             csv.DictWriter(f, fieldnames=_COLUMNS, restval="", extrasaction="ignore").writerow(row)
-        for k, v in row.items():
-            if k != "cycle" and isinstance(v, (int, float)):
-                self.tb.add_scalar(k, v, row["cycle"])
+        step = int(row["env_steps"])
+        scalars = tagged_scalars(row)
+        for tag, v in scalars.items():
+            self.tb.add_scalar(tag, v, step)
+        if self.wandb is not None:
+            self.wandb.log(scalars, step=step)
 
     def close(self) -> None:
         self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+            self.wandb = None
 
 
-RUN_FILES = ("config.json", "metrics.jsonl", "metrics.csv", "tb", "checkpoints", "best_policy", "final_policy")
+def _start_wandb(run_dir: Path, project: str, config: dict | None, resume: bool):
+    """A Weights & Biases run for ``run_dir`` (its id kept in run_dir/wandb_id, so that a resumed
+    run continues it); WANDB_MODE (e.g. offline) and WANDB_DIR are wandb's own."""
+    import os  # noqa: PLC0415
+    import secrets  # noqa: PLC0415
+
+    try:
+        import wandb  # noqa: PLC0415
+    except ImportError:
+        raise ValueError("Weights & Biases logging (--wandb) needs the wandb package: pip install wandb") from None
+    from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+
+    id_file = run_dir / "wandb_id"
+    run_id = id_file.read_text().strip() if resume and id_file.exists() else None
+    if run_id is None:
+        run_id = secrets.token_hex(8)
+        write_atomic(id_file, run_id)
+    return wandb.init(project=project, name=run_dir.name, id=run_id, resume="allow", config=config,
+                      dir=os.environ.get("WANDB_DIR") or str(run_dir))
+
+
+RUN_FILES = ("config.json", "metrics.jsonl", "metrics.csv", "tb", "checkpoints", "best_policy", "final_policy",
+             "wandb_id", "wandb")
 """What :func:`train` writes into a run folder."""
 
 
@@ -484,8 +551,8 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
     Args:
       trainer: from :func:`make_train`.
       key: PRNG key of the run (ignored when resuming: the checkpoint holds the RNG state).
-      run_dir: run folder (config.json, metrics.*, tb/, checkpoints/, best_policy/, final_policy/);
-        None keeps everything in memory.
+      run_dir: run folder (config.json, metrics.*, tb/, checkpoints/, best_policy/, final_policy/;
+        with ``cfg.log.wandb`` a Weights & Biases run too); None keeps everything in memory.
       resume: continue from the latest checkpoint in ``run_dir`` (bit-identical to an
         uninterrupted run on the same machine). The checkpoint must have been made with the same
         settings but the schedule ones (:data:`mpchgg_jax.checkpoint.RESUMABLE`, such as
@@ -551,7 +618,8 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
                            if was.get(k) != getattr(cfg, k)}
             config["resumes"].append({"first_cycle": start_cycle + 1, "changed": changed})
         ckpt.write_atomic(run_dir / "config.json", json.dumps(config, indent=2))
-        log = RunLog(run_dir, resume_cycle=start_cycle if resume else None)
+        log = RunLog(run_dir, resume_cycle=start_cycle if resume else None, resume_env_steps=int(state.env_steps),
+                     wandb=cfg.log.wandb, wandb_project=cfg.log.wandb_project, wandb_config=config)
 
     rows: list[dict] = []
     bar = None
