@@ -139,8 +139,8 @@ class LogConfig:
 
     wandb: bool = False
     """Also log the scalars to Weights & Biases (same names as TensorBoard's, against env steps);
-    needs ``pip install wandb``. WANDB_MODE=offline keeps the run on disk (``wandb sync`` later);
-    its files go to WANDB_DIR, else into the run folder."""
+    needs the wandb package (pip install wandb). WANDB_MODE=offline keeps the run on disk (for a
+    later 'wandb sync'); its files go to WANDB_DIR, else into the run folder."""
     wandb_project: str = "mpchgg_jax"
     """The Weights & Biases project of the run."""
 

@@ -162,3 +162,30 @@ def test_summary_shows_a_dash_where_a_figure_does_not_apply():
     assert hrow.split(" | ")[12] == "—"  # HGG's MPC infeasible steps
     assert " 1.20 |" in next(r for r in table.splitlines() if "| MPC |" in r)
     assert R.figure(None) == R.figure(float("inf")) == "—" and R.figure(0.5, 1) == "0.5"
+
+
+def test_wandb_without_the_package_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "wandb", None)  # as if not installed
+    with pytest.raises(ValueError, match="pip install wandb"):
+        LogConfig(wandb=True)
+    assert LogConfig(wandb=False).wandb is False  # nothing needed without the flag
+
+
+@pytest.mark.heavy
+def test_resume_may_switch_wandb_on(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    cfg = CFG.replace(checkpoint_every=1)
+    run_dir = tmp_path / "run"
+    train(make_train(ENV, cfg), jax.random.PRNGKey(2), run_dir=run_dir, progress=False, stop_after=1)
+    assert not glob.glob(str(tmp_path / "wandb" / "offline-run-*"))  # no W&B run without the flag
+    logged = make_train(ENV, cfg.replace(log=LogConfig(wandb=True)))
+    _, rows = train(logged, jax.random.PRNGKey(2), run_dir=run_dir, progress=False, resume=True)
+    assert [r["cycle"] for r in rows] == [2]
+    (run_file,) = glob.glob(str(tmp_path / "wandb" / "offline-run-*" / "run-*.wandb"))
+    history = _wandb_history(run_file)
+    assert [h["_step"] for h in history] == [2 * B * T]
+    assert history[0]["losses/critic"] == pytest.approx(rows[0]["critic_loss"])
+    assert sorted(_tb_scalars(run_dir / "tb")["losses/critic"]) == [B * T, 2 * B * T]
