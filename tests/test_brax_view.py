@@ -118,6 +118,7 @@ def _at(states, t):
     return jax.tree_util.tree_map(lambda x: x[t], states)  # states: numpy (jax.device_get)
 
 
+@pytest.mark.heavy
 def test_auto_reset_draws_new_goals_and_obstacle_phases():
     """Each episode of each lane starts from a fresh key: goals and obstacle phases differ across
     episodes and lanes (Brax's cached-first-state reset would repeat them), while the finished

@@ -425,6 +425,7 @@ def test_autoreset_fresh_goal_and_terminal_observation_kept(square_native):
     assert not bool(jnp.any(s2.extras["episode_done"]))
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name, seed, bound", [("DynamicSquareObstacles", 10, 0.9), ("Push", 11, 0.65)])
 def test_scripted_controller_reaches_the_goal_mostly(name, seed, bound):
     """The tasks are solvable: carry past the moving cubes (Square) and push (Push), on native

@@ -148,6 +148,7 @@ def test_servo_command_is_the_servo_inverse():
         ActorConfig(mpc=MPC, command="mocap")
 
 
+@pytest.mark.heavy
 def test_closed_finger_rule_holds_the_grasp_whatever_the_planner_commands():
     """finger='closed': the env action's finger command is the closed one for any a_RL[3], the
     position target is the planner rule's; 'planner' passes a_RL[3] through; bad values are refused."""

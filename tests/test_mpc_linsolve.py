@@ -33,7 +33,8 @@ def _solver(method):
 OWN_ROUTES = ["pallas", "unrolled"]
 
 
-@pytest.mark.parametrize("method,n", [("pallas", 16), ("pallas", 24), ("unrolled", 16),
+@pytest.mark.parametrize("method,n", [("pallas", 16), ("pallas", 24),
+                                      pytest.param("unrolled", 16, marks=pytest.mark.heavy),
                                       pytest.param("unrolled", 24, marks=pytest.mark.slow)])
 def test_own_cholesky_solves_the_mpc_sizes(method, n):
     """n = 16 (planar) and 24 (3-D): the residual, and agreement with the library route."""

@@ -151,6 +151,7 @@ def test_reproduce_smoke(tmp_path):
     assert (report / "results.md").read_bytes() == table
 
 
+@pytest.mark.heavy
 def test_report_cli_merges_results_and_lists_paper_differences(cli_run, tmp_path):
     out, _ = cli_run
     other = R.make_results([R.make_entry("DynamicSquareObstacles", "mpc_hgg", "true", [_summary(0.5)] * 2)],
