@@ -284,7 +284,7 @@ def test_brax_sac_trains_on_the_view(task, brax_compat):
     assert len(np.unique(goals.round(6), axis=0)) >= 3 * num_envs
 
 
-@pytest.mark.heavy
+@pytest.mark.slow  # SAC on Push and an obstacle task covers the heavy tier; PPO by hand
 @needs_brax
 def test_brax_ppo_trains_on_the_playground_dict_view(brax_compat):
     """Brax's PPO on Playground's dict observation ({"state": ...}, read by its networks' default

@@ -379,7 +379,7 @@ def test_restart_guesses_escape_the_obstacle_ahead_and_brake():
     np.testing.assert_array_equal(np.asarray(still), 0.0)
 
 
-@pytest.mark.heavy
+@pytest.mark.slow  # the batched-restarts test covers the restarts in the heavy tier
 def test_restarts_keep_the_best_of_the_solves():
     """With restarts an infeasible warm-started step plays the best of the warm solve and the
     restart solves: a feasible one if any (the cheapest), else the cheapest; feasible steps are

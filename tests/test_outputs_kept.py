@@ -76,7 +76,7 @@ def test_sweep_group_ids_differ_by_task_and_physics():
     assert sw.EnvFactory("Push", "native").identity()["spec"]["name"] == "Push"
 
 
-@pytest.mark.heavy
+@pytest.mark.slow  # the group-id test covers the key in the default tier; this is the CLI end to end
 def test_sweep_rerun_with_another_task_computes_its_own_groups(tmp_path):
     """A second sweep into the same --out with another --task must not take the first task's
     finished groups for its own."""
