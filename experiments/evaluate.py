@@ -472,10 +472,8 @@ def evaluate(args: Args) -> tuple[dict, dict]:
                          "actor": actor_settings.get(task) if method != "hgg" else None}
                 entries.append(R.make_entry(task, method, pred, summaries[j], variant=args.variant, extra=extra))
                 m = entries[-1]["mean"]
-                print(f"{task:28s} {method:8s} {pred if method != 'hgg' else '-':17s} "
-                      + " ".join(f"N={n}:{m[f'success@{n}']:.3f}" for n in args.tolerances)
-                      + f"  events/ep {m['collision_events']:.2f}  infeasible {m['mpc_infeasible']:.3f}"
-                      + f"  ttg {m['time_to_goal']:.2f}s" + nonfinite_warning(m), flush=True)
+                # "—" where a figure does not apply (HGG's MPC infeasibility, a time to goal never reached)
+                print(R.summary_line(task, method, pred, m, args.tolerances) + nonfinite_warning(m), flush=True)
             print(f"{task:28s} [{group}: compile {t_compile:.1f}s, {len(cells)} groups of {args.episodes} episodes "
                   f"in {calls} call(s) of {per_call * args.episodes}: {t_run:.1f}s]", flush=True)
         if figure_rec is not None:
