@@ -6,6 +6,7 @@ library API."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -291,7 +292,12 @@ def test_reproduce_reevaluates_a_changed_planner_and_adds_up_resumed_training(st
     old = json.loads(eval_file.read_text())["meta"]["fingerprint"]["tasks"][TASK]["planner_sha256"]
     loaded = load_policy(run / "best_policy")
     moved = jax.tree.map(lambda x: x + 0.05, loaded.policy)
-    (run / "best_policy" / "policy.msgpack").write_bytes(flax.serialization.to_bytes(jax.device_get(moved)))
+    blob = flax.serialization.to_bytes(jax.device_get(moved))
+    (run / "best_policy" / "policy.msgpack").write_bytes(blob)
+    # ...exported whole: the metadata names the new weights, as a real export's does
+    info = json.loads((run / "best_policy" / "policy.json").read_text())
+    info["weights_sha256"] = hashlib.sha256(blob).hexdigest()
+    (run / "best_policy" / "policy.json").write_text(json.dumps(info, indent=2))
     again = _ok(_cli("reproduce.py", *STUDY, "--out", str(out)))
     assert "evaluating again" in again.stdout and "evaluated already" not in again.stdout
     new = json.loads(eval_file.read_text())["meta"]["fingerprint"]["tasks"][TASK]["planner_sha256"]

@@ -320,10 +320,10 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     import evaluate as E  # noqa: PLC0415
 
-    def args_for(methods):
+    def args_for(methods, out):
         return tyro.cli(E.Args, args=["--tasks", TASK, "--methods", *methods, "--predictor", "true",
                                       "--episodes", "3", "--runs", "1", "--clock-s", "0.3",
-                                      "--checkpoint", str(planner_dir), "--out", str(tmp_path)])
+                                      "--checkpoint", str(planner_dir), "--out", str(out)])
 
     env = P.make_eval_env(TASK, "hgg")
     cfg = DDPGConfig(hidden=(32, 32))
@@ -331,7 +331,8 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     # weights that push every action to the +1 bound: a run on them cannot pass for the checkpoint's
     template = P.ParametricPlanner(params=jax.tree.map(lambda x: jnp.full_like(x, 3.0), template.params),
                                    apply=template.apply)
-    args = args_for(["mpc_hgg"])
+    # two output folders: an evaluation reads back the finished tasks of an earlier one in its --out
+    plain_args, args = args_for(["mpc_hgg"], tmp_path / "plain"), args_for(["mpc_hgg"], tmp_path / "pre")
 
     def compiles(fn):  # fn's result and the names of the XLA compiles it ran
         jax.config.update("jax_log_compiles", True)
@@ -343,7 +344,7 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
             jax.config.update("jax_log_compiles", False)
         return out, [r.getMessage().split(" ")[1] for r in caplog.records if r.getMessage().startswith("Compiling ")]
 
-    (plain, plain_eps), plain_compiles = compiles(lambda: E.evaluate(args))
+    (plain, plain_eps), plain_compiles = compiles(lambda: E.evaluate(plain_args))
     spent = E.precompile(args, {TASK: template}, {TASK: cfg})
     assert set(spent) == {f"{TASK}/mpc"}
     (pre, pre_eps), pre_compiles = compiles(lambda: E.evaluate(args))
