@@ -34,7 +34,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import platform
 import sys
 import time
@@ -247,16 +246,6 @@ def _task_file(out: Path, task: str) -> Path:
     return out / "tasks" / (task.replace(":", "-") + ".json")
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    """``data`` into ``path`` through a temporary file in the same folder (fsync, then rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _differences(saved: dict, now: dict, prefix: str = "") -> list[str]:
     out = []
     for k in sorted(set(saved) | set(now)):
@@ -310,6 +299,8 @@ def _save_task(out: Path, task: str, fp: dict, entries: list, actor, wall_s: flo
     """One finished task's results (and its figure's episodes), each file written atomically; the
     JSON last, so that its presence means the task is complete."""
     import numpy as np  # noqa: PLC0415
+
+    from mpchgg_jax.checkpoint import write_atomic as _write_atomic  # noqa: PLC0415
     path = _task_file(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     title = None

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shlex
 import sys
 import tarfile
@@ -37,6 +36,7 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
+from mpchgg_jax.checkpoint import write_atomic as _write_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evaluate as evaluate_cli  # noqa: E402
@@ -139,15 +139,6 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
         if run_dir.is_dir():
             _add_segment(run_dir / "wall.json", wall, resume, finished)
     return run_dir, wall
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _add_segment(path: Path, wall: float, resumed: bool, finished: bool) -> None:

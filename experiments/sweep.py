@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 import traceback
 from pathlib import Path
@@ -42,6 +41,7 @@ import tyro
 from cli_checks import failed_groups_status, output_folder  # experiments/ sibling
 from mpchgg_jax import sweep as sw
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.checkpoint import write_atomic as _write_atomic
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -132,17 +132,6 @@ def _plots(out: Path, summary: list[dict], trials: list[dict], cfg: TrainConfig)
     fig.tight_layout()
     fig.savefig(out / "curves.png", dpi=120)
     plt.close(fig)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """``text`` into ``path`` through a temporary file in the same folder: a crash leaves the old file
-    or the new one, never a half-written one that a restart would take for a finished group."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def run_sweep(args: Args, log=print) -> dict:

@@ -303,18 +303,6 @@ def _slug(name: str) -> str:
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """``text`` into ``path`` through a temporary file in the same folder: a crash leaves the old
-    file or the new one, never half of one."""
-    import os  # noqa: PLC0415
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_report(folder: str | Path, results: dict, episodes: dict | None = None, dpi: int = 120,
                  extra_figures=(), notes: str = "", figures: bool = True) -> dict:
     """Write results.json, results.md, success_<task>[_cv].png and episode_<task>.png into ``folder``.
@@ -352,7 +340,8 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
             shutil.copyfile(src, dst)
         figures.append(dst)
     json_path = folder / "results.json"
-    _write_atomic(json_path, json.dumps(_clean(results), indent=1, allow_nan=False))
+    from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+    write_atomic(json_path, json.dumps(_clean(results), indent=1, allow_nan=False))
     md = ["# Evaluation results (SPEC §7)", "",
           "Success rate with collision tolerance N (an episode fails once its collision *events* exceed N; "
           "it succeeds at its first step within the goal threshold), mean ± std over runs, next to the paper's "
@@ -365,5 +354,5 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
         md += [notes, ""]
     md += [f"![{p.stem}]({p.name})" for p in figures]
     md_path = folder / "results.md"
-    _write_atomic(md_path, "\n".join(md) + "\n")
+    write_atomic(md_path, "\n".join(md) + "\n")
     return {"json": json_path, "markdown": md_path, "figures": figures}
