@@ -167,7 +167,20 @@ def _select(pred: jax.Array, on_true, on_false):
     return jax.lax.cond(pred, lambda: on_true, lambda: on_false)
 
 
-class ResamplingAutoReset:
+class _Wrapper:
+    """A wrapper of a view: attributes it does not define are the wrapped env's (``self.env``)."""
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self):
+        return self.env.unwrapped
+
+
+class ResamplingAutoReset(_Wrapper):
     """Episodes of ``episode_length`` steps, each restarted from a fresh key (unbatched).
 
     Args:
@@ -186,15 +199,6 @@ class ResamplingAutoReset:
         self.env = env
         self.episode_length = int(episode_length)
         self.action_repeat = int(action_repeat)
-
-    def __getattr__(self, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.env, name)
-
-    @property
-    def unwrapped(self):
-        return self.env.unwrapped
 
     def _start(self, state: State, reset_key: jax.Array) -> State:
         zero = jnp.zeros((), jnp.float32)
@@ -245,22 +249,13 @@ class ResamplingAutoReset:
                                done=_f32(done), info=new_info)
 
 
-class VmapView:
+class VmapView(_Wrapper):
     """A batch of envs: ``reset(rngs (B, ...))`` and ``step(states, actions (B, A))`` (Brax's
     VmapWrapper, without importing Brax)."""
 
     def __init__(self, env, batch_size: int | None = None):
         self.env = env
         self.batch_size = batch_size
-
-    def __getattr__(self, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.env, name)
-
-    @property
-    def unwrapped(self):
-        return self.env.unwrapped
 
     def reset(self, rng: jax.Array) -> State:
         if self.batch_size is not None:
