@@ -56,7 +56,7 @@ def test_mjx_contact_cap(name):
         spec.replace(mjx_max_contacts=0)
 
 
-@pytest.mark.heavy
+@pytest.mark.slow  # test_contact_cap.py checks the same flags, state by state, in the heavy tier
 def test_mjx_contact_cap_keeps_the_collisions(square_env):
     """Driven at full speed through both obstacle rows, the capped MJX env (16 contacts per
     dimension) flags the same collisions as one with every candidate contact: the same first
