@@ -1,4 +1,4 @@
-"""The evaluation protocol of SPEC §7, on recorded episodes.
+"""The evaluation protocol of paper §V, on recorded episodes.
 
 Success with collision tolerance N: an episode fails once its number of collision **events**
 (onsets of runs of colliding steps) exceeds N; it succeeds at the first step that reaches the
@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 
 PAPER_CLOCK_S = 2.4
-"""The evaluation episode length in seconds (SPEC §7)."""
+"""The evaluation episode length in seconds (paper §V)."""
 
 PAPER_RESULTS = {
-    # task: method: (N = 0, 1, 2) success rates, paper Table/Fig. (SPEC §7).
+    # task: method: (N = 0, 1, 2) success rates of the paper's table (§V).
     "DynamicSquareObstacles": {"hgg": (0.75, 0.82, 0.85), "mpc": (0.70, 0.82, 0.83), "mpc_hgg": (1.0, 1.0, 1.0)},
     "DynamicMixedObstacles": {"hgg": (0.35, 0.82, 0.90), "mpc": (0.30, 0.30, 0.30), "mpc_hgg": (1.0, 1.0, 1.0)},
     "DynamicRectObstacles": {"hgg": (0.30, 0.60, 0.80), "mpc": (0.82, 0.90, 0.92), "mpc_hgg": (1.0, 1.0, 1.0)},

@@ -1,4 +1,4 @@
-"""Achieved-trajectory pool of HGG (SPEC §5), a fixed-shape ring buffer on device.
+"""Achieved-trajectory pool of HGG (paper eqs. 7–8), a fixed-shape ring buffer on device.
 
 Each entry is one finished episode: its initial observation s0 (obs_dim,), its initial achieved
 goal m(s0) (3,) and its achieved-goal sequence m(s_0..s_T) (T+1, 3). Only episodes that moved the

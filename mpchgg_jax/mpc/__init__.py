@@ -1,4 +1,4 @@
-"""MPC actor (SPEC §6, paper §IV-C): point-mass model, NLP, projected Gauss–Newton solver, Algorithm 2."""
+"""MPC actor (paper §IV-C): point-mass model, NLP, projected Gauss–Newton solver, Algorithm 2."""
 from mpchgg_jax.mpc.config import CostWeights, MPCConfig
 from mpchgg_jax.mpc.solver import Solution, shift_inputs, solve
 from mpchgg_jax.mpc.actor import ActorConfig, ActorInfo, ActorState, init_state, mpc_only_step, step, step_to_subgoal

@@ -1,4 +1,4 @@
-"""Configuration of the MPC actor (SPEC §6): the NLP, the solver's iteration counts, the actor rules.
+"""Configuration of the MPC actor (paper §IV-C): the NLP, the solver's iteration counts, the actor rules.
 
 Everything here is static (hashable, a jit-time constant). The cost weights are also carried as
 arrays in :class:`CostWeights` so that gradients can reach them (the sweeps' weight tuning).
@@ -34,7 +34,7 @@ class CostWeights:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MPCConfig:
-    """The MPC problem (SPEC §6, paper eq. 5–8) and how it is solved.
+    """The MPC problem (paper §IV-C, eq. 5–8) and how it is solved.
 
     Problem, with k = 1..N stages, inputs a_0..a_{N−1} and one slack ξ_k per stage::
 
@@ -93,7 +93,7 @@ class MPCConfig:
     damping: float = 1.0e-6
     """Levenberg damping added to the Gauss–Newton Hessian, relative to its diagonal."""
     slack_tol: float = 1.0e-3
-    """A plan is feasible when max ξ ≤ this (SPEC §6) …"""
+    """A plan is feasible when max ξ ≤ this (paper §IV-C) …"""
     violation_tol: float = 1.0e-3
     """… and the exact violation (see :func:`mpchgg_jax.mpc.problem.exact_violation`) ≤ this."""
     clamp_bounds: bool = True
@@ -186,7 +186,7 @@ class MPCConfig:
 
     @classmethod
     def from_task(cls, spec: TaskSpec, **overrides) -> "MPCConfig":
-        """The SPEC §6 defaults of a task: weights, keep-out shapes and margins, planar, workspace."""
+        """A task's defaults (paper §IV-C, original code): weights, keep-out shapes, margins, planar, workspace."""
         kw = dict(
             w_pos=spec.mpc_w_pos, w_slack=spec.mpc_w_slack, cube_radius=spec.mpc_cube_radius,
             shapes=tuple(o.shape for o in spec.obstacles), margins=tuple(o.mpc_margin for o in spec.obstacles),

@@ -2,7 +2,7 @@
 
 Used by the tests and the benchmarks to judge :func:`mpchgg_jax.mpc.solve`. CasADi is a dev
 dependency, imported here on first use. Unlike the JAX solver this keeps the slack ξ as variables
-and the velocity/workspace bounds as hard constraints (the textbook form of SPEC §6).
+and the velocity/workspace bounds as hard constraints (the textbook form of paper §IV-C).
 """
 
 from __future__ import annotations

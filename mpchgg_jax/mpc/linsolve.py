@@ -36,7 +36,7 @@ METHODS = ("auto", "library", "pallas", "unrolled")
 def resolve_method(method: Method) -> Literal["library", "pallas", "unrolled"]:
     """'auto' → 'library' for now, on every backend. On an H200 the kernel gave LAPACK's solutions
     (3.6e-7 relative, n = 16), but compiling it took more than a minute: the n = 24 check and a
-    whole solve did not finish in 50–60 s (``benchmarks/RESULTS.md``, seventh session). So the
+    whole solve did not finish in 50–60 s (``benchmarks/RESULTS.md``). So the
     kernel is opt-in ('pallas', now in column loops, not yet timed on a GPU) until its compile time
     and speed are measured, as is 'unrolled' (the Cholesky written out as plain elementwise array
     code, for XLA to fuse). The environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library',

@@ -1,4 +1,4 @@
-"""Obstacle prediction over the MPC horizon (SPEC §6).
+"""Obstacle prediction over the MPC horizon (paper §IV-C).
 
 Two predictors, both returning the centres at the instants of the planned positions p_1 … p_N,
 i.e. ``t + k·Ts`` for k = 1..N, shape (H, O, 3):
@@ -17,7 +17,7 @@ from mpchgg_jax.envs.obstacles import ObstacleParams, constant_velocity_predicti
 from mpchgg_jax.mpc.config import MPCConfig
 
 OBS_OBSTACLE_START = 25
-"""Index of the first obstacle entry in the observation (SPEC §2): per obstacle centre, half, velocity."""
+"""Index of the first obstacle entry in the observation (the env's observation layout): per obstacle centre, half, velocity."""
 
 
 def horizon_offsets(config: MPCConfig) -> jax.Array:

@@ -1,6 +1,6 @@
 """Projected Gauss–Newton with an augmented Lagrangian: the MPC solve in fixed-count ``lax`` loops.
 
-Why this shape (issue 4, "what is known about the difficulty"): a fixed-step projected gradient on
+Why this shape: a fixed-step projected gradient on
 this NLP either crawls or diverges because the input Hessian (~1e-5 in m/s²) and the slack weight
 (100–1000) differ by eight orders of magnitude. Here
 
@@ -428,7 +428,7 @@ def _prepare(x0, subgoal, obstacle_centers, half_sizes, config: MPCConfig,
 def solve(x0: jax.Array, subgoal: jax.Array, obstacle_centers: jax.Array, half_sizes: jax.Array,
           config: MPCConfig, warm_start: jax.Array | None = None,
           weights: CostWeights | None = None) -> Solution:
-    """Solve one MPC problem (SPEC §6) from plain arrays; vmap for a batch. Never raises on values
+    """Solve one MPC problem (paper §IV-C) from plain arrays; vmap for a batch. Never raises on values
     inside jit (only on shapes, at trace time).
 
     Args:
