@@ -27,9 +27,8 @@ HERE = Path(__file__).resolve().parent
 
 _CHILD = r"""
 import json, sys, threading, time
-sys.path.insert(0, sys.argv[1])
 import jax
-import train as T
+from mpchgg_jax.cli import train as T
 mode, argv = sys.argv[2], sys.argv[3:]
 tr = T.build_trainer(T.parse_args(argv))
 state = tr.init(jax.random.PRNGKey(0))

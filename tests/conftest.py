@@ -94,8 +94,10 @@ import sys
 import jax
 jax.config.update("jax_compilation_cache_dir", sys.argv[2])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-sys.path.insert(0, sys.argv[1])
-import conftest
+import importlib.util
+spec = importlib.util.spec_from_file_location('conftest', sys.argv[1] + '/conftest.py')
+conftest = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(conftest)
 conftest.PRECOMPILED[sys.argv[3]]()
 """
 

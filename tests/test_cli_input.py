@@ -21,15 +21,14 @@ from mpchgg_jax import report as R
 from mpchgg_jax import sweep as sw
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-sys.path.insert(0, str(EXPERIMENTS))
-import eval_sweep as eval_sweep_cli  # noqa: E402
-import evaluate as evaluate_cli  # noqa: E402
-import render as render_cli  # noqa: E402
-import report as report_cli  # noqa: E402
-import reproduce as reproduce_cli  # noqa: E402
-import rollout as rollout_cli  # noqa: E402
-import sweep as sweep_cli  # noqa: E402
-import train as train_cli  # noqa: E402
+from mpchgg_jax.cli import eval_sweep as eval_sweep_cli  # noqa: E402
+from mpchgg_jax.cli import evaluate as evaluate_cli  # noqa: E402
+from mpchgg_jax.cli import render as render_cli  # noqa: E402
+from mpchgg_jax.cli import report as report_cli  # noqa: E402
+from mpchgg_jax.cli import reproduce as reproduce_cli  # noqa: E402
+from mpchgg_jax.cli import rollout as rollout_cli  # noqa: E402
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax.cli import train as train_cli  # noqa: E402
 
 TASK = "Point:DynamicSquareObstacles"
 
@@ -323,7 +322,6 @@ def test_sweep_plan_builds_each_groups_task_spec():
 def test_sweep_exits_non_zero_when_a_group_failed(tmp_path):
     """The script itself (its __main__), with the group's compile replaced by a failure."""
     code = ("import runpy, sys\n"
-            f"sys.path.insert(0, {str(EXPERIMENTS)!r})\n"
             "import mpchgg_jax.sweep as sw\n"
             "def boom(*a, **k):\n"
             "    raise RuntimeError('injected group failure')\n"

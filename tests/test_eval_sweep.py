@@ -12,8 +12,7 @@ import pytest
 from mpchgg_jax import eval_sweep as es
 from mpchgg_jax import policies as P
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import eval_sweep as eval_cli  # noqa: E402
+from mpchgg_jax.cli import eval_sweep as eval_cli  # noqa: E402
 
 TASK = "Point:DynamicSquareObstacles"
 

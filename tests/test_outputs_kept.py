@@ -151,8 +151,7 @@ def test_evaluate_refuses_to_replace_another_evaluation(tmp_path):
 def test_evaluate_main_refuses_an_out_of_other_results_before_any_rollout(tmp_path, monkeypatch):
     """The same refusal through evaluate.py's main in this process (no subprocess): a rollout or a
     write would fail the test."""
-    sys.path.insert(0, str(EXPERIMENTS))
-    import evaluate as evaluate_cli  # noqa: PLC0415
+    from mpchgg_jax.cli import evaluate as evaluate_cli  # noqa: PLC0415
 
     from mpchgg_jax import policies as P  # noqa: PLC0415
 

@@ -317,8 +317,7 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     from pathlib import Path  # noqa: PLC0415
 
     import tyro  # noqa: PLC0415
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import evaluate as E  # noqa: PLC0415
+    from mpchgg_jax.cli import evaluate as E  # noqa: PLC0415
 
     def args_for(methods):
         return tyro.cli(E.Args, args=["--tasks", TASK, "--methods", *methods, "--predictor", "true",

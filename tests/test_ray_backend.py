@@ -13,8 +13,7 @@ pytest.importorskip("ray.tune", reason='Ray Tune is an optional extra: pip insta
 
 from mpchgg_jax import tune_backend  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 pytestmark = pytest.mark.heavy  # Ray start-up and sweeps through the command line
 

@@ -26,8 +26,7 @@ from mpchgg_jax.envs.point import make_point_env
 
 ROOT = Path(mpchgg_jax.__file__).resolve().parents[1]  # the checkout under test (its experiments/ too)
 TRAIN_PY = ROOT / "experiments" / "train.py"
-sys.path.insert(0, str(ROOT / "experiments"))
-import train as train_cli  # noqa: E402
+from mpchgg_jax.cli import train as train_cli  # noqa: E402
 
 _TIMING = ("wall_s", "env_steps_per_s", "updates_per_s")
 

@@ -13,8 +13,7 @@ from mpchgg_jax import sweep as sw
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 BASE = TrainConfig(num_envs=8, batch_size=64, utd=1.0, num_cycles=2, warmup_steps=0, eval_every=2,
                    eval_episodes=8, replay=ReplayConfig(size=2000), ddpg=DDPGConfig(hidden=(8, 8)))

@@ -394,8 +394,7 @@ def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import train as train_cli
+    from mpchgg_jax.cli import train as train_cli
 
     run = train_cli.main(["cpu", "--task", "Point", "--algo", "hgg", "--episode-steps", "10", "--num-envs", "8",
                           "--batch-size", "64", "--utd", "2", "--num-cycles", "3", "--eval-every", "3",
@@ -415,8 +414,7 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import train as train_cli
+    from mpchgg_jax.cli import train as train_cli
 
     where = ["--out", str(tmp_path), "--run-name", "r", "--no-progress"]
     run = train_cli.main(["cpu", "--task", "Point", "--algo", "hgg", "--episode-steps", "10", "--num-envs", "8",

@@ -1,4 +1,4 @@
-"""Input checks shared by the command lines in experiments/ (the library neither reads argv nor writes
+"""Input checks shared by the command lines (mpchgg_jax.cli) (the library neither reads argv nor writes
 files, so checking where a run will write is the CLIs' job)."""
 
 from __future__ import annotations
