@@ -22,9 +22,12 @@ latency should pin its process, as real-time code does anyway.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import mmap
 import os
+import sys
 from pathlib import Path
 
 _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
@@ -78,6 +81,21 @@ def xla_cpu_workaround(environ=os.environ, known=None, accelerator=None) -> bool
         return False
     environ["XLA_FLAGS"] = f"{flags} {_SCHEDULER_FLAG}=false".strip()
     return True
+
+
+def quiet_mjx_import() -> None:
+    """Import ``mujoco.mjx`` with the lines it prints on stdout about its optional GPU packages
+    (``Failed to import warp``, ``Failed to import mujoco_warp``) dropped; anything else it prints
+    passes. ``mpchgg_jax`` calls it when imported, so that a tool's stdout holds its own output."""
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            import mujoco.mjx  # noqa: F401, PLC0415
+    except ImportError:
+        pass  # the code that needs MJX reports it
+    finally:
+        sys.stdout.write("".join(line for line in buf.getvalue().splitlines(keepends=True)
+                                 if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp"))))
 
 
 def pin_to_cpu_core(core: int) -> set[int]:

@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         return run_eval_sweep(args)
     except SweepSpecError as e:
-        raise SystemExit(f"sweep spec error: {e}") from None
+        raise SystemExit(f"error: {e}") from None
 
 
 def exit_status(results: dict) -> int:

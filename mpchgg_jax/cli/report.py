@@ -41,7 +41,7 @@ def _inputs(specs) -> list[Path]:
             p = Path(m)
             p = p / "results.json" if p.is_dir() else p
             if not p.is_file():
-                raise SystemExit(f"no results file at {p} (write one with experiments/evaluate.py --out ...)")
+                raise SystemExit(f"no results file at {p} (write one with mpchgg evaluate --out ...)")
             if p not in paths:
                 paths.append(p)
     if not paths:

@@ -238,7 +238,7 @@ def main(argv=None) -> dict:
     try:
         return run_sweep(args)
     except sw.SweepSpecError as e:
-        raise SystemExit(f"sweep spec error: {e}") from None
+        raise SystemExit(f"error: {e}") from None
 
 
 def exit_status(results: dict) -> int:

@@ -147,6 +147,9 @@ def parse_args(argv: list[str]) -> Args:
     if argv and argv[0] in ("-h", "--help"):
         # tyro's own top level would list the preset names only; the README promises every setting
         tyro.cli(Args, default=PRESETS["cpu"][1], args=["--help"], description=HELP)
+    if argv and not argv[0].startswith("-") and argv[0] not in PRESETS:
+        raise SystemExit(f"error: unknown preset {argv[0]!r}; valid: {', '.join(PRESETS)} (the first argument; "
+                         "default cpu)")
     if not argv or argv[0] not in PRESETS:
         argv = ["cpu"] + argv  # the CPU preset is the default
     args = _cli(lambda: tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__))
