@@ -124,10 +124,10 @@ def test_reproduce_checks_everything_before_training(tmp_path, monkeypatch, caps
 
 def _saved_planner(study: Path, args, eta: float, finished: bool) -> Path:
     """A planner folder as train.py leaves it: args.json (and final_policy/ when it finished)."""
-    name, argv = reproduce_cli._train_argv(args, TASK, eta)
+    name, config = reproduce_cli.train_config(args, TASK, eta)
     run = study / "train" / name
     run.mkdir(parents=True)
-    (run / "args.json").write_text(json.dumps(dataclasses.asdict(train_cli.parse_args(argv)), default=str))
+    (run / "args.json").write_text(json.dumps(dataclasses.asdict(config), default=str))
     if finished:
         (run / "final_policy").mkdir()
         (run / "final_policy" / "policy.json").write_text("{}")
@@ -171,11 +171,8 @@ def test_reproduce_refuses_a_planner_or_evaluation_made_with_other_settings(tmp_
 
 def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path, capsys):
     args = reproduce_cli.Args(tasks=(TASK,), preset="cpu", episodes=0, precompile="on", out=tmp_path)
-    with pytest.raises(SystemExit) as e:
+    with pytest.raises(ValueError, match=r"episodes and runs must be >= 1, got 0, 3"):
         reproduce_cli.start_precompile(args, TASK, -4.0, first=True)
-    assert e.value.code == 2  # the argument parser's usage error, with the setting's own message
-    err = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().err).split())
-    assert "episodes and runs must be >= 1, got 0, 3" in err, err
 
 
 @pytest.mark.parametrize("task", sorted(reproduce_cli.GPU_FAST_CYCLES))
@@ -184,7 +181,7 @@ def test_reproduce_gpu_fast_sets_cycles_per_task_and_train_args_win(tmp_path, ta
     overrides it, and other presets keep their own schedule."""
     def cycles(**kw):
         args = reproduce_cli.Args(tasks=(task,), out=tmp_path, **kw)
-        return train_cli.parse_args(reproduce_cli._train_argv(args, task, -4.0)[1]).train.num_cycles
+        return reproduce_cli.train_config(args, task, -4.0)[1].train.num_cycles
 
     assert cycles(preset="gpu-fast") == reproduce_cli.GPU_FAST_CYCLES[task]
     assert cycles(preset="gpu-fast", train_args="--num-cycles 3") == 3

@@ -148,10 +148,10 @@ def test_evaluate_refuses_to_replace_another_evaluation(tmp_path):
     assert _tree(out) == before
 
 
-def test_evaluate_main_refuses_an_out_of_other_results_before_any_rollout(tmp_path, monkeypatch):
-    """The same refusal through evaluate.py's main in this process (no subprocess): a rollout or a
+def test_evaluate_main_refuses_an_out_of_other_results_before_any_rollout(tmp_path, monkeypatch, capsys):
+    """The same refusal through ``mpchgg evaluate`` in this process (no subprocess): a rollout or a
     write would fail the test."""
-    from mpchgg_jax.cli import evaluate as evaluate_cli  # noqa: PLC0415
+    from mpchgg_jax import cli  # noqa: PLC0415
 
     from mpchgg_jax import policies as P  # noqa: PLC0415
 
@@ -165,8 +165,9 @@ def test_evaluate_main_refuses_an_out_of_other_results_before_any_rollout(tmp_pa
     (out / "results.json").write_text(json.dumps(_results(0.5)))
     before = _tree(out)
     with pytest.raises(SystemExit) as e:
-        evaluate_cli.main([*EVAL_TINY, "--tasks", TASK, "--out", str(out)])
-    assert str(e.value.code).startswith("error:") and "--overwrite" in str(e.value.code)
+        cli.main(["evaluate", *EVAL_TINY, "--tasks", TASK, "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and err[0].startswith("error:") and "--overwrite" in err[0]
     assert _tree(out) == before
 
 

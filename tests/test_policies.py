@@ -313,8 +313,7 @@ def test_untrained_planner_of_the_training_config_lowers_to_the_checkpoints_prog
 def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir, tmp_path, caplog):
     """evaluate.precompile (reproduce.py's background compile) lowers with an untrained planner; the
     evaluation must then run the checkpoint's weights on those programs, not the template's."""
-    import sys  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
+    import dataclasses  # noqa: PLC0415
 
     import tyro  # noqa: PLC0415
     from mpchgg_jax.cli import evaluate as E  # noqa: PLC0415
@@ -330,7 +329,8 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     # weights that push every action to the +1 bound: a run on them cannot pass for the checkpoint's
     template = P.ParametricPlanner(params=jax.tree.map(lambda x: jnp.full_like(x, 3.0), template.params),
                                    apply=template.apply)
-    args = args_for(["mpc_hgg"])
+    # out=None: nothing is saved, so the second evaluation runs again rather than reading the first back
+    args = dataclasses.replace(args_for(["mpc_hgg"]), out=None)
 
     def compiles(fn):  # fn's result and the names of the XLA compiles it ran
         jax.config.update("jax_log_compiles", True)
@@ -343,10 +343,10 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
         return out, [r.getMessage().split(" ")[1] for r in caplog.records if r.getMessage().startswith("Compiling ")]
 
     (plain, plain_eps), plain_compiles = compiles(lambda: E.evaluate(args))
-    spent = E.precompile(args, {TASK: template}, {TASK: cfg})
-    assert set(spent) == {f"{TASK}/mpc"}
-    (pre, pre_eps), pre_compiles = compiles(lambda: E.evaluate(args))
-    assert not E._PRECOMPILED  # the program was taken
+    compiled = E.precompile(args, {TASK: template}, {TASK: cfg})
+    assert set(compiled.seconds) == {f"{TASK}/mpc"}
+    (pre, pre_eps), pre_compiles = compiles(lambda: E.evaluate(args, compiled=compiled))
+    assert not compiled.programs  # the program was taken
     # the episode runner, compiled by the plain evaluation, is not compiled again: the evaluation
     # runs the precompiled one (a count of compiles, not a wall-clock ratio that load can upset)
     assert plain_compiles and not set(pre_compiles) & set(plain_compiles), (plain_compiles, pre_compiles)
@@ -354,4 +354,3 @@ def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir
     np.testing.assert_allclose(b.rl_action, a.rl_action, atol=1e-6)
     assert not np.all(b.rl_action[..., :3] == 1.0)  # not the template's actions
     assert plain["entries"][0]["mean"] == pytest.approx(pre["entries"][0]["mean"], nan_ok=True)
-    E._PRECOMPILED.clear()

@@ -103,14 +103,14 @@ def test_aggregate_and_record_summary():
 
 
 def test_cli_errors(tmp_path, capsys):
-    with pytest.raises(SystemExit, match="experiments/train.py"):
+    with pytest.raises((SystemExit, ValueError), match="experiments/train.py"):
         evaluate.main(["--methods", "mpc_hgg", "--tasks", TASK, "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="experiments/train.py"):
+    with pytest.raises((SystemExit, ValueError), match="experiments/train.py"):
         evaluate.main(["--methods", "hgg", "--tasks", TASK, "--checkpoint", str(tmp_path / "none"),
                        "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="horizon"):
+    with pytest.raises((SystemExit, ValueError), match="horizon"):
         evaluate.main(["--methods", "mpc", "--tasks", TASK, "--horizon", "0", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="unknown task"):
+    with pytest.raises((SystemExit, ValueError), match="unknown task"):
         evaluate.main(["--methods", "mpc", "--tasks", "NoSuchTask", "--out", str(tmp_path)])
 
 

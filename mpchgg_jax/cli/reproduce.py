@@ -38,9 +38,20 @@ from typing import Literal
 
 import tyro
 
-from mpchgg_jax.cli import evaluate as evaluate_cli
+from mpchgg_jax.cli import UsageError
 from mpchgg_jax.cli import train as train_cli
 from mpchgg_jax.cli._checks import output_folder
+from mpchgg_jax.protocol import (
+    CompiledEvaluation,
+    EvalConfig,
+    EvaluationError,
+    check_out,
+    evaluate,
+    expand_tasks,
+    fingerprint,
+    precompile,
+)
+from mpchgg_jax.runs import RunConfig, check_task, train_run
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -101,18 +112,28 @@ GPU_FAST_CYCLES = {"DynamicSquareObstacles": 12, "DynamicMixedObstacles": 20, "D
                    "DynamicLiftedObstacles": 30}
 
 
-def _train_argv(args: Args, task: str, eta: float) -> tuple[str, list[str]]:
+def train_config(args: Args, task: str, eta: float) -> tuple[str, RunConfig]:
+    """The name and settings of planner (task, η): the ``--preset`` schedule (with gpu-fast's cycles
+    per task), the study's task, learner, seed, η, physics and folder, then ``--train-args`` over
+    them. Raises ValueError (or the parser's error) for settings that cannot run."""
     name = f"{task.replace(':', '-')}-{_eta_tag(eta)}"
-    schedule = (["--num-cycles", str(GPU_FAST_CYCLES[task])]
-                if args.preset == "gpu-fast" and task in GPU_FAST_CYCLES else [])
-    return name, [args.preset, "--task", task, "--algo", args.algo, f"--ddpg.eta={eta}", "--seed", str(args.seed),
-                  "--out", str(args.out / "train"), "--run-name", name, "--physics", args.physics, "--no-progress",
-                  *schedule, *shlex.split(args.train_args)]
+    base = train_cli.PRESETS[args.preset][1]
+    schedule = ({"num_cycles": GPU_FAST_CYCLES[task]}
+                if args.preset == "gpu-fast" and task in GPU_FAST_CYCLES else {})
+    train = dataclasses.replace(base.train, ddpg=dataclasses.replace(base.train.ddpg, eta=eta), **schedule)
+    config = dataclasses.replace(base, task=task, algo=args.algo, seed=args.seed, out=args.out / "train",
+                                 run_name=name, physics=args.physics, progress=False, train=train)
+    if args.train_args.strip():
+        config = tyro.cli(RunConfig, default=config, args=shlex.split(args.train_args), prog="--train-args",
+                          description="train settings of every planner")
+    return name, config
 
 
 def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
     """Train (or resume, or skip) one planner; returns its run folder and the wall-clock spent now."""
-    name, argv = _train_argv(args, task, eta)
+    from mpchgg_jax.training import summarise  # noqa: PLC0415
+
+    name, config = train_config(args, task, eta)
     run_dir = args.out / "train" / name
     if (run_dir / "final_policy" / "policy.json").is_file():
         print(f"[reproduce] {name}: trained already, skipping", flush=True)
@@ -121,18 +142,21 @@ def train_task(args: Args, task: str, eta: float) -> tuple[Path, float]:
     # a planner folder of this study's own that holds files but no checkpoint yet (its training
     # stopped before the first one) starts again from scratch
     restart = not resume and run_dir.is_dir() and any(run_dir.iterdir())
-    argv = argv + (["--resume"] if resume else ["--overwrite"] if restart else [])
-    print(f"[reproduce] train {name}: {' '.join(argv)}", flush=True)
+    config = dataclasses.replace(config, resume=resume, overwrite=restart)
+    print(f"[reproduce] train {name}" + (" --resume (from its last checkpoint)" if resume else
+                                          " --overwrite (it stopped before its first checkpoint)" if restart else ""),
+          flush=True)
     t0 = time.perf_counter()
     finished = False
     try:
-        train_cli.main(argv)
+        _, rows, _ = train_run(config, log=lambda line: print(line, flush=True),
+                               check_folder=lambda path: output_folder(path, "--out"))
         finished = True
-    except SystemExit as e:
-        if e.code == 130:  # Ctrl-C: train.py names --resume, which this study passes by itself
-            print("[reproduce] to continue, run the same reproduce.py command again (finished steps are "
-                  "skipped, this training resumes)", file=sys.stderr)
-        raise
+        print(summarise(rows), flush=True)
+    except KeyboardInterrupt:
+        print("\n[reproduce] interrupted; to continue, run the same reproduce command again (finished steps "
+              "are skipped, this training resumes from its last checkpoint)", file=sys.stderr)
+        raise SystemExit(130) from None
     finally:
         wall = time.perf_counter() - t0
         if run_dir.is_dir():
@@ -167,20 +191,40 @@ def _eval_dir(args: Args, task: str, eta: float) -> Path:
     return args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
 
 
-def _eval_argv(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> list[str]:
-    """evaluate.py's arguments for one planner ([] when there is nothing to evaluate)."""
+def eval_config(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> EvalConfig | None:
+    """The evaluation settings of planner (task, η) from ``run_dir`` (None when there is nothing to
+    evaluate: MPC alone has no planner, and only the first η runs it). Raises ValueError for
+    settings that cannot run."""
     methods = list(args.methods) if first else [m for m in args.methods if m != "mpc"]
     if not methods:
-        return []
-    return ["--tasks", task, "--methods", *methods, "--predictor", *args.predictor, "--tolerances",
-            *map(str, args.tolerances), "--episodes", str(args.episodes), "--runs", str(args.runs),
-            "--seed", str(args.seed), "--checkpoint", str(run_dir), "--variant", f"eta={eta:g}",
-            "--clock-s", str(args.clock_s), "--physics", args.physics, "--out", str(_eval_dir(args, task, eta))]
+        return None
+    return EvalConfig(tasks=(task,), methods=tuple(methods), predictor=tuple(args.predictor),
+                      tolerances=tuple(args.tolerances), episodes=args.episodes, runs=args.runs, seed=args.seed,
+                      checkpoint=str(run_dir), variant=f"eta={eta:g}", clock_s=args.clock_s, physics=args.physics,
+                      out=_eval_dir(args, task, eta))
 
 
-def start_precompile(args: Args, task: str, eta: float, first: bool) -> threading.Thread | None:
+class Precompiling:
+    """An evaluation compiling in a background thread (:func:`start_precompile`)."""
+
+    def __init__(self, work):
+        self.compiled: CompiledEvaluation | None = None
+
+        def target():
+            self.compiled = work()
+
+        self.thread = threading.Thread(target=target, daemon=True)
+        self.thread.start()
+
+    def result(self) -> CompiledEvaluation | None:
+        """Wait for the compile; its programs, or None where it failed."""
+        self.thread.join()
+        return self.compiled
+
+
+def start_precompile(args: Args, task: str, eta: float, first: bool) -> Precompiling | None:
     """Compile the evaluation of (task, η) in a daemon thread with an untrained planner of the
-    architecture train.py will export (see ``Args.precompile``); None when there is nothing to do."""
+    architecture the training will export (see ``Args.precompile``); None when there is nothing to do."""
     import jax  # noqa: PLC0415
 
     from mpchgg_jax import policies as P  # noqa: PLC0415
@@ -188,31 +232,29 @@ def start_precompile(args: Args, task: str, eta: float, first: bool) -> threadin
     wanted = args.precompile == "on" or (args.precompile == "auto" and jax.default_backend() != "cpu")
     if not wanted or (_eval_dir(args, task, eta) / "results.json").is_file():
         return None
-    name, train_argv = _train_argv(args, task, eta)
-    eval_argv = _eval_argv(args, task, eta, args.out / "train" / name, first)
-    if not eval_argv:
-        return None
     # Settings errors are not caught: check_settings has passed these already, so one here is a bug.
-    eval_args = tyro.cli(evaluate_cli.Args, args=eval_argv)
-    ddpg_config = train_cli.parse_args(train_argv).train.ddpg
+    name, train = train_config(args, task, eta)
+    eval_args = eval_config(args, task, eta, args.out / "train" / name, first)
+    if eval_args is None:
+        return None
+    ddpg_config = train.train.ddpg
     obs = P.make_eval_env(task, "hgg", clock_s=args.clock_s, physics=args.physics).observation_size
     planner = P.random_planner(jax.random.key(0), obs, config=ddpg_config)
 
     def work():
         t0 = time.perf_counter()
         try:
-            spent = evaluate_cli.precompile(eval_args, {task: planner}, {task: ddpg_config})
+            compiled = precompile(eval_args, {task: planner}, {task: ddpg_config})
         except Exception as e:  # noqa: BLE001  (an optimisation only: the evaluation compiles itself)
             print(f"[reproduce] precompile of {task} failed ({type(e).__name__}: {e}); the evaluation will "
                   "compile instead", flush=True)
-            return
+            return None
         print(f"[reproduce] precompiled {task} evaluation in the background: "
-              + ", ".join(f"{k.split('/')[-1]} {v:.1f}s" for k, v in spent.items())
+              + ", ".join(f"{k.split('/')[-1]} {v:.1f}s" for k, v in compiled.seconds.items())
               + f" ({time.perf_counter() - t0:.1f}s)", flush=True)
+        return compiled
 
-    thread = threading.Thread(target=work, name=f"precompile-{task}", daemon=True)
-    thread.start()
-    return thread
+    return Precompiling(work)
 
 
 # Keys of a planner's saved args.json that may differ from this study's without changing the planner.
@@ -293,24 +335,16 @@ def check_settings(args: Args, tasks: list[str]) -> None:
         raise SystemExit(f"error: --etas {' '.join(f'{e:g}' for e in args.etas)} names a planner twice")
     for task in tasks:
         for i, eta in enumerate(args.etas):
-            name, train_argv = _train_argv(args, task, eta)
-            eval_argv = _eval_argv(args, task, eta, args.out / "train" / name, first=i == 0)
-            for tool, parse, argv in (("train.py", train_cli.parse_args, train_argv),
-                                      ("evaluate.py", lambda a: tyro.cli(evaluate_cli.Args, args=a), eval_argv)):
-                if not argv:
-                    continue
-                try:
-                    parsed = parse(argv)
-                except SystemExit as e:
-                    if isinstance(e.code, str):  # one line of ours
-                        raise SystemExit(f"error: planner {name}: {e.code.removeprefix('error: ')}") from None
-                    # tyro has printed its box, which names reproduce.py's --help: say where it came from
-                    print(f"[reproduce] in {tool}'s arguments of planner {name}: {shlex.join(argv)}", file=sys.stderr)
-                    raise
-                if tool == "train.py":
-                    check_existing_planner(name, args.out / "train" / name, parsed)
-                else:
-                    check_existing_evaluation(name, _eval_dir(args, task, eta), parsed)
+            name = f"{task.replace(':', '-')}-{_eta_tag(eta)}"
+            try:
+                name, train = train_config(args, task, eta)
+                check_task(train)
+                evaluation = eval_config(args, task, eta, args.out / "train" / name, first=i == 0)
+            except (ValueError, UsageError) as e:
+                raise SystemExit(f"error: planner {name}: {e}") from None
+            check_existing_planner(name, args.out / "train" / name, train)
+            if evaluation is not None:
+                check_existing_evaluation(name, _eval_dir(args, task, eta), evaluation)
 
 
 def _saved_fingerprint(path: Path):
@@ -320,31 +354,38 @@ def _saved_fingerprint(path: Path):
         return None
 
 
-def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool) -> tuple[Path, float]:
-    """Evaluate one planner, or skip an evaluation of these very weights and settings; one of other
-    weights or actor settings (a retrained planner, new library defaults) is run again."""
+def evaluate_task(args: Args, task: str, eta: float, run_dir: Path, first: bool,
+                  compiled: CompiledEvaluation | None = None) -> tuple[Path, float]:
+    """Evaluate one planner (on ``compiled``'s programs where given), or skip an evaluation of these
+    very weights and settings; one of other weights or actor settings (a retrained planner, new
+    library defaults) is run again."""
+    from mpchgg_jax import report as R  # noqa: PLC0415
+
     eval_dir = _eval_dir(args, task, eta)
-    argv = _eval_argv(args, task, eta, run_dir, first)
-    if not argv:
+    config = eval_config(args, task, eta, run_dir, first)
+    if config is None:
         return eval_dir, 0.0
-    eval_args = tyro.cli(evaluate_cli.Args, args=argv)
     if (eval_dir / "results.json").is_file() or (eval_dir / "tasks").is_dir():
-        fp = evaluate_cli.fingerprint(eval_args)
+        fp = fingerprint(config)
         try:
-            evaluate_cli.check_out(eval_args, fp)  # an interrupted evaluation of the same: resumed
+            check_out(config, fp)  # an interrupted evaluation of the same: resumed
             resumable, why = True, "made with other planner weights or actor settings"
-        except SystemExit as e:
-            resumable, why = False, str(e.code).removeprefix("error: ")
+        except EvaluationError as e:
+            resumable, why = False, str(e)
         finished = (eval_dir / "results.json").is_file()
         if finished and resumable and _saved_fingerprint(eval_dir / "results.json") == fp:
             print(f"[reproduce] {eval_dir}: evaluated already, skipping", flush=True)
             return eval_dir, 0.0
         if finished or not resumable:
             print(f"[reproduce] {eval_dir}: {why}; evaluating again", flush=True)
-            argv = argv + ["--overwrite"]
-    print(f"[reproduce] evaluate: {' '.join(argv)}", flush=True)
+            config = dataclasses.replace(config, overwrite=True)
+    print(f"[reproduce] evaluate {task} η={eta:g}: {', '.join(config.methods)} into {eval_dir}", flush=True)
+    output_folder(eval_dir)
     t0 = time.perf_counter()
-    evaluate_cli.main(argv)
+    results, episodes = evaluate(config, compiled=compiled, log=lambda line: print(line, flush=True),
+                                 argv=sys.argv[1:])
+    R.write_report(eval_dir, results, episodes, figures=config.figures)
+    print(R.markdown_table(results), flush=True)
     return eval_dir, time.perf_counter() - t0
 
 
@@ -361,7 +402,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     from mpchgg_jax import compile_cache  # noqa: PLC0415
 
-    tasks = evaluate_cli.expand_tasks(args.tasks)
+    tasks = expand_tasks(args.tasks)
     check_settings(args, tasks)
     output_folder(args.out)
     compile_cache.enable()
@@ -370,11 +411,11 @@ def main(argv: list[str] | None = None) -> Path:
         for i, eta in enumerate(args.etas):
             # Each planner's evaluation compiles while it trains (later η's skip the MPC baseline, so
             # their MPC-family batch, and program, differ from the first's).
-            thread = start_precompile(args, task, eta, first=i == 0)
+            background = start_precompile(args, task, eta, first=i == 0)
             run_dir, t_train = train_task(args, task, eta)
-            if thread is not None:
-                thread.join()  # its compiles are the evaluation's; waiting costs what compiling would
-            eval_dir, t_eval = evaluate_task(args, task, eta, run_dir, first=i == 0)
+            # its compiles are the evaluation's; waiting costs what compiling would
+            compiled = background.result() if background is not None else None
+            eval_dir, t_eval = evaluate_task(args, task, eta, run_dir, first=i == 0, compiled=compiled)
             if t_eval:
                 _write_atomic(eval_dir / "wall.json", json.dumps({"eval_s": t_eval}))
             walls[f"{task} η={eta:g}"] = {"train_s": _wall(run_dir / "wall.json", "train_s"),
