@@ -1,7 +1,7 @@
 """mpchgg_jax: MPC-HGG (DDPG + HER + HGG planner, projected-gradient MPC actor) in JAX."""
 from mpchgg_jax import runtime as _runtime
 
-_runtime.xla_cpu_workaround()  # before JAX starts a backend: XLA reads its flags once (runtime.py)
+# Importing changes no process setting: call mpchgg_jax.runtime.configure() first (see runtime.py).
 _runtime.quiet_mjx_import()  # MJX prints a line per missing optional GPU package
 from mpchgg_jax.envs.env import Env, State, make_env
 from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec, get_task

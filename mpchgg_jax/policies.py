@@ -427,6 +427,8 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     G calls. The trajectories match the separate runs' up to float rounding, which depends on the
     batch size and which a closed loop can amplify: a seed reproduces a result at the same batching.
     """
+    from mpchgg_jax.runtime import warn_if_unconfigured  # noqa: PLC0415
+    warn_if_unconfigured()
     if getattr(env, "action_mode", policy.action_mode) != policy.action_mode:
         raise ValueError(f"method {policy.method!r} needs an env in {policy.action_mode!r} mode, "
                          f"got {env.action_mode!r}")

@@ -5,12 +5,13 @@ evaluation of the MPC methods with MJX physics at 600 episodes per call waited f
 XLA thread idle (7 of 7 tries; 400 episodes, or the process on one core, ran through). With
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (5 of 5;
 ``benchmarks/RESULTS.md``, eleventh session).
-:func:`xla_cpu_workaround`, called when ``mpchgg_jax`` is imported, adds that flag to ``XLA_FLAGS``
-unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, the installed
+Call :func:`configure` once, first thing (before JAX starts a backend: XLA reads its flags once,
+then): it applies :func:`xla_cpu_workaround`, which adds that flag to ``XLA_FLAGS`` unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, the installed
 jaxlib does not have the flag (XLA aborts on an unknown one), or an accelerator plugin is
 installed (GPU machines; unless ``JAX_PLATFORMS=cpu``). It affects
-CPU programs only, and only those compiled after the import (XLA reads its flags once, when JAX
-starts its first backend).
+CPU programs only. Every ``mpchgg`` command calls it; importing ``mpchgg_jax`` does not, and a
+library user on a small CPU machine who has not called it gets a warning pointing at it when the
+first trainer or evaluation runner is built (:func:`warn_if_unconfigured`).
 
 At batch 1 the MPC solve is a few hundred tiny XLA kernels, and XLA:CPU runs them on a worker
 thread while the calling thread waits. On a small or shared machine the two threads land on
@@ -96,6 +97,41 @@ def quiet_mjx_import() -> None:
     finally:
         sys.stdout.write("".join(line for line in buf.getvalue().splitlines(keepends=True)
                                  if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp"))))
+
+
+_configured = False
+_warned = False
+
+
+def configure(environ=os.environ) -> bool:
+    """The process setup for the library: the XLA:CPU scheduler workaround (see the module's
+    docstring). Call it before JAX runs its first computation (XLA reads ``XLA_FLAGS`` once); every
+    ``mpchgg`` command does. Returns whether it changed ``XLA_FLAGS``."""
+    global _configured
+    _configured = True
+    return xla_cpu_workaround(environ)
+
+
+def warn_if_unconfigured(environ=os.environ) -> None:
+    """Warn once when this process runs on a small CPU (at most 4 cores, the CPU backend) without
+    :func:`configure` and without the scheduler flag in ``XLA_FLAGS``: larger evaluations can hang
+    there. Called where the library builds a trainer or an evaluation runner."""
+    global _warned
+    if _configured or _warned or _SCHEDULER_FLAG in environ.get("XLA_FLAGS", "") \
+            or environ.get("MPCHGG_JAX_XLA_CPU_SCHEDULER", "") == "default":
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores > 4:
+        return
+    import jax  # noqa: PLC0415
+    if jax.default_backend() != "cpu":
+        return
+    _warned = True
+    import warnings  # noqa: PLC0415
+    warnings.warn(f"mpchgg_jax on a {cores}-core CPU: XLA:CPU's default scheduler can hang large "
+                  "evaluations here; call mpchgg_jax.runtime.configure() first thing in the program "
+                  "(before JAX runs anything), or set MPCHGG_JAX_XLA_CPU_SCHEDULER=default to silence "
+                  "this", RuntimeWarning, stacklevel=3)
 
 
 def pin_to_cpu_core(core: int) -> set[int]:

@@ -218,6 +218,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
     episodes and every learner batch are split across its devices, the agent replicated
     (data-parallel gradients); num_envs, batch_size and eval_episodes must divide by its size.
     """
+    from mpchgg_jax.runtime import warn_if_unconfigured  # noqa: PLC0415
+    warn_if_unconfigured()
     spec = env.spec
     steps = int(spec.episode_steps)
     threshold = float(spec.distance_threshold)

@@ -26,6 +26,8 @@ from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 
 import mpchgg_jax as M  # noqa: E402
 
+M.runtime.configure()  # the process setup every program using the library makes first
+
 BATCH = 8  # every compiled env test uses this batch size, so each task compiles once
 
 

@@ -79,25 +79,67 @@ def test_accelerator_plugins_are_found_under_jax_plugins(tmp_path, monkeypatch):
     assert runtime._accelerator_plugin_installed()
 
 
-def test_importing_the_library_sets_the_flag_before_jax_starts():
-    code = "import os, mpchgg_jax, jax; jax.numpy.ones(1).block_until_ready(); print(os.environ['XLA_FLAGS'])"
+def _clean_env(**extra):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPCHGG_JAX_XLA_CPU_SCHEDULER")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    return env | extra
+
+
+def test_importing_the_library_leaves_xla_flags_alone_and_stdout_empty():
+    code = ("import os, mpchgg_jax, jax; from mpchgg_jax import envs, policies, training; "
+            "jax.numpy.ones(1).block_until_ready(); print(repr(os.environ.get('XLA_FLAGS')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=_clean_env())
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "None\n"  # no flag set, and nothing else printed (no "Failed to import warp")
+
+
+def test_configure_sets_the_flag_before_jax_starts():
+    code = ("import os, mpchgg_jax.runtime as r; assert r.configure(); import jax; "
+            "jax.numpy.ones(1).block_until_ready(); print(os.environ['XLA_FLAGS'])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=_clean_env())
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == f"{_FLAG}=false"
+
+
+_WARN_CHILD = """
+import os, sys, warnings
+os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # a small CPU machine: one core
+import jax
+import mpchgg_jax.runtime as r
+from mpchgg_jax.configs import TrainConfig
+from mpchgg_jax.envs.point import make_point_env
+from mpchgg_jax.training import make_train
+if sys.argv[1] == "configure":
+    r.configure()
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    make_train(make_point_env(), TrainConfig(num_envs=2, batch_size=8, utd=1.0, warmup_steps=0))
+    make_train(make_point_env(), TrainConfig(num_envs=2, batch_size=8, utd=1.0, warmup_steps=0))
+print(sum("configure()" in str(w.message) for w in caught))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux only")
+@pytest.mark.parametrize(("mode", "warnings"), [("plain", 1), ("configure", 0)])
+def test_a_small_cpu_without_configure_gets_one_warning(mode, warnings):
+    """A library user on one core with the CPU backend who skipped configure() is told once (two
+    trainers built, one warning); after configure() there is none."""
+    out = subprocess.run([sys.executable, "-c", _WARN_CHILD, mode], capture_output=True, text=True, timeout=120,
+                         env=_clean_env(JAX_PLATFORMS="cpu"))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == str(warnings)
 
 
 @pytest.mark.slow
 def test_mjx_evaluation_of_600_episodes_finishes_on_the_cpu(tmp_path):
     """The hang the workaround is for: without it, this waited forever on the 2-core box (7 of 7
-    tries, every XLA thread idle); with it, ~1 min. A stall of the child's CPU time fails it
+    tries, every XLA thread idle); with it, ~1 min. The command line calls
+    mpchgg_jax.runtime.configure(), which applies it. A stall of the child's CPU time fails it
     (checked: with ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default`` in the child's environment it fails)."""
     import time  # noqa: PLC0415
 
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPCHGG_JAX_XLA_CPU_SCHEDULER")}
     env["MPCHGG_JAX_CACHE"] = "off"
-    script = os.path.join(os.path.dirname(__file__), "..", "experiments", "evaluate.py")
-    proc = subprocess.Popen([sys.executable, script, "--tasks", "DynamicRectObstacles", "--methods", "mpc",
+    proc = subprocess.Popen([sys.executable, "-m", "mpchgg_jax", "evaluate", "--tasks", "DynamicRectObstacles", "--methods", "mpc",
                              "--predictor", "true", "--episodes", "200", "--runs", "3", "--physics", "mjx",
                              "--clock-s", "0.2", "--out", str(tmp_path)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

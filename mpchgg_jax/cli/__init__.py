@@ -104,6 +104,8 @@ def usage() -> str:
 
 def run_command(name: str, argv: list[str]) -> int:
     """Run subcommand ``name`` on ``argv``; returns its exit status."""
+    from mpchgg_jax import runtime  # noqa: PLC0415
+    runtime.configure()  # before JAX starts a backend
     module = importlib.import_module(f"mpchgg_jax.cli.{COMMANDS[name][0]}")
     prog, sys.argv[0] = sys.argv[0], f"mpchgg {name}"  # tyro names the program after argv[0]
     try:
