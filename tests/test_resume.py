@@ -26,6 +26,7 @@ from mpchgg_jax.envs.point import make_point_env
 
 ROOT = Path(mpchgg_jax.__file__).resolve().parents[1]  # the checkout under test (its experiments/ too)
 TRAIN_PY = ROOT / "experiments" / "train.py"
+from mpchgg_jax import cli  # noqa: E402
 from mpchgg_jax.cli import train as train_cli  # noqa: E402
 
 _TIMING = ("wall_s", "env_steps_per_s", "updates_per_s")
@@ -161,10 +162,12 @@ def test_train_cli_refuses_a_resume_with_other_settings_and_records_schedule_cha
                          (["--hgg.gamma", "0.9"], "gamma: 0.98 → 0.9"), (["--hgg.num-targets", "4"],
                                                                         "num_targets: 2 → 4"),
                          (["--seed", "3"], "seed: 0 → 3")):
+        capsys.readouterr()
         with pytest.raises(SystemExit) as e:
-            train_cli.main(["--resume"] + flags + where)
-        assert str(e.value.code).startswith("error: ") and words in str(e.value.code), (flags, e.value.code)
-        assert "\n" not in str(e.value.code)
+            cli.main(["train", "--resume"] + flags + where)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and err.startswith("error: ") and words in err, (flags, err)
+        assert "\n" not in err
     assert [r["cycle"] for r in _rows(run)] == [1]
     train_cli.main(["--resume", "--num-cycles", "2"] + where)
     config = json.loads((run / "config.json").read_text())
@@ -182,12 +185,14 @@ def test_train_cli_never_replaces_an_earlier_run_without_overwrite(tmp_path, cap
     import shutil
     shutil.rmtree(run / "checkpoints")
     before = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    capsys.readouterr()
     with pytest.raises(SystemExit) as e:
-        train_cli.main(CLI + ["--num-cycles", "1", "--seed", "5"] + where)
-    assert str(e.value.code).startswith("error: ") and "--overwrite" in str(e.value.code)
-    assert "metrics.jsonl" in str(e.value.code) and "best_policy" in str(e.value.code)
+        cli.main(["train", *CLI, "--num-cycles", "1", "--seed", "5"] + where)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err.startswith("error: ") and "--overwrite" in err
+    assert "metrics.jsonl" in err and "best_policy" in err
     assert {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
-    with pytest.raises(SystemExit, match="holds no checkpoint"):
+    with pytest.raises(ValueError, match="holds no checkpoint"):
         train_cli.main(["--resume"] + where)
     train_cli.main(CLI + ["--num-cycles", "1", "--eval-every", "1", "--seed", "5", "--overwrite"] + where)
     assert [r["cycle"] for r in _rows(run)] == [1]

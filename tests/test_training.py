@@ -428,12 +428,12 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     assert all("goal_distance" in r for r in rows)  # still HGG, as saved
     assert json.loads((run / "config.json").read_text())["train"]["num_cycles"] == 3
     assert (run / "args.json").read_text() == started
-    with pytest.raises(SystemExit, match="hidden"):
+    with pytest.raises(ValueError, match="hidden"):
         train_cli.main(["--resume", "--num-cycles", "4", "--ddpg.hidden", "16", "16"] + where)
-    with pytest.raises(SystemExit, match="nothing to resume"):
+    with pytest.raises(ValueError, match="nothing to resume"):
         train_cli.main(["--resume", "--out", str(tmp_path), "--run-name", "never-started", "--task", "Point"])
     assert not (tmp_path / "never-started").exists()
-    with pytest.raises(SystemExit, match="already holds a run"):  # starting again over a run
+    with pytest.raises(ValueError, match="already holds a run"):  # starting again over a run
         train_cli.main(["cpu", "--task", "Point"] + where)
     assert (run / "args.json").read_text() == started
 
