@@ -49,6 +49,9 @@ class RunConfig:
     """MJX env physics backend ('auto': native MuJoCo on CPU when available, else MJX)."""
     episode_steps: int | None = None
     """Override the task's episode length T, control steps."""
+    total_env_steps: int | None = None
+    """Run length in env steps, instead of --num-cycles: the fewest cycles of num_envs × T steps
+    that reach it (the run folder's args.json records the cycles)."""
     progress: bool = True
     """Show a progress bar."""
     algo: Literal["her", "hgg"] = "her"
@@ -117,13 +120,30 @@ def check_task(args: RunConfig) -> None:
 # RunConfig fields that do not alter the run (where it is written, how it is shown, what to do with an
 # earlier run), or that the checkpoint fingerprint covers in its own terms: the learner config
 # (less its schedule), HGG's settings (when HGG runs) and the physics engine as resolved.
-_NOT_RUN_SETTINGS = {"out", "run_name", "resume", "overwrite", "progress", "physics", "train", "hgg"}
+_NOT_RUN_SETTINGS = {"out", "run_name", "resume", "overwrite", "progress", "physics", "train", "hgg",
+                     "total_env_steps"}
 
 
 def run_settings(args: RunConfig) -> dict:
     """Every other RunConfig field (task, seed, algo, ...; a new field is covered as it is added): the
     settings a resume must keep, for the checkpoint fingerprint."""
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name not in _NOT_RUN_SETTINGS}
+
+
+def with_total_env_steps(args: RunConfig) -> RunConfig:
+    """``args`` with ``total_env_steps`` turned into ``train.num_cycles`` (the fewest cycles of
+    ``num_envs`` episodes that reach it) and cleared; ``args`` itself when it is None."""
+    if args.total_env_steps is None:
+        return args
+    if isinstance(args.total_env_steps, bool) or not isinstance(args.total_env_steps, int) \
+            or args.total_env_steps < 1:
+        raise RunError(f"total_env_steps must be an integer >= 1, got {args.total_env_steps!r}")
+    from mpchgg_jax.sweep import EnvFactory  # noqa: PLC0415
+    overrides = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
+    steps = EnvFactory(task=args.task, physics=args.physics).spec(overrides).episode_steps
+    per_cycle = args.train.num_envs * steps
+    cycles = -(-args.total_env_steps // per_cycle)
+    return dataclasses.replace(args, total_env_steps=None, train=dataclasses.replace(args.train, num_cycles=cycles))
 
 
 def build_trainer(args: RunConfig):

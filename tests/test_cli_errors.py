@@ -79,3 +79,32 @@ def test_a_command_help_is_that_tool_s_help(capsys):
     assert e.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith("usage: mpchgg reproduce") and "--preset" in out and "--etas" in out
+
+
+def test_task_names_a_task_in_every_tool():
+    """--task (train, render, sweep) is also evaluate's and reproduce's flag (--tasks there)."""
+    import tyro  # noqa: PLC0415
+
+    from mpchgg_jax.cli import evaluate, reproduce  # noqa: PLC0415
+    for module in (evaluate, reproduce):
+        assert tyro.cli(module.Args, args=["--task", TASK]).tasks == (TASK,)
+        assert tyro.cli(module.Args, args=["--tasks", TASK, "all"]).tasks == (TASK, "all")
+
+
+@pytest.mark.parametrize(("total", "cycles"), [(10_000, 13), (8_000, 10), (1, 1)])
+def test_total_env_steps_sets_the_fewest_cycles_that_reach_it(total, cycles):
+    from mpchgg_jax.cli import train  # noqa: PLC0415
+    args = train.parse_args(["cpu", "--task", "Point", "--num-envs", "16", "--episode-steps", "50",
+                             "--total-env-steps", str(total)])
+    assert args.train.num_cycles == cycles  # ceil(total / (16 envs × 50 steps))
+    assert (cycles - 1) * 16 * 50 < total <= cycles * 16 * 50
+    assert args.total_env_steps is None  # resolved: the saved settings hold the cycles
+
+
+def test_total_env_steps_and_num_cycles_together_are_refused(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["train", "--task", "Point", "--num-cycles", "3", "--total-env-steps", "1000"])
+    _check(e.value.code, "", capsys.readouterr().err, "pass one of them")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["train", "--task", "Point", "--total-env-steps", "0"])
+    _check(e.value.code, "", capsys.readouterr().err, "total_env_steps must be an integer >= 1")

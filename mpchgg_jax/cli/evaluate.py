@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
@@ -56,6 +57,10 @@ from mpchgg_jax.protocol import evaluate as _evaluate
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Args(EvalConfig):
     """Evaluation protocol settings (the paper's protocol by default)."""
+
+    tasks: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--task",))] = ("all",)
+    """Tasks: registered names, 'all' (the four paper tasks), or 'Point:<task>' (the point env, for
+    smoke runs); --task is the same flag."""
 
     out: Path = Path("runs/eval")
     """Folder for results.json, results.md and the figures (and tasks/, the per-task results, saved

@@ -34,7 +34,7 @@ import tarfile
 import threading
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -58,8 +58,8 @@ from mpchgg_jax.runs import RunConfig, check_task, train_run
 class Args:
     """The study's settings; the training schedule comes from train.py's --preset."""
 
-    tasks: tuple[str, ...] = ("all",)
-    """Tasks ('all' = the four paper tasks; 'Point:<task>' for CPU smoke runs)."""
+    tasks: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--task",))] = ("all",)
+    """Tasks ('all' = the four paper tasks; 'Point:<task>' for CPU smoke runs); --task is the same flag."""
     etas: tuple[float, ...] = (-4.0, -1.0)
     """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
     preset: Literal["paper", "cpu", "gpu", "gpu-fast"] = "paper"

@@ -44,6 +44,7 @@ from mpchgg_jax.runs import (  # noqa: F401  (the run's settings and engine, in 
     run_dir_of,
     run_settings,
     train_run,
+    with_total_env_steps,
 )
 
 Args = RunConfig  # the command line's settings are the run's
@@ -75,11 +76,13 @@ def parse_args(argv: list[str]) -> Args:
                          "default cpu)")
     if not argv or argv[0] not in PRESETS:
         argv = ["cpu"] + argv  # the CPU preset is the default
+    if any(a.startswith("--total-env-steps") for a in argv) and any(a.startswith("--num-cycles") for a in argv):
+        raise SystemExit("error: --num-cycles and --total-env-steps both set the run length: pass one of them")
     args = _cli(lambda: tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__))
     saved_file = run_dir_of(args) / "args.json"
     if not args.resume or not saved_file.exists():
         _cli(lambda: check_task(args))
-        return args
+        return _cli(lambda: with_total_env_steps(args))
     try:
         saved = dataclass_from_dict(Args, json.loads(saved_file.read_text()))
     except (ValueError, TypeError, KeyError) as e:
@@ -93,7 +96,7 @@ def parse_args(argv: list[str]) -> Args:
         raise SystemExit(f"--resume of {saved_file.parent}: the saved settings name another run folder "
                          f"({run_dir_of(args)}); pass --run-name")
     _cli(lambda: check_task(args))
-    return args
+    return _cli(lambda: with_total_env_steps(args))
 
 
 def main(argv: list[str] | None = None) -> Path:
