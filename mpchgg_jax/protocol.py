@@ -72,9 +72,9 @@ class EvalConfig:
     reach: float | None = None
     """Track the final goal itself within this distance, m (default N·Ts·v_max)."""
     horizon: int | None = None
-    """MPC horizon N (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 8)."""
+    """MPC horizon N (default: mpchgg_jax.policies.MPC_DEFAULTS, else the paper's 8)."""
     stage_dt: float | None = None
-    """MPC stage length Ts, s (default: mpchgg_jax.policies.MPC_DEFAULTS, else SPEC §6's 0.01)."""
+    """MPC stage length Ts, s (default: mpchgg_jax.policies.MPC_DEFAULTS, else the paper's 0.01)."""
     outer_iterations: int | None = None
     """MPC augmented-Lagrangian outer iterations per control step (default: 4; 2 is faster, see MPC_DEFAULTS)."""
     inner_iterations: int | None = None

@@ -11,7 +11,7 @@ constant_velocity, default true), ``no_plan``. Keys the actor uses only as array
 weights, radius, margins, α, lead, method, predictor) are vmapped: all their values in one compiled
 evaluation; the others (horizon, iteration counts, dt, no_plan) make one compiled group per
 combination. Every setting is scored on the same episodes (the same reset keys), with the
-protocol of SPEC §7 on the MPC clock (100 Hz, ``--clock-s``): success at each tolerance N,
+evaluation protocol on the MPC clock (100 Hz, ``--clock-s``): success at each tolerance N,
 collision events per episode, the fraction of infeasible MPC steps, and the median latency of one
 batch-1 actor step (planner + prediction + solve + Algorithm 2) of each group.
 

@@ -129,7 +129,7 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
 
 
 def method_episode(args: Args, env):
-    """One episode of an evaluated method (SPEC §7 clock) in ``env`` (``make_eval_env``'s):
+    """One episode of an evaluated method (the evaluation protocol's clock) in ``env`` (``make_eval_env``'s):
     trajectory-like record, picture."""
     import types  # noqa: PLC0415
 

@@ -9,7 +9,7 @@
 A thin orchestrator over mpchgg train and mpchgg evaluate. Per task and collision
 reward η (default −4 and −1) it trains a planner with the ``--preset`` schedule into
 ``out/train/<task>-eta<η>`` (its policy-only export ``best_policy/`` is what is evaluated: the best
-checkpoint by test success, SPEC §7), then evaluates into ``out/eval/<task>/eta<η>``: all methods
+checkpoint by test success), then evaluates into ``out/eval/<task>/eta<η>``: all methods
 for the first η, the planner methods (hgg, mpc_hgg) for the others (MPC alone has no planner).
 Everything is resumable per task: a finished training (``final_policy/``) or evaluation
 (``results.json``) is skipped, an interrupted training is resumed from its checkpoint (its
