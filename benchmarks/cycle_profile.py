@@ -40,12 +40,6 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-for _p in (HERE.parent / "experiments", HERE.parent.parent / "experiments"):
-    if _p.is_dir():
-        sys.path.insert(0, str(_p))
-        break
-
 T_START = time.perf_counter()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -187,7 +181,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per program (after one warm-up)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--trace-summary", default=None, help="trace one cycle and write its summary here")
-    ap.add_argument("train_argv", nargs=argparse.REMAINDER, help="-- then experiments/train.py's arguments")
+    ap.add_argument("train_argv", nargs=argparse.REMAINDER, help="-- then `mpchgg train`'s arguments")
     args = ap.parse_args(argv)
     if args.cycles < 2 or args.repeats < 1:
         ap.error(f"--cycles must be >= 2 and --repeats >= 1, got {args.cycles} and {args.repeats}")
@@ -195,7 +189,7 @@ def main(argv=None):
     if not train_argv:
         train_argv = ["gpu-fast", "--task", "DynamicSquareObstacles", "--algo", "hgg", "--physics", "mjx"]
 
-    import train as T  # noqa: PLC0415  (experiments/train.py)
+    from mpchgg_jax.cli import train as T  # noqa: PLC0415
     from mujoco import mjx  # noqa: PLC0415
 
     from mpchgg_jax import checkpoint as ckpt  # noqa: PLC0415

@@ -4,7 +4,7 @@ A checkpoint is the whole :class:`~mpchgg_jax.training.TrainState` — actor, cr
 states, normalisers, the replay buffer, the RNG keys and the counters — plus a JSON fingerprint of
 everything the run depends on: every field of the learner config but the schedule ones that may
 change on resume (:data:`RESUMABLE`), the goal hook's settings (HGG's), the env, its physics
-engine as resolved, the sizes, and the caller's own settings (``train.py``'s task, seed, ...).
+engine as resolved, the sizes, and the caller's own settings (``mpchgg train``'s task, seed, ...).
 Restoring into a different setting, or from a damaged or non-finite checkpoint, raises
 :class:`CheckpointError` with the reason (each changed setting named, old → new). Saves are
 synchronous: the training cycle donates its state, so an asynchronous save could read buffers the
@@ -127,7 +127,7 @@ def physics_name(env) -> str:
 def fingerprint(trainer, settings: dict | None = None) -> dict:
     """What a checkpoint of ``trainer`` must match to be resumed: every TrainConfig field but the
     :data:`RESUMABLE` and :data:`NOT_FINGERPRINTED` ones, the goal hook's settings, the env, its resolved physics engine, the
-    sizes, and ``settings`` (the caller's own: e.g. train.py's task and seed)."""
+    sizes, and ``settings`` (the caller's own: e.g. `mpchgg train`'s task and seed)."""
     cfg = config_to_dict(trainer.cfg)
     for k in RESUMABLE + NOT_FINGERPRINTED:
         cfg.pop(k, None)

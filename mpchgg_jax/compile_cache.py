@@ -3,7 +3,7 @@
 Compiling the training cycle or an evaluation rollout with MJX costs tens of seconds (about 60 s
 for the training cycle on an H100, 25 s per evaluation group); a rerun, a resumed run or another
 seed of the same settings compiles the same programs again. The entry points under
-``experiments/`` call :func:`enable` first, so those reruns load the compiled programs from disk
+``mpchgg`` call :func:`enable` first, so those reruns load the compiled programs from disk
 instead (measured: an MJX evaluation group's compile 26 s → 8 s on the CPU, the rest being
 tracing). ``MPCHGG_JAX_CACHE`` chooses the folder (default ``$XDG_CACHE_HOME/mpchgg_jax/xla``,
 i.e. ``~/.cache/mpchgg_jax/xla``); ``MPCHGG_JAX_CACHE=off`` disables it; a

@@ -30,7 +30,7 @@ static combination is a group, compiled once. ``method`` and ``predictor`` are
         arrays = ev(jax.random.key(0))                  # (S_g, E, T) flags, one call
         rows = summarise_group(arrays, (0, 1, 2), env.spec.control_dt)
 
-The library never reads argv or writes files; ``experiments/eval_sweep.py`` is the CLI.
+The library never reads argv or writes files; ``mpchgg eval-sweep`` is the CLI.
 
 The vmapped fields reach the actor by a copy of its frozen config whose field holds the traced
 value (:func:`with_values`): the actor's public API takes configs, not weight arrays, and is not

@@ -94,7 +94,7 @@ good, because the actor warm-starts every solve from its shifted last plan: 2 ×
 actor step from 0.42 to 0.30 ms on the CPU with MPC-HGG unchanged on Square (1.000 vs 0.996) and
 Mixed, but 0.983 against 0.990 on Rect and, with the closed-finger actor, 0.983 against 0.995 on
 Lifted (200 × 3 episodes each; benchmarks/RESULTS.md); pass
-``outer_iterations=2`` (``evaluate.py --outer-iterations 2``) for the faster actor."""
+``outer_iterations=2`` (``mpchgg evaluate --outer-iterations 2``) for the faster actor."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
 """π(observation (obs,), goal (3,)) -> action (4,) in [−1, 1]."""
@@ -428,6 +428,8 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     G calls. The trajectories match the separate runs' up to float rounding, which depends on the
     batch size and which a closed loop can amplify: a seed reproduces a result at the same batching.
     """
+    from mpchgg_jax.runtime import warn_if_unconfigured  # noqa: PLC0415
+    warn_if_unconfigured()
     if getattr(env, "action_mode", policy.action_mode) != policy.action_mode:
         raise ValueError(f"method {policy.method!r} needs an env in {policy.action_mode!r} mode, "
                          f"got {env.action_mode!r}")
@@ -544,9 +546,9 @@ class _LoweredRunner:
 def _train_hint(task: str) -> str:
     t = task if task in PAPER_TASKS or task.startswith("Point:") else "DynamicSquareObstacles"
     preset = "cpu" if t.startswith("Point:") else "paper"
-    return (f"train one with `python experiments/train.py {preset} --task {t} --out runs` "
+    return (f"train one with `mpchgg train {preset} --task {t} --out runs` "
             f"(its run folder runs/{t.replace(':', '-')}-s0 holds best_policy/), or the whole study with "
-            f"`python experiments/reproduce.py`")
+            f"`mpchgg reproduce`")
 
 
 def resolve_policy_dir(path: str | Path, task: str) -> Path:

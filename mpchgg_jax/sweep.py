@@ -15,7 +15,7 @@ A sweep is a list of *settings* (dicts ``{"ddpg.gamma": 0.95, ...}`` of dotted T
         run = make_group_run(make_env(group.env_overrides, group.cfg), group.cfg)
         result = run(keys (S·R, 2), stack_hyper(group, seeds=R))   # one compile, S·R runs
 
-The library never reads argv or writes files; ``experiments/sweep.py`` is the CLI (resume, table,
+The library never reads argv or writes files; ``mpchgg sweep`` is the CLI (resume, table,
 JSON, plots). :func:`run_group` runs one group (or a chunk of one, :func:`split_groups`) and is what
 both backends execute: in this process (local) or as a Ray Tune trial (mpchgg_jax.tune_backend). A run's ``episode_return`` is in the env's η (the env is built once per group);
 HGG's c and L are not vmapped here (they are HGGConfig constants inside the goal hook).
@@ -370,7 +370,7 @@ def split_groups(groups: list[Group], max_settings: int) -> list[Group]:
 @dataclasses.dataclass(frozen=True)
 class EnvFactory:
     """Builds a group's env from its task name (picklable, so a Ray worker can build it too; also
-    the env of ``experiments/train.py``).
+    the env of ``mpchgg train``).
 
     ``task``: 'Point' (pure JAX), 'Point:<task>' (the point env with a task's obstacles) or a
     registered MJX task; ``physics``: its backend ('mjx' for sweeps: the native C backend does not

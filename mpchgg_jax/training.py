@@ -220,6 +220,8 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
     episodes and every learner batch are split across its devices, the agent replicated
     (data-parallel gradients); num_envs, batch_size and eval_episodes must divide by its size.
     """
+    from mpchgg_jax.runtime import warn_if_unconfigured  # noqa: PLC0415
+    warn_if_unconfigured()
     spec = env.spec
     steps = int(spec.episode_steps)
     threshold = float(spec.distance_threshold)
@@ -574,7 +576,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
       overwrite: a new run (not ``resume``) in a ``run_dir`` holding an earlier run's files deletes
         them first; without it, that is a ValueError naming them.
       settings: the caller's own settings (JSON-ready), part of the checkpoints' fingerprint, so
-        that a resume with other ones is refused (e.g. train.py's task and seed).
+        that a resume with other ones is refused (e.g. `mpchgg train`'s task and seed).
     Returns:
       The final state and the logged rows.
     Raises:

@@ -2,7 +2,7 @@
 over a Ray cluster.
 
 Optional: ``pip install -e .[sweep]`` brings ``ray[tune]``; nothing else in the package imports Ray,
-and the local backend (``experiments/sweep.py --backend local``, the default) needs none of it.
+and the local backend (``mpchgg sweep --backend local``, the default) needs none of it.
 
 The backend knows nothing about training: it runs ``fn(payload)`` for every payload in a Ray
 worker and hands each JSON result back to the driver as the trial finishes::

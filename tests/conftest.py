@@ -26,6 +26,8 @@ from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 
 import mpchgg_jax as M  # noqa: E402
 
+M.runtime.configure()  # the process setup every program using the library makes first
+
 BATCH = 8  # every compiled env test uses this batch size, so each task compiles once
 
 
@@ -94,8 +96,10 @@ import sys
 import jax
 jax.config.update("jax_compilation_cache_dir", sys.argv[2])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-sys.path.insert(0, sys.argv[1])
-import conftest
+import importlib.util
+spec = importlib.util.spec_from_file_location('conftest', sys.argv[1] + '/conftest.py')
+conftest = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(conftest)
 conftest.PRECOMPILED[sys.argv[3]]()
 """
 

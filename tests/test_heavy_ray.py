@@ -10,8 +10,7 @@ import pytest
 ray = pytest.importorskip("ray", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 pytest.importorskip("ray.tune", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 pytestmark = pytest.mark.heavy
 
