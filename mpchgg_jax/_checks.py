@@ -28,3 +28,26 @@ def integers(obj, *names: str) -> None:
         except TypeError:
             raise ValueError(f"{name} must be an integer, got {value!r}") from None
         object.__setattr__(obj, name, value)
+
+
+class OutputFolderError(ValueError):
+    """An output folder that cannot be written (a file in its place, no permission, a full disk)."""
+
+
+def ensure_output_folder(path, name: str = "out"):
+    """Create ``path`` (with its parents) and check that a file can be written there; returns it as
+    a Path. Call it before the work whose results go there: a run must not end unable to save them.
+    Raises :class:`OutputFolderError` naming the folder (``name``: the setting that gave it)."""
+    import tempfile  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputFolderError(f"{name} {path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):  # mkdir succeeds on a folder we cannot write into
+            pass
+    except OSError as e:
+        raise OutputFolderError(f"{name} {path}: cannot write there ({e.strerror or e})") from None
+    return path

@@ -25,12 +25,25 @@ from mpchgg_jax.cli import eval_sweep as eval_sweep_cli  # noqa: E402
 from mpchgg_jax.cli import evaluate as evaluate_cli  # noqa: E402
 from mpchgg_jax.cli import render as render_cli  # noqa: E402
 from mpchgg_jax.cli import report as report_cli  # noqa: E402
+from mpchgg_jax import study as study_lib  # noqa: E402
 from mpchgg_jax.cli import reproduce as reproduce_cli  # noqa: E402
+from mpchgg_jax.cli import run_command  # noqa: E402
 from mpchgg_jax.cli import rollout as rollout_cli  # noqa: E402
 from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 from mpchgg_jax.cli import train as train_cli  # noqa: E402
 
 TASK = "Point:DynamicSquareObstacles"
+
+
+def _refused(capsys, command: str, argv: list[str]) -> str:
+    """``mpchgg <command> <argv>`` as a user runs it: it must end with exit status 2 and one
+    ``error:`` line on stderr, which is returned."""
+    capsys.readouterr()
+    code = run_command(command, list(argv))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2, (code, err)
+    assert err and err[-1].startswith("error: "), err
+    return err[-1]
 
 
 def _never(what):
@@ -112,19 +125,17 @@ def test_nonfinite_actions_are_warned_in_the_line_and_the_table():
     (["--train-args=--no-such-flag 1"], "no-such-flag"),
 ])
 def test_reproduce_checks_everything_before_training(tmp_path, monkeypatch, capsys, flags, words):
-    monkeypatch.setattr(reproduce_cli, "train_task", _never("training"))
-    monkeypatch.setattr(reproduce_cli, "start_precompile", _never("the background compile"))
-    with pytest.raises(SystemExit) as e:
-        reproduce_cli.main(["--tasks", TASK, "--preset", "cpu", "--predictor", "true",
-                            "--out", str(tmp_path / "study"), *flags])
-    assert e.value.code != 0
-    assert words in str(e.value.code) + capsys.readouterr().err
+    monkeypatch.setattr(study_lib, "train_task", _never("training"))
+    monkeypatch.setattr(study_lib, "start_precompile", _never("the background compile"))
+    line = _refused(capsys, "reproduce", ["--tasks", TASK, "--preset", "cpu", "--predictor", "true",
+                                          "--out", str(tmp_path / "study"), *flags])
+    assert words in line
     assert not (tmp_path / "study").exists()
 
 
 def _saved_planner(study: Path, args, eta: float, finished: bool) -> Path:
     """A planner folder as train.py leaves it: args.json (and final_policy/ when it finished)."""
-    name, config = reproduce_cli.train_config(args, TASK, eta)
+    name, config = study_lib.train_config(args, TASK, eta)
     run = study / "train" / name
     run.mkdir(parents=True)
     (run / "args.json").write_text(json.dumps(dataclasses.asdict(config), default=str))
@@ -134,56 +145,55 @@ def _saved_planner(study: Path, args, eta: float, finished: bool) -> Path:
     return run
 
 
-def test_reproduce_refuses_a_planner_or_evaluation_made_with_other_settings(tmp_path, monkeypatch):
+def test_reproduce_refuses_a_planner_or_evaluation_made_with_other_settings(tmp_path, monkeypatch, capsys):
     """A study folder's planners are skipped or resumed: one trained with another seed, or an
     evaluation of another protocol, stops the study before any work, naming the difference; the
     same settings pass, and an interrupted planner may be resumed with more cycles."""
-    monkeypatch.setattr(reproduce_cli, "train_task", _never("training"))
-    monkeypatch.setattr(reproduce_cli, "start_precompile", _never("the background compile"))
+    monkeypatch.setattr(study_lib, "train_task", _never("training"))
+    monkeypatch.setattr(study_lib, "start_precompile", _never("the background compile"))
     study = tmp_path / "study"
     base = ["--tasks", TASK, "--preset", "cpu", "--predictor", "true", "--etas", "-4", "--out", str(study)]
-    _saved_planner(study, reproduce_cli.Args(tasks=(TASK,), preset="cpu", etas=(-4.0,), out=study), -4.0, True)
-    with pytest.raises(SystemExit, match=r"seed: 0 there, 3 here"):
-        reproduce_cli.main(base + ["--seed", "3"])
-    with pytest.raises(SystemExit, match=r"num_cycles"):  # a finished planner is not extended silently
-        reproduce_cli.main(base + ["--train-args=--num-cycles 7"])
-    args = reproduce_cli.Args(tasks=(TASK,), preset="cpu", etas=(-4.0,), predictor=("true",), out=study)
-    reproduce_cli.check_settings(args, [TASK])  # the same settings: nothing to say
+    _saved_planner(study, study_lib.StudyConfig(tasks=(TASK,), preset="cpu", etas=(-4.0,), out=study), -4.0, True)
+    assert "seed: 0 there, 3 here" in _refused(capsys, "reproduce", base + ["--seed", "3"])
+    # a finished planner is not extended silently
+    assert "num_cycles" in _refused(capsys, "reproduce", base + ["--train-args=--num-cycles 7"])
+    args = study_lib.StudyConfig(tasks=(TASK,), preset="cpu", etas=(-4.0,), predictor=("true",), out=study)
+    study_lib.check_settings(args, [TASK])  # the same settings: nothing to say
     # an interrupted planner (no final_policy) resumes with a longer schedule
     other = tmp_path / "other"
-    _saved_planner(other, reproduce_cli.Args(tasks=(TASK,), preset="cpu", etas=(-4.0,), out=other), -4.0, False)
-    reproduce_cli.check_settings(dataclasses.replace(args, out=other, train_args="--num-cycles 7"), [TASK])
+    _saved_planner(other, study_lib.StudyConfig(tasks=(TASK,), preset="cpu", etas=(-4.0,), out=other), -4.0, False)
+    study_lib.check_settings(dataclasses.replace(args, out=other, train_args="--num-cycles 7"), [TASK])
     # an evaluation of another protocol
-    eval_dir = reproduce_cli._eval_dir(args, TASK, -4.0)
+    eval_dir = study_lib._eval_dir(args, TASK, -4.0)
     eval_dir.mkdir(parents=True)
     meta = {"episodes": 50, "runs": args.runs, "seed": 0, "clock_s": args.clock_s, "physics": args.physics,
             "methods": list(args.methods), "predictors": ["true"]}
     (eval_dir / "results.json").write_text(json.dumps({"meta": meta, "tolerances": list(args.tolerances)}))
-    with pytest.raises(SystemExit, match=r"episodes: 50 there, 200 here"):
-        reproduce_cli.check_settings(args, [TASK])
+    with pytest.raises(study_lib.StudyError, match=r"episodes: 50 there, 200 here"):
+        study_lib.check_settings(args, [TASK])
     (eval_dir / "results.json").write_text(json.dumps({"meta": meta | {"episodes": 200},
                                                        "tolerances": list(args.tolerances)}))
-    reproduce_cli.check_settings(args, [TASK])
+    study_lib.check_settings(args, [TASK])
     (eval_dir / "results.json").write_text("{")
-    with pytest.raises(SystemExit, match="cannot read"):
-        reproduce_cli.check_settings(args, [TASK])
+    with pytest.raises(study_lib.StudyError, match="cannot read"):
+        study_lib.check_settings(args, [TASK])
 
 
 def test_reproduce_precompile_does_not_swallow_a_settings_error(tmp_path, capsys):
-    args = reproduce_cli.Args(tasks=(TASK,), preset="cpu", episodes=0, precompile="on", out=tmp_path)
+    args = study_lib.StudyConfig(tasks=(TASK,), preset="cpu", episodes=0, precompile="on", out=tmp_path)
     with pytest.raises(ValueError, match=r"episodes and runs must be >= 1, got 0, 3"):
-        reproduce_cli.start_precompile(args, TASK, -4.0, first=True)
+        study_lib.start_precompile(args, TASK, -4.0, first=True)
 
 
-@pytest.mark.parametrize("task", sorted(reproduce_cli.GPU_FAST_CYCLES))
+@pytest.mark.parametrize("task", sorted(study_lib.GPU_FAST_CYCLES))
 def test_reproduce_gpu_fast_sets_cycles_per_task_and_train_args_win(tmp_path, task):
     """--preset gpu-fast trains each paper task for its own number of cycles; --train-args still
     overrides it, and other presets keep their own schedule."""
     def cycles(**kw):
-        args = reproduce_cli.Args(tasks=(task,), out=tmp_path, **kw)
-        return reproduce_cli.train_config(args, task, -4.0)[1].train.num_cycles
+        args = study_lib.StudyConfig(tasks=(task,), out=tmp_path, **kw)
+        return study_lib.train_config(args, task, -4.0)[1].train.num_cycles
 
-    assert cycles(preset="gpu-fast") == reproduce_cli.GPU_FAST_CYCLES[task]
+    assert cycles(preset="gpu-fast") == study_lib.GPU_FAST_CYCLES[task]
     assert cycles(preset="gpu-fast", train_args="--num-cycles 3") == 3
     assert cycles(preset="paper") == train_cli.PRESETS["paper"][1].train.num_cycles
 
@@ -204,7 +214,7 @@ def _model():
 
 def test_render_refuses_an_unknown_camera():
     render_cli.check_camera(_model(), "top")
-    with pytest.raises(SystemExit, match="'front'.*valid: top"):
+    with pytest.raises(render_cli.RenderError, match="'front'.*valid: top"):
         render_cli.check_camera(_model(), "front")
 
 
@@ -224,7 +234,7 @@ def test_render_gives_the_opengl_hint_only_for_a_context_error(tmp_path, monkeyp
         sizes.append((m.vis.global_.offwidth, m.vis.global_.offheight))
         raise RuntimeError("gladLoadGL error")
 
-    with pytest.raises(SystemExit, match="RuntimeError: gladLoadGL error.*apt-get install libosmesa6"):
+    with pytest.raises(render_cli.RenderError, match="RuntimeError: gladLoadGL error.*apt-get install libosmesa6"):
         _video(monkeypatch, no_context, tmp_path)
     assert sizes == [(1280, 720)]  # the framebuffer was raised to the video's size (on a copy)
 
@@ -247,9 +257,9 @@ def test_render_method_policy_needs_a_checkpoint(tmp_path, monkeypatch, policy):
     from mpchgg_jax import policies as P
     monkeypatch.setattr(P, "make_eval_env", _never("building the env"))
     monkeypatch.chdir(tmp_path)  # where the old code looked for a planner
-    with pytest.raises(SystemExit, match=f"--policy {policy} needs --checkpoint"):
+    with pytest.raises(render_cli.RenderError, match=f"--policy {policy} needs --checkpoint"):
         render_cli.main(render_cli.Args(policy=policy, out=tmp_path / "r"))
-    with pytest.raises(SystemExit, match="needs --checkpoint"):
+    with pytest.raises(render_cli.RenderError, match="needs --checkpoint"):
         render_cli.method_episode(render_cli.Args(policy=policy), env=None)
 
 
@@ -263,7 +273,7 @@ def test_render_checks_the_task_before_building_anything(tmp_path, monkeypatch, 
     from mpchgg_jax import policies as P
     monkeypatch.setattr(P, "make_eval_env", _never("building the env"))
     monkeypatch.setattr(M, "make_env", _never("building the env"))
-    with pytest.raises(SystemExit, match=words):
+    with pytest.raises(render_cli.RenderError, match=words):
         render_cli.main(render_cli.Args(out=tmp_path / "r", **args))
 
 
@@ -294,13 +304,8 @@ SWEEP_TINY = ["--seeds", "1", "--train.num-envs", "2", "--train.num-cycles", "1"
 ])
 def test_sweep_checks_task_physics_and_env_overrides_first(tmp_path, monkeypatch, capsys, flags, words):
     monkeypatch.setattr(sw, "run_group", _never("a group's compile"))
-    with pytest.raises(SystemExit) as e:
-        sweep_cli.main([*flags, "--out", str(tmp_path / "s"), *SWEEP_TINY])
-    assert e.value.code != 0
-    if words is None:
-        assert "gpu" in capsys.readouterr().err
-    else:
-        assert words in str(e.value)
+    line = _refused(capsys, "sweep", [*flags, "--out", str(tmp_path / "s"), *SWEEP_TINY])
+    assert ("gpu" if words is None else words) in line
     assert not (tmp_path / "s").exists()
 
 
@@ -345,9 +350,9 @@ def test_eval_sweep_checks_tolerances_latency_and_clock(field, words):
         eval_sweep_cli.Args(grid=("mpc.w_slack=100",), **field)
 
 
-def test_eval_sweep_unknown_task_is_one_line(tmp_path):
-    with pytest.raises(SystemExit, match="^error: unknown task 'Nope'"):
-        eval_sweep_cli.main(["--task", "Nope", "--grid", "mpc.w_slack=100", "--out", str(tmp_path / "e")])
+def test_eval_sweep_unknown_task_is_one_line(tmp_path, capsys):
+    line = _refused(capsys, "eval-sweep", ["--task", "Nope", "--grid", "mpc.w_slack=100", "--out", str(tmp_path / "e")])
+    assert line.startswith("error: unknown task 'Nope'")
 
 
 def test_eval_sweep_failed_group_gives_a_non_zero_status(tmp_path, monkeypatch, capsys):

@@ -86,9 +86,16 @@ def test_random_search_draws_typed_values_in_range():
         sw.parse_random(["num_envs=log:1:4"])
 
 
-def test_cli_spec_error_exits_before_compiling(tmp_path):
-    with pytest.raises(SystemExit, match="ddpg.gama"):
-        sweep_cli.main(["--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
+def test_cli_spec_error_exits_before_compiling(tmp_path, capsys):
+    from mpchgg_jax.cli import run_command  # noqa: PLC0415
+
+    with pytest.raises(sw.SweepSpecError, match="ddpg.gama"):  # the library refuses it ...
+        sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=["--grid", "ddpg.gama=0.9", "--out",
+                                                                     str(tmp_path)] + TINY))
+    # ... and the command line says so in one line with the usage exit status
+    assert run_command("sweep", ["--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: ") and "ddpg.gama" in err[-1]
     assert not (tmp_path / "groups").exists()
 
 
@@ -168,7 +175,7 @@ def test_mpc_weight_gradients_reach_the_closed_loop_objective():
 def test_cli_ray_backend_without_ray_says_how_to_install(tmp_path, monkeypatch):
     from mpchgg_jax import tune_backend
     monkeypatch.setattr(tune_backend, "available", lambda: False)
-    with pytest.raises(SystemExit, match=r"\.\[sweep\]"):
+    with pytest.raises(sw.SweepSpecError, match=r"\.\[sweep\]"):
         sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gamma=0.9", "--out", str(tmp_path)] + TINY)
-    with pytest.raises(SystemExit, match="ddpg.gama"):  # spec errors still come first
+    with pytest.raises(sw.SweepSpecError, match="ddpg.gama"):  # spec errors still come first
         sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)

@@ -4,26 +4,18 @@ files, so checking where a run will write is the CLIs' job)."""
 from __future__ import annotations
 
 import sys
-import tempfile
 from pathlib import Path
+
+from mpchgg_jax._checks import OutputFolderError, ensure_output_folder
 
 
 def output_folder(path: str | Path, flag: str = "--out") -> Path:
-    """Create ``path`` (with its parents) and check that a file can be written there.
-
-    Call it before the work whose results go there: a run must not end unable to save them.
-    Raises SystemExit naming the folder (a plain file in the path, no permission, ...).
-    """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise SystemExit(f"error: {flag} {path} is a file, not a folder")
+    """:func:`mpchgg_jax._checks.ensure_output_folder` for a command line: ``flag`` names the folder
+    in the message; raises SystemExit with the command's ``error:`` line."""
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):  # mkdir succeeds on a folder we cannot write into
-            pass
-    except OSError as e:
-        raise SystemExit(f"error: {flag} {path}: cannot write there ({e.strerror or e})") from None
-    return path
+        return ensure_output_folder(path, flag)
+    except OutputFolderError as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def failed_groups_status(failed: list[str], total: int, where: str = "") -> int:
