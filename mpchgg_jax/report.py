@@ -342,7 +342,7 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
     json_path = folder / "results.json"
     from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
     write_atomic(json_path, json.dumps(_clean(results), indent=1, allow_nan=False))
-    md = ["# Evaluation results (SPEC §7)", "",
+    md = ["# Evaluation results (docs/design.md §7)", "",
           "Success rate with collision tolerance N (an episode fails once its collision *events* exceed N; "
           "it succeeds at its first step within the goal threshold), mean ± std over runs, next to the paper's "
           "numbers (true-motion predictor in the paper). All methods on the same "
