@@ -1,4 +1,4 @@
-"""Diagnostics behind figures quoted in benchmarks/RESULTS.md (not timings).
+"""Diagnostics behind figures quoted in docs/benchmarks.md (not timings).
 
     python benchmarks/diagnose.py crossing                      # Lifted bar contacts at several z limits
     python benchmarks/diagnose.py episodes --task DynamicLiftedObstacles \\

@@ -3,13 +3,11 @@
 # its own time limit, writing everything small under $OUT (the device tool returns at most 8 files).
 #
 #   bash benchmarks/gpu_session.sh mpc_latency:120          # ~95 s on an H100
-#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles   # gpu-fast (H100, tenth session): train 109 s + evaluate 10 s
+#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles   # gpu-fast (H100): train 109 s + evaluate 10 s
 #
-# Measured (H100, fifth session): reproduce with the gpu-fast preset took 349 s (Square, 16 cycles:
-# --train-args "--num-cycles 16") and 359 s (Mixed, 20 cycles) including the wheel install's ~10 s;
-# mpc_parts 42 s. Fourth session: mpc_latency 85 s; mpc_hgg_latency with MJX ran past 100 s (it now
-# times Square only and prints each row as it comes). Starts often fail (each failed start cost
-# ~3.5 min of device time this session) and calls of more than ~6 minutes were taken back before:
+# Measured (H100): mpc_parts 42 s; mpc_latency 85 s; mpc_hgg_latency with MJX ran past 100 s (it now
+# times Square only and prints each row as it comes). Starts often fail (a failed start can cost
+# minutes of device time) and calls of more than ~6 minutes were taken back before:
 # one long stage per call, and chain the next call at once while the machine is warm (it is let go
 # after 30 s idle).
 #
@@ -117,8 +115,8 @@ print('PALLAS_OK')"
       # The whole study (reproduce.py, both η by default) across calls: carry runs/study from the last
       # call's study.tar.gz (unpacked into runs/); finished planners and evaluations are skipped.
       # Checkpoints are left out of the archive (~60 MB each), so a planner cut off at the limit
-      # starts again in the next call: give each call only the tasks that fit. Measured (H200,
-      # thirteenth session): Square, Mixed, Rect 321-384 s per call with both η; Lifted ~280 s per η,
+      # starts again in the next call: give each call only the tasks that fit. Measured (H200):
+      # Square, Mixed, Rect 321-384 s per call with both η; Lifted ~280 s per η,
       # so split it: ETAS="-4" first (the first η evaluates the MPC baseline too), then ETAS="-4 -1".
       IFS=: read -r _ tasks limit <<<"$spec"
       run_stage "$spec" "${limit:-540}" python3 experiments/reproduce.py --tasks ${tasks//,/ } --preset gpu-fast \

@@ -1,4 +1,4 @@
-"""Latency of the whole MPC-HGG step (issue 7) next to the paper's "< 3 ms per timestep".
+"""Latency of the whole MPC-HGG step next to the paper's "< 3 ms per timestep".
 
 One step = planner forward + obstacle prediction + MPC solve + Algorithm-2 fallback + conversion to
 the env's position action (``mpchgg_jax.policies.make_policy('mpc_hgg', ...).step``, the evaluation's

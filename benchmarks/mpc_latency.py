@@ -1,4 +1,4 @@
-"""MPC latency (issue 4): one solve at batch 1 next to CasADi + IPOPT, the whole Algorithm 2 actor
+"""MPC latency: one solve at batch 1 next to CasADi + IPOPT, the whole Algorithm 2 actor
 step at batch 1, solve throughput against batch size, and forward vs forward + backward.
 
 Compile time is reported apart; every call is host-synchronised (``block_until_ready``). IPOPT is
@@ -32,7 +32,7 @@ from mpchgg_jax.mpc.scenarios import random_scenarios
 from mpchgg_jax.runtime import pin_to_cpu_core
 
 PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
-TARGET_STEP_MS = 0.3  # issue 4: actor step at batch 1 on the CPU
+TARGET_STEP_MS = 0.3  # target: actor step at batch 1 on the CPU
 
 
 def _stats(timed) -> dict:

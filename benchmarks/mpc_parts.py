@@ -1,4 +1,4 @@
-"""Where a batched MPC solve spends its time (issue 4: the GPU's 4096-batch solve missed 2 ms).
+"""Where a batched MPC solve spends its time (the GPU's 4096-batch solve against a 2 ms target).
 
 Times, at each batch size, the whole solve and the pieces one projected Gauss–Newton step is made
 of, each jitted and vmapped alone on the same random problems: the closed-form gradient and
@@ -54,7 +54,7 @@ def main():
                     help="comma-separated MPCConfig.linear_solver values to time, e.g. library,pallas")
     ap.add_argument("--iterations", default="",
                     help="also time the whole solve at these OUTERxINNER counts, comma-separated, e.g. 3x4 "
-                         "(the smallest count that meets issue 4's quality criterion); OUTERxINNERxL also sets "
+                         "(the smallest count that has cost gap p95 ≤ 10 %% and exact violation ≤ 1e-3 on ≥ 99 %% against IPOPT); OUTERxINNERxL also sets "
                          "the line search's L step lengths (3x4x5)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()

@@ -1,4 +1,4 @@
-"""Do the MPC's own Cholesky routes give the library route's plans on this machine? (issue 4)
+"""Do the MPC's own Cholesky routes give the library route's plans on this machine?
 
 ``auto`` picks the linear-solver library's Cholesky. ``unrolled`` and ``pallas`` are faster on a GPU
 at large batches (`mpc_parts.py`). Before ``auto`` may pick one of them there, its whole solves

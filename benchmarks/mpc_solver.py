@@ -1,4 +1,4 @@
-"""MPC solver benchmark (issue 4): latency at batch 1, throughput at large batch, quality vs IPOPT.
+"""MPC solver benchmark: latency at batch 1, throughput at large batch, quality vs IPOPT.
 
 For each obstacle layout: random problems (mpchgg_jax.mpc.scenarios), the JAX solve at batch 1
 (median and p99 of host-synchronised calls, compile time apart) and at ``--batch`` (solves/s),

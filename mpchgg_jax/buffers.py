@@ -3,7 +3,7 @@
 Slot ``t`` of ``obs`` / ``achieved`` is the state before action ``t``; slot ``T`` is the true
 terminal observation of the episode (nothing is auto-reset inside an episode, so it is kept).
 ``collision[t]`` is the env's collision flag of step t (after action t), which every relabelled
-reward keeps (SPEC §3). Episodes are written B at a time; capacity is a multiple of B, so a write
+reward keeps (docs/design.md §3). Episodes are written B at a time; capacity is a multiple of B, so a write
 never wraps inside a block.
 """
 

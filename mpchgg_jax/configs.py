@@ -1,4 +1,4 @@
-"""Learner and training configurations (SPEC §4): frozen, keyword-only, validated dataclasses.
+"""Learner and training configurations (docs/design.md §4): frozen, keyword-only, validated dataclasses.
 
 Every field carries a docstring with its unit; ``tyro`` turns them into ``--help``. Configs are
 never mutated; derived values are properties or are computed by :func:`mpchgg_jax.training.make_train`
@@ -24,7 +24,7 @@ def _finite(name: str, value: float) -> None:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class DDPGConfig:
-    """DDPG with the paper's multi-objective sparse reward (SPEC §3–4)."""
+    """DDPG with the paper's multi-objective sparse reward (docs/design.md §3–4)."""
 
     hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden layer widths of actor and critic (ReLU)."""
@@ -41,7 +41,7 @@ class DDPGConfig:
     action_l2: float = 1.0
     """Weight of the actor's action penalty mean(a²) (actions in units of the max action)."""
     eta: float = -4.0
-    """Collision reward η <= −1 (SPEC §3); η = −1 reproduces the original's effective reward."""
+    """Collision reward η <= −1 (docs/design.md §3); η = −1 reproduces the original's effective reward."""
     clip_obs: float = 200.0
     """Raw observations and goals are clipped to ± this before normalising."""
     norm_clip: float = 5.0
@@ -181,7 +181,7 @@ class TrainConfig:
     time, less loop overhead (1.0–1.5× on the shared 2-core CPU at 5: measure before relying on it)."""
     obs_noise_std: float = 0.0
     """Sim-to-real measure: std of Gaussian noise on the observed object position during training
-    (SPEC §2 layout: entries 3:6 and, consistently, 6:9), m. 0 disables it."""
+    (the observation layout of docs/design.md §2: entries 3:6 and, consistently, 6:9), m. 0 disables it."""
     log: Annotated[LogConfig, tyro.conf.arg(name="")] = LogConfig()
     """Logging settings (flags without a prefix: --wandb, --wandb-project)."""
 

@@ -1,4 +1,4 @@
-"""Evaluation sweeps: MPC and actor settings over one fixed trained planner (issue 8, item 2).
+"""Evaluation sweeps: MPC and actor settings over one fixed trained planner.
 
 MPC weights, keep-out radius and margins, iteration counts and the horizon act only at
 evaluation, so they are swept over a fixed planner instead of retraining. A sweep is a list of

@@ -1,4 +1,4 @@
-"""The three evaluated methods behind one interface (SPEC §7, paper §V, Algorithm 2).
+"""The three evaluated methods behind one interface (docs/design.md §7, paper §V, Algorithm 2).
 
 * ``hgg`` — the trained planner acts directly (delta actions) at its training rate (25 Hz);
 * ``mpc`` — the MPC actor tracks the final goal (position actions) at 100 Hz;
@@ -38,7 +38,7 @@ from mpchgg_jax.mpc import prediction
 from mpchgg_jax.mpc.actor import NO_PLAN_RULES, servo_inertia, subgoal_from_action
 
 METHODS = ("hgg", "mpc", "mpc_hgg")
-"""The evaluated methods (SPEC §7)."""
+"""The evaluated methods (docs/design.md §7)."""
 PREDICTORS = ("true", "constant_velocity")
 """Obstacle predictors of the MPC: the simulator's true future motion (paper) or constant velocity."""
 HGG_RATE_HZ = 25.0
@@ -48,7 +48,7 @@ MPC_RATE_HZ = 100.0
 ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed", "fallback_check": True, "restarts": ("escape", "brake")}
 """Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
 (whose defaults are Algorithm 2 and the original code). Four departures from the paper, chosen by
-ablation (benchmarks/RESULTS.md):
+ablation (docs/benchmarks.md §7, docs/design.md §8):
 
 * ``no_plan='soft'`` (MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
   step left, play this step's slack-minimising plan instead of stopping ('decelerate'): a stopped
@@ -84,7 +84,7 @@ ablation (benchmarks/RESULTS.md):
   1.05× the time without restarts on Square and 3.7× on Lifted (53 % infeasible steps), where
   solving them on every lane took 2.2× and 4.2×."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
-"""MPC problem settings of :func:`default_actor_config` where they differ from the task's SPEC §6 values.
+"""MPC problem settings of :func:`default_actor_config` where they differ from the task's docs/design.md §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
 MPC sees 0.16 s ahead instead of 0.08 s (an obstacle at 0.9 m/s covers 7 cm in 0.08 s, less than the
 11 cm keep-out radius), and the original plan → target rule p_1 + 0.035·v_1 then leads the servoed
@@ -93,7 +93,7 @@ Iterations stay at :func:`mpchgg_jax.mpc.solve`'s 4 outer × 4 inner. Fewer are 
 good, because the actor warm-starts every solve from its shifted last plan: 2 × 4 takes the batch-1
 actor step from 0.42 to 0.30 ms on the CPU with MPC-HGG unchanged on Square (1.000 vs 0.996) and
 Mixed, but 0.983 against 0.990 on Rect and, with the closed-finger actor, 0.983 against 0.995 on
-Lifted (200 × 3 episodes each; benchmarks/RESULTS.md); pass
+Lifted (200 × 3 episodes each); pass
 ``outer_iterations=2`` (``mpchgg evaluate --outer-iterations 2``) for the faster actor."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
@@ -167,7 +167,7 @@ class Policy(NamedTuple):
 
 def default_actor_config(spec: TaskSpec, control_dt: float = 1.0 / MPC_RATE_HZ, *,
                          actor_overrides: dict | None = None, **mpc_overrides) -> mpc.ActorConfig:
-    """The actor of a task at ``control_dt``: MPC defaults from the task spec (SPEC §6) with
+    """The actor of a task at ``control_dt``: MPC defaults from the task spec (docs/design.md §6) with
     ``mpc_overrides`` (MPCConfig fields), the actor rules of :data:`ACTOR_DEFAULTS` with
     ``actor_overrides`` (ActorConfig fields), and the servo inertia of the task's gripper load."""
     kw = dict(ACTOR_DEFAULTS, servo_inertia=servo_inertia(spec.held))

@@ -4,7 +4,7 @@ XLA:CPU's concurrency-optimised scheduler hangs some of our programs on a 2-core
 evaluation of the MPC methods with MJX physics at 600 episodes per call waited forever with every
 XLA thread idle (7 of 7 tries; 400 episodes, or the process on one core, ran through). With
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (5 of 5;
-``benchmarks/RESULTS.md``, eleventh session).
+``docs/limitations.md``).
 Call :func:`configure` once, first thing (before JAX starts a backend: XLA reads its flags once,
 then): it applies :func:`xla_cpu_workaround`, which adds that flag to ``XLA_FLAGS`` unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, the installed
 jaxlib does not have the flag (XLA aborts on an unknown one), or an accelerator plugin is
@@ -17,7 +17,7 @@ At batch 1 the MPC solve is a few hundred tiny XLA kernels, and XLA:CPU runs the
 thread while the calling thread waits. On a small or shared machine the two threads land on
 different cores, and the wake-ups between them cost more than the arithmetic: on the project's 2-core
 box the solve's median was 0.71 ms unpinned and 0.22 ms with the process on one core
-(``benchmarks/RESULTS.md``, "Batch-1 latency and the CPU core"). A control loop that needs the
+(``docs/benchmarks.md``, "MPC latency"). A control loop that needs the
 latency should pin its process, as real-time code does anyway.
 """
 

@@ -227,7 +227,7 @@ def test_held_cube_stays_within_1cm_over_50_full_speed_steps(name):
 
 def test_lifted_bar_can_be_crossed_without_touching_it():
     """The held cube clears the bar at the Lifted workspace's top (the reason for the departure from
-    SPEC's z ≤ 0.49: there the cube's bottom rests on the bar's top and every crossing touches)."""
+    the original's z ≤ 0.49: there the cube's bottom rests on the bar's top and every crossing touches)."""
     spec = get_task("DynamicLiftedObstacles")
     hits, y = bar_crossing_contacts(spec)
     assert y < 0.55 and hits == 0, (hits, y)

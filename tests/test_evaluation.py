@@ -1,4 +1,4 @@
-"""Evaluation protocol on constructed episodes (SPEC §7)."""
+"""Evaluation protocol on constructed episodes (docs/design.md §7)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""HER 'future' relabelling: SPEC §3 rewards (collision kept), future indices, a reference loop."""
+"""HER 'future' relabelling: docs/design.md §3 rewards (collision kept), future indices, a reference loop."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""HGG pool, eq.-8 cost and goal selection (SPEC §5) against slow NumPy references."""
+"""HGG pool, eq.-8 cost and goal selection (docs/design.md §5) against slow NumPy references."""
 
 from functools import partial
 

@@ -1,4 +1,4 @@
-"""The on-device matching against scipy.optimize.linear_sum_assignment (SPEC §5)."""
+"""The on-device matching against scipy.optimize.linear_sum_assignment (docs/design.md §5)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""MPC solver (issue 4): config validation, closed form, IPOPT reference, warm start, gradients, bad input."""
+"""MPC solver: config validation, closed form, IPOPT reference, warm start, gradients, bad input."""
 
 from __future__ import annotations
 

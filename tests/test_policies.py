@@ -1,4 +1,4 @@
-"""HGG / MPC / MPC-HGG policies (paper Algorithm 2, SPEC §7) on the point env with a tiny trained planner."""
+"""HGG / MPC / MPC-HGG policies (paper Algorithm 2, docs/design.md §7) on the point env with a tiny trained planner."""
 
 import json
 import shutil

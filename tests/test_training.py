@@ -255,7 +255,7 @@ def test_point_env_learns_in_thirty_cycles():
     assert after >= before + 0.45
 
 
-# The point env: the env API of mpchgg_jax.envs.env, SPEC §3 reward, collisions ------------------------------------
+# The point env: the env API of mpchgg_jax.envs.env, docs/design.md §3 reward, collisions ------------------------------------
 
 POINT_OBSTACLES = make_point_env("DynamicSquareObstacles", episode_steps=10)
 

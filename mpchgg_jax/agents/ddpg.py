@@ -1,4 +1,4 @@
-"""DDPG for goal-conditioned policies (paper §III; SPEC §3–4) as pure functions.
+"""DDPG for goal-conditioned policies (paper §III; docs/design.md §3–4) as pure functions.
 
 ``make_ddpg(cfg, obs_size, goal_size, action_size)`` returns a :class:`DDPG` NamedTuple of pure
 functions: ``init(key) -> DDPGState``, ``update(state, batch) -> (state, metrics)``,
@@ -40,7 +40,7 @@ class Transition:
     obs: jax.Array  # (N, obs) f32
     goal: jax.Array  # (N, 3) f32
     action: jax.Array  # (N, A) f32 in [-1, 1]
-    reward: jax.Array  # (N,) f32 (SPEC §3)
+    reward: jax.Array  # (N,) f32 (docs/design.md §3)
     next_obs: jax.Array  # (N, obs) f32
 
 

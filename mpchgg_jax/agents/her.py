@@ -1,4 +1,4 @@
-"""Hindsight experience replay, 'future' strategy, with the multi-objective reward (SPEC §3).
+"""Hindsight experience replay, 'future' strategy, with the multi-objective reward (docs/design.md §3).
 
 For each of N samples: an episode e ~ U{0..size−1}, a step t ~ U{0..T−1}; with probability
 ``her_ratio`` the goal is replaced by the achieved goal of a later step of the same episode,

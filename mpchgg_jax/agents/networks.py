@@ -1,4 +1,4 @@
-"""Actor and critic MLPs (SPEC §4): 3×256 ReLU, tanh actor; inputs already normalised."""
+"""Actor and critic MLPs (docs/design.md §4): 3×256 ReLU, tanh actor; inputs already normalised."""
 
 from __future__ import annotations
 

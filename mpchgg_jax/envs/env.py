@@ -1,13 +1,13 @@
 """The environment API (playground-style): ``reset(key, goal=None) -> State``, ``step(state, action)``.
 
-Unbatched; vmap outside. One env, two action modes (SPEC §2):
+Unbatched; vmap outside. One env, two action modes (docs/design.md §2):
 - ``delta`` (the RL planner): a ∈ [−1, 1]⁴, commanded target += action_scale · a[:3], clipped to the
   workspace and to ``max_lead`` of the hand; a[3] the finger command.
 - ``position`` (the MPC actor): a[:3] is the commanded target in metres; a[3] the finger command.
 Finger command: target opening = closed + (open − closed) · clip(a[3], 0, 1), so a[3] ≤ 0 squeezes
 (like Fetch's clamped finger control); ignored where the gripper is blocked. Planar tasks ignore z.
 
-Observation (SPEC §2; velocities in m/s, so the same physical state gives the same numbers at any
+Observation (docs/design.md §2; velocities in m/s, so the same physical state gives the same numbers at any
 control rate): grip pos (3), object pos (3), object − grip (3), finger openings (2), object rotation
 (3, xyz Euler), object linear velocity relative to the grip (3), object angular velocity (3), grip
 velocity (3), finger velocities (2), then per obstacle centre (3), half-size (3), velocity (3).
@@ -243,7 +243,7 @@ class Env:
                              time=t, target=target, info=self._info(obs, collided, nonfinite, bad))
 
     def compute_reward(self, achieved, goal, collided):
-        """SPEC §3 reward with this env's η and threshold (vmappable)."""
+        """docs/design.md §3 reward with this env's η and threshold (vmappable)."""
         return compute_reward(achieved, goal, collided, self.eta, self.spec.distance_threshold)
 
 

@@ -1,4 +1,4 @@
-"""Kinematic obstacle motion: a triangle wave along x (SPEC §2).
+"""Kinematic obstacle motion: a triangle wave along x (docs/design.md §2).
 
 The original wrote ``x(t) = c + (2a/π)·asin(sin(2πφ + 2πt/p))`` with ``p = 4a/|v|``. Here the same
 path is written with a modulo of the travelled distance, ``s = 4aφ + |v|·t``:

@@ -7,7 +7,7 @@ collides when the cube's box overlaps an obstacle's box (no contact forces: the 
 no physics, so the learner, HER and HGG can be tested in seconds on a CPU; it is not a stand-in
 for the MJX env's dynamics.
 
-Observation layout is SPEC §2's (25 + 9·O entries), with the entries a point does not have (the
+Observation layout is docs/design.md §2's (25 + 9·O entries), with the entries a point does not have (the
 fingers, rotation, object-relative terms) left at zero.
 """
 
@@ -41,7 +41,7 @@ class StepInfo:
 @struct.dataclass
 class PointState:
     obs: GoalObs
-    reward: jax.Array  # () f32 (SPEC §3)
+    reward: jax.Array  # () f32 (docs/design.md §3)
     done: jax.Array  # () bool: never terminates early
     truncated: jax.Array  # () bool: step == episode_steps
     step: jax.Array  # () i32

@@ -1,4 +1,4 @@
-"""The multi-objective sparse reward of the paper, applied for real (SPEC §3)."""
+"""The multi-objective sparse reward of the paper, applied for real (docs/design.md §3)."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ Physics choices (why):
   creep of the friction grasp to about 5 mm over 50 full-speed steps (tested). A welded cube has
   no pad–cube contacts at all (the fingers rest on its faces): the weld alone holds it, and the
   solver no longer iterates on two stiff sticking contacts (with the cap below, Square's MJX env
-  ran 4× faster on the CPU: benchmarks/RESULTS.md). impratio > 1 made
+  ran 4× faster on the CPU: docs/benchmarks.md §4). impratio > 1 made
   the pad contacts unstable at 2 ms; a light finger (no armature) let the pads tunnel.
 - Obstacles are mocap bodies, their poses written every substep. Contacts see them as moving
   walls without a velocity, which is what a kinematic obstacle is to the cube.

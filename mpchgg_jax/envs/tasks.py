@@ -1,8 +1,8 @@
-"""Task specifications as data (SPEC §2).
+"""Task specifications as data (docs/design.md §2).
 
 A task is a frozen :class:`TaskSpec`: the scene geometry, the obstacles and their motion ranges,
 the object's start (held between the fingers or on the table), goal and start regions, the control
-rate and the MPC defaults (SPEC §6). Everything else (the MJCF scene, observations, the MPC
+rate and the MPC defaults (docs/design.md §6). Everything else (the MJCF scene, observations, the MPC
 problem) is derived from it. Coordinates in metres, world frame of the original code.
 """
 
@@ -36,7 +36,7 @@ def _vec3(name: str, value) -> Vec3:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ObstacleSpec:
-    """One kinematic box obstacle moving along x as a triangle wave (SPEC §2)."""
+    """One kinematic box obstacle moving along x as a triangle wave (docs/design.md §2)."""
 
     name: str
     """Geom/body name in the scene."""
@@ -139,7 +139,7 @@ class TaskSpec:
     contacts``). C MuJoCo ignores it. The collision flag never depends on it: it reads every
     candidate contact wherever the cap could drop all of a collision's (``envs/physics.py``;
     measured: ``benchmarks/contact_cap.py``)."""
-    # MPC defaults (SPEC §6).
+    # MPC defaults (docs/design.md §6).
     mpc_w_pos: float = 10.0
     """MPC weight on ‖p − sub-goal‖²."""
     mpc_w_slack: float = 100.0
@@ -246,7 +246,7 @@ class TaskSpec:
         return dataclasses.replace(self, **overrides)
 
 
-# The five tasks of SPEC §2 ------------------------------------------------------------------
+# The five tasks (docs/design.md §2) ------------------------------------------------------------------
 _CUBE_HALF = (0.03, 0.03, 0.03)
 _RECT_HALF = (0.12, 0.03, 0.03)
 _PLANAR_RECT_MARGIN = (0.03, 0.048, 0.0)
@@ -288,9 +288,9 @@ def _rect() -> TaskSpec:
     )
 
 
-# Departure from SPEC §2/§6 (gripper z ≤ 0.49, bar z margin 0.02): the held cube's centre is at the
+# Departure from the original code (gripper z ≤ 0.49, bar z margin 0.02): the held cube's centre is at the
 # grip point and its bottom 2.5 cm below, so at z = 0.49 it rests exactly on the bar's top (0.465):
-# measured in C MuJoCo with the moving obstacles removed, a crossing at the SPEC's limit has a
+# measured in C MuJoCo with the moving obstacles removed, a crossing at the original's limit has a
 # penetrating contact with the bar for 6 control steps and one with the limit at 0.495–0.51 none
 # (benchmarks/diagnose.py crossing; tested). The MPC plans the grip point, so its z
 # margin of the bar must cover the cube's half-size and its slip in the friction grasp: at the
@@ -344,7 +344,7 @@ for _n in ("DynamicSquareObstacles", "DynamicMixedObstacles", "DynamicRectObstac
     _ALL[_p.name] = _p
 
 TASKS: tuple[str, ...] = tuple(_ALL)
-"""Every registered task name (the five of SPEC §2 and the '-pushed' variants)."""
+"""Every registered task name (the five of docs/design.md §2 and the '-pushed' variants)."""
 PAPER_TASKS: tuple[str, ...] = ("DynamicSquareObstacles", "DynamicMixedObstacles",
                                 "DynamicRectObstacles", "DynamicLiftedObstacles")
 

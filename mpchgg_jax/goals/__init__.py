@@ -1,4 +1,4 @@
-"""HGG (SPEC §5): achieved-trajectory pool, eq.-8 cost, min-cost matching, goal selection."""
+"""HGG (docs/design.md §5): achieved-trajectory pool, eq.-8 cost, min-cost matching, goal selection."""
 
 from mpchgg_jax.goals.hgg import (INVALID_COST, HGGConfig, Selection, Targets, ValueFn, cost_matrix,
                                   pool_values, select_goals, selection_metrics)

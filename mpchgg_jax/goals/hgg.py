@@ -1,6 +1,6 @@
 """Hindsight goal generation: the cost of paper eq. 8 and the selection of intermediate goals.
 
-Notation (SPEC §5): K targets (ŝ0_i, ĝ_i) drawn from the task distribution, P pool trajectories
+Notation (docs/design.md §5): K targets (ŝ0_i, ĝ_i) drawn from the task distribution, P pool trajectories
 τ_j = (s0_j, m(s_0^j) .. m(s_T^j)). The cost of giving target i trajectory j is
 
     w_ij = c·‖m(ŝ0_i) − m(s0_j)‖ + min_t ( ‖ĝ_i − m(s_t^j)‖ − V(s0_j ‖ m(s_t^j)) / L' ),
@@ -57,7 +57,7 @@ _DEFAULT_DISCOUNT = DDPGConfig.gamma  # the learner's default discount
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class HGGConfig:
-    """Hindsight goal generation (SPEC §5, paper eqs. 8–9). Original values by default."""
+    """Hindsight goal generation (docs/design.md §5, paper eqs. 8–9). Original values by default."""
 
     max_dist: float | None = None
     """Largest start-to-goal distance of the task, m; scales L'. None: take the task's

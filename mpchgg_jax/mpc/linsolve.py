@@ -3,8 +3,7 @@
 The solver's Newton systems are tiny (n = 16 planar, 24 in 3-D) and batched. The library route —
 ``lax.linalg.cholesky`` then two triangular solves — is one solver-library call each: cheap on the
 CPU (LAPACK), but on the GPU the batched Cholesky call alone costs ~0.2 ms whatever the batch up to
-4,096, and the solve makes 16 of them (``benchmarks/RESULTS.md``, "Where the GPU's batched MPC solve
-spends its time").
+4,096, and the solve makes 16 of them (measured on an H100).
 
 ``spd_solve(..., method="pallas")`` does the whole solve in one Pallas kernel instead: the matrices
 are laid out entry-major (``(n·n, m)``, one column per system), each lane of a block of 128 systems
@@ -36,7 +35,7 @@ METHODS = ("auto", "library", "pallas", "unrolled")
 def resolve_method(method: Method) -> Literal["library", "pallas", "unrolled"]:
     """'auto' → 'library' for now, on every backend. On an H200 the kernel gave LAPACK's solutions
     (3.6e-7 relative, n = 16), but compiling it took more than a minute: the n = 24 check and a
-    whole solve did not finish in 50–60 s (``benchmarks/RESULTS.md``). So the
+    whole solve did not finish in 50–60 s. So the
     kernel is opt-in ('pallas', now in column loops, not yet timed on a GPU) until its compile time
     and speed are measured, as is 'unrolled' (the Cholesky written out as plain elementwise array
     code, for XLA to fuse). The environment variable ``MPCHGG_JAX_LINEAR_SOLVER`` ('library',
