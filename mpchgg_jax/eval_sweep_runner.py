@@ -12,11 +12,14 @@ import platform
 import time
 import traceback
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from mpchgg_jax import eval_sweep as es
 from mpchgg_jax._checks import ensure_output_folder
 from mpchgg_jax.checkpoint import write_atomic
+from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 def _silent(line: str) -> None:
@@ -29,14 +32,15 @@ class EvalSweepConfig:
 
     grid: tuple[str, ...]
     """Grid entries KEY=V1,V2,... (the Cartesian product is swept)."""
-    task: str = "DynamicSquareObstacles"
+    task: EvalTaskName = "DynamicSquareObstacles"
     """A registered task, or 'Point:<task>' (the pure-JAX point env: smoke runs, not results)."""
     checkpoint: str | None = None
     """The planner: a policy export or a run folder holding best_policy/ ('{task}' is filled in)."""
     random_planner: bool = False
     """Use a randomly initialised planner instead of a checkpoint (smoke tests)."""
-    episodes: int = 32
-    """Episodes per setting and run (one vmapped batch; every setting sees the same ones)."""
+    episodes: Annotated[int, tyro.conf.arg(aliases=("--eval-episodes",))] = 32
+    """Episodes per setting and run (one vmapped batch; every setting sees the same ones);
+    --eval-episodes is the same flag."""
     runs: int = 1
     """Runs per setting; run r resets from fold_in(key(seed), r); mean ± std over runs."""
     seed: int = 0

@@ -95,6 +95,11 @@ actor step from 0.42 to 0.30 ms on the CPU with MPC-HGG unchanged on Square (1.0
 Mixed, but 0.983 against 0.990 on Rect and, with the closed-finger actor, 0.983 against 0.995 on
 Lifted (200 × 3 episodes each); pass
 ``outer_iterations=2`` (``mpchgg evaluate --outer-iterations 2``) for the faster actor."""
+PAPER_ACTOR: dict = {"no_plan": "decelerate", "finger": "planner", "fallback_check": False, "restarts": ()}
+"""Actor rules that undo :data:`ACTOR_DEFAULTS`: with :data:`PAPER_MPC`, Algorithm 2 as written
+(``mpchgg evaluate --actor paper``)."""
+PAPER_MPC: dict = {"dt": 0.01}
+"""The paper's stage length Ts = 0.01 s, undoing :data:`MPC_DEFAULTS`."""
 
 Planner = Callable[[jax.Array, jax.Array], jax.Array]
 """π(observation (obs,), goal (3,)) -> action (4,) in [−1, 1]."""

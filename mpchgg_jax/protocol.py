@@ -16,7 +16,11 @@ import math
 import platform
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
+
+from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 class EvaluationError(ValueError):
@@ -30,14 +34,14 @@ class EvalConfig:
 
     methods: tuple[Literal["hgg", "mpc", "mpc_hgg"], ...] = ("hgg", "mpc", "mpc_hgg")
     """Methods: hgg (the planner acts directly), mpc (MPC toward the final goal), mpc_hgg."""
-    tasks: tuple[str, ...] = ("all",)
+    tasks: tuple[EvalTaskName, ...] = ("all",)
     """Tasks: registered names, 'all' (the four paper tasks), or 'Point:<task>' (the point env, for smoke runs)."""
     tolerances: tuple[int, ...] = (0, 1, 2)
     """Collision-event tolerances N (the original code used 0 2 4)."""
     predictor: tuple[Literal["true", "constant_velocity"], ...] = ("true", "constant_velocity")
     """Obstacle predictors of the MPC methods (true motion is the paper's table)."""
-    episodes: int = 200
-    """Episodes per run (one vmapped batch)."""
+    episodes: Annotated[int, tyro.conf.arg(aliases=("--eval-episodes",))] = 200
+    """Episodes per run (one vmapped batch); --eval-episodes is the same flag."""
     runs: int = 3
     """Runs (seeds) per method and task; mean ± std over runs."""
     seed: int = 0
@@ -46,6 +50,12 @@ class EvalConfig:
     """Planner: a policy export folder, or a run folder with best_policy/; '{task}' is filled in."""
     variant: str = ""
     """Label of the planner in the table (e.g. 'eta=-4')."""
+    actor: Literal["default", "paper"] = "default"
+    """The MPC actor's rules: 'default' (this library's, mpchgg_jax.policies.ACTOR_DEFAULTS: the soft
+    no-plan rule, closed fingers, a checked fallback, restarts, Ts = 0.02 s) or 'paper' (Algorithm
+    2 as written, mpchgg_jax.policies.PAPER_ACTOR: decelerate, the planner's finger, an unchecked
+    fallback, no restarts, Ts = 0.01 s). The flags below override either; under 'paper' the
+    fallback is never checked."""
     no_plan: Literal["decelerate", "soft"] | None = None
     """Infeasible solve and no feasible plan step left: 'decelerate' (Algorithm 2) or 'soft' (play
     this step's slack-minimising plan). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
@@ -55,13 +65,13 @@ class EvalConfig:
     command: Literal["paper", "servo"] | None = None
     """Plan → position target: 'paper' (p_1 + 0.035·v_1, the original's mocap rule) or 'servo' (the
     inverse of the gripper's position servo). Default: mpchgg_jax.policies.ACTOR_DEFAULTS."""
-    fallback: bool | None = None
-    """Infeasible solve: replay the last feasible plan while it lasts (True, Algorithm 2; the default)
-    or go to the no-plan rule at once (False)."""
-    fallback_check: bool | None = None
+    fallback: bool = True
+    """Infeasible solve: replay the last feasible plan while it lasts (Algorithm 2; the default);
+    --no-fallback goes to the no-plan rule at once."""
+    fallback_check: bool = True
     """Infeasible solve: check the stored plan against this step's prediction before replaying it,
-    and use the no-plan rule if it enters a keep-out. Default: mpchgg_jax.policies.ACTOR_DEFAULTS
-    (True; False is Algorithm 2)."""
+    and use the no-plan rule if it enters a keep-out (a departure from Algorithm 2, on by default);
+    --no-fallback-check replays it unchecked, as Algorithm 2 does."""
     restarts: tuple[Literal["zero", "escape", "brake", "none"], ...] | None = None
     """Infeasible warm-started solve: solve again from these first guesses and keep the best plan
     (mpchgg_jax.mpc.actor); 'none' turns restarts off (Algorithm 2). Default:
@@ -137,14 +147,24 @@ def nonfinite_warning(mean: dict) -> str:
 
 
 def actor_overrides(args: EvalConfig) -> tuple[dict, dict]:
-    """(ActorConfig overrides, MPCConfig overrides) given on the command line."""
-    actor = {k: getattr(args, k) for k in ("no_plan", "finger", "command", "fallback", "fallback_check", "restarts", "lead", "reach")
-             if getattr(args, k) is not None}
+    """(ActorConfig overrides, MPCConfig overrides) of ``args``: ``args.actor``'s rules, then every
+    setting given."""
+    paper = args.actor == "paper"
+    if paper:
+        from mpchgg_jax.policies import PAPER_ACTOR, PAPER_MPC  # noqa: PLC0415
+    actor = dict(PAPER_ACTOR) if paper else {}
+    actor |= {k: getattr(args, k) for k in ("no_plan", "finger", "command", "restarts", "lead", "reach")
+              if getattr(args, k) is not None}
+    if not args.fallback:
+        actor["fallback"] = False
+    if not args.fallback_check:
+        actor["fallback_check"] = False
     if "restarts" in actor:
         actor["restarts"] = tuple(r for r in actor["restarts"] if r != "none")
     names = {"horizon": "horizon", "stage_dt": "dt", "cube_radius": "cube_radius", "w_slack": "w_slack",
              "outer_iterations": "outer_iterations", "inner_iterations": "inner_iterations"}
-    mpc = {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}
+    mpc = dict(PAPER_MPC) if paper else {}
+    mpc |= {v: getattr(args, k) for k, v in names.items() if getattr(args, k) is not None}
     return actor, mpc
 
 

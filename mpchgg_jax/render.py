@@ -21,6 +21,7 @@ from mpchgg_jax._checks import ensure_output_folder
 from mpchgg_jax.envs.scripted import scripted_policy
 from mpchgg_jax.plotting import plot_episode
 from mpchgg_jax.rollout import episode_stats, rollout
+from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 class RenderError(ValueError):
@@ -36,7 +37,7 @@ def _silent(line: str) -> None:
 class RenderConfig:
     """One episode to render: the task, the acting policy, the outputs."""
 
-    task: str = "DynamicSquareObstacles"
+    task: EvalTaskName = "DynamicSquareObstacles"
     """Task name (see mpchgg_jax.TASKS)."""
     policy: Literal["scripted", "random", "hgg", "mpc", "mpc_hgg"] = "scripted"
     """Which policy acts: the scripted controller, uniform random actions, or an evaluated method

@@ -18,6 +18,7 @@ import tyro
 
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.goals import HGGConfig
+from mpchgg_jax.envs.tasks import TaskName
 
 
 class RunError(ValueError):
@@ -29,7 +30,7 @@ class RunError(ValueError):
 class RunConfig:
     """Train DDPG + HER on one task; every learner setting below can be overridden."""
 
-    task: str = "Push"
+    task: TaskName = "Push"
     """Task: 'Point' (the pure-JAX point env, seconds on a CPU) or a registered MJX task
     (mpchgg_jax.TASKS). A registered name with the prefix 'Point:' runs the point env with that
     task's obstacles."""

@@ -48,6 +48,7 @@ from mpchgg_jax.protocol import (
     precompile,
 )
 from mpchgg_jax.runs import PRESETS, RunConfig, check_task, train_run
+from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 class StudyError(ValueError):
@@ -63,7 +64,7 @@ def _silent(line: str) -> None:
 class StudyConfig:
     """The study's settings; the training schedule comes from a training preset (``runs.PRESETS``)."""
 
-    tasks: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--task",))] = ("all",)
+    tasks: Annotated[tuple[EvalTaskName, ...], tyro.conf.arg(aliases=("--task",))] = ("all",)
     """Tasks ('all' = the four paper tasks; 'Point:<task>' for CPU smoke runs); --task is the same flag."""
     etas: tuple[float, ...] = (-4.0, -1.0)
     """Collision rewards η of the planners (−1 reproduces the original's effective reward)."""
@@ -79,8 +80,8 @@ class StudyConfig:
     """Training seed; evaluation seed of run 0."""
     methods: tuple[Literal["hgg", "mpc", "mpc_hgg"], ...] = ("hgg", "mpc", "mpc_hgg")
     """Methods evaluated."""
-    episodes: int = 200
-    """Evaluation episodes per run."""
+    episodes: Annotated[int, tyro.conf.arg(aliases=("--eval-episodes",))] = 200
+    """Evaluation episodes per run; --eval-episodes is the same flag."""
     runs: int = 3
     """Evaluation runs per method."""
     tolerances: tuple[int, ...] = (0, 1, 2)
@@ -109,10 +110,10 @@ def _eta_tag(eta: float) -> str:
 
 
 # Training cycles per task on the gpu-fast schedule (256 envs × 50 steps per cycle, UTD 256), from
-# the tenth session's runs (benchmarks/RESULTS.md). On an H100 each task trained and evaluated in
-# 126–258 s; Rect ran there with 14 cycles, and its 18 come from the CPU, where MPC-HGG went 0.987
-# -> 0.992 from 14 to 18 (within noise, for ~25 s more on the GPU). Lifted's planner needs about
-# 28 cycles (358k steps; MPC-HGG 0.64 at 22 on the CPU). --train-args="--num-cycles N" overrides.
+# the H100 runs of that schedule (docs/benchmarks.md, "The same schedule on an H100"): each task
+# trained and evaluated in 126–258 s. Rect's 18 cycles come from the CPU, where MPC-HGG went 0.987 ->
+# 0.992 from 14 to 18 (within noise, for ~25 s more on the GPU); Lifted's planner needs about 28
+# cycles (358k steps; MPC-HGG 0.64 at 22 on the CPU). --train-args="--num-cycles N" overrides.
 GPU_FAST_CYCLES = {"DynamicSquareObstacles": 12, "DynamicMixedObstacles": 20, "DynamicRectObstacles": 18,
                    "DynamicLiftedObstacles": 30}
 

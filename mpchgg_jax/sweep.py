@@ -138,6 +138,11 @@ def parse_value(key: str, value: Any):
     return _convert(key, _field_type(key), value)
 
 
+def _key(text: str) -> str:
+    """A sweep key as the configs name it: ``ddpg.actor-lr`` (the flag's spelling) is ``ddpg.actor_lr``."""
+    return text.strip().replace("-", "_")
+
+
 def parse_grid(specs: list[str], parse: Callable[[str, Any], Any] | None = None) -> dict[str, list]:
     """``["ddpg.gamma=0.95,0.98", "ddpg.hidden=64x64,128x128"]`` -> ``{key: [values]}`` (typed).
 
@@ -148,7 +153,7 @@ def parse_grid(specs: list[str], parse: Callable[[str, Any], Any] | None = None)
         if "=" not in spec:
             raise SweepSpecError(f"grid entry {spec!r} is not KEY=V1,V2,...")
         key, _, values = spec.partition("=")
-        key = key.strip()
+        key = _key(key)
         if key in grid:
             raise SweepSpecError(f"sweep key {key!r} given twice")
         items = [v.strip() for v in values.split(",") if v.strip()]
@@ -169,7 +174,7 @@ def parse_random(specs: list[str]) -> dict[str, tuple]:
     out: dict[str, tuple] = {}
     for spec in specs:
         key, _, dist = spec.partition("=")
-        key = key.strip()
+        key = _key(key)
         kind, _, rest = dist.partition(":")
         tp = _field_type(key)
         if kind in ("log", "uniform", "int"):

@@ -10,12 +10,15 @@ import dataclasses
 import json
 import traceback
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from mpchgg_jax import sweep as sw
 from mpchgg_jax._checks import ensure_output_folder
 from mpchgg_jax.checkpoint import write_atomic
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.envs.tasks import TaskName
 
 
 def _silent(line: str) -> None:
@@ -36,7 +39,7 @@ class SweepConfig:
     """Random search: seed of the draw of settings."""
     seeds: int = 2
     """Runs per setting (seeds 0..seeds-1; every setting uses the same seeds)."""
-    task: str = "Point"
+    task: TaskName = "Point"
     """'Point' (pure JAX, seconds on a CPU), 'Point:<task>' (point env with a task's obstacles) or an MJX task."""
     physics: Literal["auto", "mjx", "native"] = "mjx"
     """MJX tasks: physics backend ('mjx'; the native C backend does not vmap)."""
@@ -56,10 +59,10 @@ class SweepConfig:
     """Ray backend: CPUs reserved per trial."""
     ray_gpus_per_trial: float = 0.0
     """Ray backend: GPUs per trial (fractions share a card)."""
-    train: TrainConfig = TrainConfig(num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800,
+    train: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800,
                                      eval_every=5, eval_episodes=32, replay=ReplayConfig(size=20_000),
                                      ddpg=DDPGConfig(hidden=(64, 64)))
-    """The base config every setting overrides."""
+    """The base config every setting overrides (its flags are train's: --num-envs, --ddpg.actor-lr, ...)."""
 
 
 def make_env(args: SweepConfig, env_overrides: dict, cfg: TrainConfig):

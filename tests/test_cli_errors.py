@@ -15,16 +15,19 @@ TASK = "Point:DynamicSquareObstacles"
 
 # (argv, a piece of the message); {file} is a plain file, {missing} a path that does not exist
 BAD_INPUTS = [
-    (["train", "--task", "Nope"], "unknown task 'Nope'; valid: Point"),
+    (["train", "--task", "Nope"], "--task: invalid choice 'Nope'; valid: DynamicSquareObstacles,"),
     (["train", "gpuu"], "unknown preset 'gpuu'; valid: cpu, paper, gpu, gpu-fast"),
     (["train", "--task", "Point", "--num-envs", "0"], "num_envs must be >= 1, got 0"),
     (["train", "--num-envs", "abc"], "--num-envs"),
     (["train", "--resume", "--out", "{missing}", "--run-name", "r"], "nothing to resume"),
-    (["evaluate", "--tasks", "Nope"], "unknown task 'Nope'; valid: all"),
-    (["evaluate", "--fallback", "maybe"], "invalid choice 'maybe'"),
+    (["evaluate", "--tasks", "Nope"], "invalid choice 'Nope'; valid: all,"),
+    (["evaluate", "--actor", "maybe"], "invalid choice 'maybe'"),
     (["evaluate", "--methods", "mpc", "--tasks", TASK, "--out", "{file}"], "is a file, not a folder"),
     (["reproduce", "--preset", "fast"], "valid: paper, cpu, gpu, gpu-fast"),
     (["sweep", "--bogus"], "unrecognized arguments: --bogus"),
+    (["sweep", "--grid", "ddpg.gama=0.9"], "ddpg.gama"),
+    (["train", "--num-cycles", "5", "--total-env-steps", "100"], "pass one of them"),
+    (["render", "--policy", "hgg"], "--policy hgg needs --checkpoint"),
     (["eval-sweep", "--grid", "foo=1"], "unknown evaluation sweep key 'foo'"),
     (["rollout", "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
     (["report", "{missing}/results.json"], "no results file at"),

@@ -16,6 +16,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from types import SimpleNamespace
 
 from mpchgg_jax import report as R
 from mpchgg_jax import sweep as sw
@@ -291,14 +292,14 @@ def test_render_and_rollout_help_show_the_module_docstring(capsys, cli, words):
 
 # 6. sweep.py / eval_sweep.py: settings checked before the first group; failed groups exit non-zero --
 
-SWEEP_TINY = ["--seeds", "1", "--train.num-envs", "2", "--train.num-cycles", "1", "--train.eval-every", "1",
-              "--train.batch-size", "16", "--train.warmup-steps", "0", "--train.eval-episodes", "2",
-              "--train.replay.size", "1000", "--no-plots"]
+SWEEP_TINY = ["--seeds", "1", "--num-envs", "2", "--num-cycles", "1", "--eval-every", "1",
+              "--batch-size", "16", "--warmup-steps", "0", "--eval-episodes", "2",
+              "--replay.size", "1000", "--no-plots"]
 
 
 @pytest.mark.parametrize("flags, words", [
-    (["--task", "Nope", "--grid", "ddpg.gamma=0.9,0.95"], "unknown task 'Nope'"),
-    (["--task", "Point:Nope", "--grid", "ddpg.gamma=0.9"], "unknown task 'Point:Nope'"),
+    (["--task", "Nope", "--grid", "ddpg.gamma=0.9,0.95"], "invalid choice 'Nope'; valid: DynamicSquareObstacles"),
+    (["--task", "Point:Nope", "--grid", "ddpg.gamma=0.9"], "invalid choice 'Point:Nope'"),
     (["--grid", "env.episode_steps=5,0"], "episode_steps must be >= 1"),
     (["--task", "Push", "--physics", "gpu", "--grid", "ddpg.gamma=0.9"], None),  # tyro: not a choice
 ])
@@ -352,7 +353,7 @@ def test_eval_sweep_checks_tolerances_latency_and_clock(field, words):
 
 def test_eval_sweep_unknown_task_is_one_line(tmp_path, capsys):
     line = _refused(capsys, "eval-sweep", ["--task", "Nope", "--grid", "mpc.w_slack=100", "--out", str(tmp_path / "e")])
-    assert line.startswith("error: unknown task 'Nope'")
+    assert line.startswith("error: --task: invalid choice 'Nope'; valid: ")
 
 
 def test_eval_sweep_failed_group_gives_a_non_zero_status(tmp_path, monkeypatch, capsys):
@@ -375,7 +376,6 @@ def test_eval_sweep_failed_group_gives_a_non_zero_status(tmp_path, monkeypatch, 
 
 @pytest.mark.parametrize("flags, words", [
     (["--num-envs", "0"], "num_envs must be >= 1"),
-    (["--task", "Nope"], "unknown task 'Nope'"),
     (["--task", "Point", "--episode-steps", "-5"], "episode_steps must be >= 1"),
 ])
 def test_train_config_errors_are_one_line(flags, words):
@@ -383,6 +383,12 @@ def test_train_config_errors_are_one_line(flags, words):
         train_cli.parse_args(flags)
     assert isinstance(e.value.code, str) and e.value.code.startswith("error: ") and words in e.value.code
     assert "\n" not in e.value.code
+
+
+def test_train_task_is_a_choice_listed_in_the_error(capsys):
+    line = _refused(capsys, "train", ["--task", "Nope"])
+    assert line.startswith("error: --task: invalid choice 'Nope'; valid: DynamicSquareObstacles,")
+    assert "Point:DynamicSquareObstacles" in line
 
 
 def test_train_out_that_is_a_file_is_refused_before_the_compile(afile, monkeypatch):
@@ -454,6 +460,30 @@ def test_evaluate_restarts_flag():
     for bad in (("none", "zero"), ("brake", "brake"), ()):
         with pytest.raises(ValueError, match="restarts"):
             evaluate_cli.Args(restarts=bad)
+
+
+def test_evaluate_paper_actor_is_algorithm_2_as_written():
+    """--actor paper resolves to the ActorConfig class defaults (Algorithm 2 and the original code)
+    on the task's own MPC problem (Ts = 0.01 s), not to the library's departures; a flag given
+    beside it still wins; the default actor keeps the departures."""
+    import mpchgg_jax as M
+    from mpchgg_jax import mpc
+    from mpchgg_jax import policies as P
+    from mpchgg_jax.protocol import _actor_config
+
+    spec = M.get_task("DynamicSquareObstacles")
+    env = SimpleNamespace(spec=spec)
+    paper = _actor_config(env, *evaluate_cli.actor_overrides(evaluate_cli.Args(actor="paper")))
+    written = mpc.ActorConfig(mpc=mpc.MPCConfig.from_task(spec), control_dt=spec.control_dt,
+                              servo_inertia=P.servo_inertia(spec.held))
+    assert paper == written
+    assert (paper.no_plan, paper.finger, paper.fallback_check, paper.restarts, paper.mpc.dt) == (
+        "decelerate", "planner", False, (), 0.01)
+    soft = _actor_config(env, *evaluate_cli.actor_overrides(evaluate_cli.Args(actor="paper", no_plan="soft")))
+    assert soft.no_plan == "soft" and soft.finger == "planner"
+    default = _actor_config(env, *evaluate_cli.actor_overrides(evaluate_cli.Args()))
+    assert (default.no_plan, default.finger, default.fallback_check, default.mpc.dt) == ("soft", "closed", True, 0.02)
+    assert _actor_config(env, *evaluate_cli.actor_overrides(evaluate_cli.Args(fallback=False))).fallback is False
 
 
 @pytest.mark.parametrize("text, words", [("[1, 2]", "JSON list"), ('"x"', "JSON str"), ("{bad", "not valid JSON"),

@@ -14,9 +14,9 @@ from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 pytestmark = pytest.mark.heavy
 
-SMALL = ["--task", "Point", "--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1",
-         "--train.num-cycles", "2", "--train.warmup-steps", "0", "--train.eval-every", "1",
-         "--train.eval-episodes", "16", "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8",
+SMALL = ["--task", "Point", "--num-envs", "8", "--batch-size", "64", "--utd", "1",
+         "--num-cycles", "2", "--warmup-steps", "0", "--eval-every", "1",
+         "--eval-episodes", "16", "--replay.size", "2000", "--ddpg.hidden", "8", "8",
          "--seeds", "2", "--no-plots"]
 # ε = 1 acts at random while training, ε = 0 follows the policy (plus noise); a goal counts as
 # reached within 0.25 m, so that success rates are fractions that tell runs apart, not all zero.

@@ -26,9 +26,9 @@ from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 TASK = "Point:DynamicSquareObstacles"
 OTHER_TASK = "Point:DynamicMixedObstacles"
-SWEEP_TINY = ["--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1", "--train.num-cycles", "2",
-              "--train.warmup-steps", "0", "--train.eval-every", "2", "--train.eval-episodes", "8",
-              "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8", "--seeds", "1", "--no-plots"]
+SWEEP_TINY = ["--num-envs", "8", "--batch-size", "64", "--utd", "1", "--num-cycles", "2",
+              "--warmup-steps", "0", "--eval-every", "2", "--eval-episodes", "8",
+              "--replay.size", "2000", "--ddpg.hidden", "8", "8", "--seeds", "1", "--no-plots"]
 # evaluate.py's smallest protocol: the MPC baseline (no planner), 2 episodes of a 0.1 s clock
 EVAL_TINY = ["--methods", "mpc", "--predictor", "true", "--episodes", "2", "--runs", "1", "--clock-s", "0.1"]
 

@@ -17,9 +17,9 @@ from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 pytestmark = pytest.mark.heavy  # Ray start-up and sweeps through the command line
 
-TINY = ["--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1", "--train.num-cycles", "2",
-        "--train.warmup-steps", "0", "--train.eval-every", "2", "--train.eval-episodes", "8",
-        "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8", "--seeds", "2", "--no-plots"]
+TINY = ["--num-envs", "8", "--batch-size", "64", "--utd", "1", "--num-cycles", "2",
+        "--warmup-steps", "0", "--eval-every", "2", "--eval-episodes", "8",
+        "--replay.size", "2000", "--ddpg.hidden", "8", "8", "--seeds", "2", "--no-plots"]
 
 
 @pytest.fixture(scope="module")

@@ -110,8 +110,8 @@ def test_cli_errors(tmp_path, capsys):
                        "--out", str(tmp_path)])
     with pytest.raises((SystemExit, ValueError), match="horizon"):
         evaluate.main(["--methods", "mpc", "--tasks", TASK, "--horizon", "0", "--out", str(tmp_path)])
-    with pytest.raises((SystemExit, ValueError), match="unknown task"):
-        evaluate.main(["--methods", "mpc", "--tasks", "NoSuchTask", "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="unknown task 'NoSuchTask'"):  # the library's own check
+        evaluate.expand_tasks(["NoSuchTask"])
 
 
 @pytest.mark.slow

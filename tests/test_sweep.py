@@ -17,9 +17,9 @@ from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 BASE = TrainConfig(num_envs=8, batch_size=64, utd=1.0, num_cycles=2, warmup_steps=0, eval_every=2,
                    eval_episodes=8, replay=ReplayConfig(size=2000), ddpg=DDPGConfig(hidden=(8, 8)))
-TINY = ["--train.num-envs", "8", "--train.batch-size", "64", "--train.utd", "1", "--train.num-cycles", "2",
-        "--train.warmup-steps", "0", "--train.eval-every", "2", "--train.eval-episodes", "8",
-        "--train.replay.size", "2000", "--train.ddpg.hidden", "8", "8", "--seeds", "2"]
+TINY = ["--num-envs", "8", "--batch-size", "64", "--utd", "1", "--num-cycles", "2",
+        "--warmup-steps", "0", "--eval-every", "2", "--eval-episodes", "8",
+        "--replay.size", "2000", "--ddpg.hidden", "8", "8", "--seeds", "2"]
 
 
 @pytest.mark.parametrize("entry, words", [
@@ -179,3 +179,11 @@ def test_cli_ray_backend_without_ray_says_how_to_install(tmp_path, monkeypatch):
         sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gamma=0.9", "--out", str(tmp_path)] + TINY)
     with pytest.raises(sw.SweepSpecError, match="ddpg.gama"):  # spec errors still come first
         sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
+
+
+def test_sweep_keys_take_the_flag_spelling_too():
+    """A key written as its command-line flag (ddpg.actor-lr) is the config field (ddpg.actor_lr)."""
+    assert sw.parse_grid(["ddpg.actor-lr=1e-3,3e-4"]) == {"ddpg.actor_lr": [1e-3, 3e-4]}
+    assert sw.parse_random(["ddpg.actor-lr=log:1e-4:1e-2"]) == {"ddpg.actor_lr": ("log", 1e-4, 1e-2)}
+    with pytest.raises(sw.SweepSpecError, match="given twice"):
+        sw.parse_grid(["ddpg.actor-lr=1e-3", "ddpg.actor_lr=3e-4"])

@@ -3,13 +3,11 @@
     mpchgg evaluate --methods mpc --tasks DynamicSquareObstacles --episodes 50 --runs 1
     mpchgg evaluate --checkpoint 'runs/{task}-s0' --tasks all --out runs/eval
     mpchgg evaluate --tasks Point:DynamicSquareObstacles --checkpoint runs/Point-DynamicSquareObstacles-s0
-    mpchgg evaluate --no-plan decelerate --stage-dt 0.01 --finger planner --fallback-check False \
-        --variant paper-actor ...   # Algorithm 2 as written
+    mpchgg evaluate --actor paper --variant paper-actor ...   # Algorithm 2 as written
 
 The MPC actor's defaults are ``mpchgg_jax.policies.ACTOR_DEFAULTS`` / ``MPC_DEFAULTS`` (documented
-departures from the paper: the soft no-plan rule, closed fingers, a checked fallback and Ts = 0.02 s);
-the flags below override them (``--fallback-check False --finger planner --no-plan decelerate
---stage-dt 0.01`` is Algorithm 2 as written).
+departures from the paper: the soft no-plan rule, closed fingers, a checked fallback, restarts and
+Ts = 0.02 s); ``--actor paper`` is Algorithm 2 as written, and the flags below override either.
 
 All methods run on the same physical clock (2.4 s): HGG at 25 Hz (60 steps, delta actions), MPC and
 MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes from the same keys for
@@ -52,13 +50,14 @@ from mpchgg_jax.protocol import (  # noqa: F401  (the engine, in the library; th
     precompile,
 )
 from mpchgg_jax.protocol import evaluate as _evaluate
+from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Args(EvalConfig):
     """Evaluation protocol settings (the paper's protocol by default)."""
 
-    tasks: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--task",))] = ("all",)
+    tasks: Annotated[tuple[EvalTaskName, ...], tyro.conf.arg(aliases=("--task",))] = ("all",)
     """Tasks: registered names, 'all' (the four paper tasks), or 'Point:<task>' (the point env, for
     smoke runs); --task is the same flag."""
 

@@ -2,7 +2,7 @@
 and every success rate that differs from the paper's by more than a threshold.
 
     mpchgg report runs/eval-square/results.json runs/eval-rect/results.json --out runs/report
-    mpchgg report 'runs/final/*/results.json' --out benchmarks/results/paper_table_cpu
+    mpchgg report 'runs/final/*/results.json' --out runs/report
 
 Each input is a ``results.json`` written by ``mpchgg evaluate`` (or a folder holding one; shell
 patterns are expanded). Two entries of the same (task, method, predictor, planner variant) stop the

@@ -347,6 +347,13 @@ TASKS: tuple[str, ...] = tuple(_ALL)
 """Every registered task name (the five of docs/design.md §2 and the '-pushed' variants)."""
 PAPER_TASKS: tuple[str, ...] = ("DynamicSquareObstacles", "DynamicMixedObstacles",
                                 "DynamicRectObstacles", "DynamicLiftedObstacles")
+POINT_TASKS: tuple[str, ...] = ("Point", *(f"Point:{t}" for t in TASKS))
+"""The pure-JAX point env: alone ('Point') or with a registered task's obstacles ('Point:<task>')."""
+TaskName = Literal[(*TASKS, *POINT_TASKS)]
+"""A task name the command lines take (their ``--help`` lists the choices)."""
+EvalTaskName = Literal[("all", *TASKS, *POINT_TASKS[1:])]
+"""A task name of the evaluation tools: 'all' (the four paper tasks), a registered task, or
+'Point:<task>'."""
 
 
 def get_task(name: str, **overrides) -> TaskSpec:
