@@ -26,6 +26,7 @@ import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import chex
 import flax.serialization
 import jax
 import jax.numpy as jnp
@@ -256,7 +257,10 @@ class LoadedPolicy(NamedTuple):
     jit_action: Any  # jit(ddpg.policy_action)
 
     def action(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
-        """Deterministic π(o, g), (..., obs), (..., 3) -> (..., A) in [-1, 1]."""
+        """Deterministic π(o, g), (..., obs), (..., 3) -> (..., A) in [-1, 1]. AssertionError (chex's,
+        naming the shapes) for an observation or goal of another size than the export's."""
+        chex.assert_shape(obs, (..., int(self.info["observation_size"])))
+        chex.assert_shape(goal, obs.shape[:-1] + (int(self.info["goal_size"]),))
         return self.jit_action(self.policy, obs, goal)
 
 

@@ -54,7 +54,7 @@ import numpy as np
 from mpchgg_jax import evaluation as E
 from mpchgg_jax import mpc
 from mpchgg_jax import policies as P
-from mpchgg_jax.sweep import SweepSpecError, _convert, grid_settings
+from mpchgg_jax.sweep import SweepSpecError, convert_value, grid_settings
 from mpchgg_jax.sweep import parse_grid as _parse_grid
 
 __all__ = ["MODE_KEYS", "EvalGroup", "GroupArrays", "SweepSpecError", "parse_value", "parse_grid", "grid_settings",
@@ -93,7 +93,7 @@ def _field_type(key: str):
 
 def parse_value(key: str, value: Any):
     """One value of ``key`` with its config type (CLI strings converted); SweepSpecError names the key."""
-    return _convert(key, _field_type(key), value)
+    return convert_value(key, _field_type(key), value)
 
 
 def parse_grid(specs: list[str]) -> dict[str, list]:

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from mpchgg_jax import mpc
-from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec
+from mpchgg_jax.envs import observation as layout
+from mpchgg_jax.envs.tasks import PAPER_TASKS, TaskSpec, parse_task_name
 from mpchgg_jax.evaluation import PAPER_CLOCK_S, steps_for_clock
 from mpchgg_jax.mpc import prediction
 from mpchgg_jax.mpc.actor import NO_PLAN_RULES, servo_inertia, subgoal_from_action
@@ -250,7 +251,7 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
             obs, goal = env_state.obs.observation, env_state.obs.desired_goal
             a = jnp.clip(_act(planner, params, obs, goal), -1.0, 1.0).astype(jnp.float32)
             true = jnp.ones((), bool)
-            info = PolicyInfo(rl_action=a, subgoal=obs[0:3] + spec.action_scale * a[:3], feasible=true,
+            info = PolicyInfo(rl_action=a, subgoal=obs[layout.GRIP_POS] + spec.action_scale * a[:3], feasible=true,
                               fallback=~true, decelerate=~true, since_feasible=jnp.zeros((), jnp.int32),
                               plan=jnp.zeros((H, 3), jnp.float32), predicted=jnp.zeros((H, O, 3), jnp.float32),
                               max_slack=jnp.zeros((), jnp.float32))
@@ -332,7 +333,7 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
             rl = jnp.where(mode.use_planner, jnp.clip(_act(planner, params, obs, goal), -1.0, 1.0),
                            0.0).astype(jnp.float32)
             use = mode.use_planner
-        sub = jnp.where(use, subgoal_from_action(obs[0:3], goal, rl, actor_config), goal)
+        sub = jnp.where(use, subgoal_from_action(obs[layout.GRIP_POS], goal, rl, actor_config), goal)
         finger = jnp.where(use, rl[3], 0.0).astype(jnp.float32)
         action, actor, ai = mpc.step_to_subgoal(carry.actor, obs, sub, finger, centers, half, actor_config)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
@@ -367,13 +368,11 @@ def make_eval_env(task: str, method: str, *, clock_s: float = PAPER_CLOCK_S, phy
     from mpchgg_jax.envs.tasks import get_task  # noqa: PLC0415
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if task.startswith("Point:"):
+    point, name = parse_task_name(task, bare_point=False)
+    if point:
         from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
-        name = task.split(":", 1)[1]
         base = get_task(name) if name != "Point" else make_point_env("Point").spec
         return make_point_env(name, **method_env_overrides(method, base, clock_s, hgg_rate_hz, mpc_rate_hz))
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; valid: {', '.join(TASKS)} (or 'Point:<task>')")
     from mpchgg_jax import make_env  # noqa: PLC0415
     spec = get_task(task)
     return make_env(task, physics=physics, **method_env_overrides(method, spec, clock_s, hgg_rate_hz, mpc_rate_hz))
@@ -467,7 +466,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             s = jax.vmap(env.step)(s, action)
             bad = getattr(s.info, "nonfinite_physics", jnp.zeros_like(s.info.collision))
             rec = (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
-                   s.obs.observation[:, 0:3], s.obs.achieved_goal,
+                   s.obs.observation[:, layout.GRIP_POS], s.obs.achieved_goal,
                    jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation), qpos(s), bad)
             return (s, pc), rec
 
@@ -480,7 +479,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             collision=tb(coll), success=tb(succ), nonfinite=tb(nonfin), action=tb(action),
             rl_action=tb(info.rl_action), feasible=tb(info.feasible), fallback=tb(info.fallback), decelerate=tb(info.decelerate),
             since_feasible=tb(info.since_feasible), max_slack=tb(info.max_slack), subgoal=tb(info.subgoal),
-            plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, 0:3], grip),
+            plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, layout.GRIP_POS], grip),
             achieved=cat(states.obs.achieved_goal, ach),
             obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
             qpos=None if qp is None else cat(qpos(states), qp), nonfinite_physics=tb(bad))

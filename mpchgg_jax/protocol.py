@@ -124,14 +124,15 @@ class EvalConfig:
 
 
 def expand_tasks(tasks) -> list[str]:
-    from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS  # noqa: PLC0415
+    from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, parse_task_name  # noqa: PLC0415
     out: list[str] = []
     for t in tasks:
         names = list(PAPER_TASKS) if t == "all" else [t]
         for n in names:
-            base = n.split(":", 1)[1] if n.startswith("Point:") else n
-            if base not in TASKS and base != "Point":
-                raise EvaluationError(f"unknown task {n!r}; valid: all, {', '.join(TASKS)}, or Point:<task>")
+            try:
+                parse_task_name(n, bare_point=False)
+            except ValueError:
+                raise EvaluationError(f"unknown task {n!r}; valid: all, {', '.join(TASKS)}, or Point:<task>") from None
             if n not in out:
                 out.append(n)
     return out

@@ -21,7 +21,7 @@ from mpchgg_jax._checks import ensure_output_folder
 from mpchgg_jax.envs.scripted import scripted_policy
 from mpchgg_jax.plotting import plot_episode
 from mpchgg_jax.rollout import episode_stats, rollout
-from mpchgg_jax.envs.tasks import EvalTaskName
+from mpchgg_jax.envs.tasks import EvalTaskName, parse_task_name
 
 
 class RenderError(ValueError):
@@ -70,14 +70,14 @@ def check_args(args: RenderConfig) -> None:
     if args.policy in ("hgg", "mpc_hgg") and not args.checkpoint:
         raise RenderError(f"--policy {args.policy} needs --checkpoint (a policy export or a run folder "
                          "holding best_policy/)")
-    point = args.task.startswith("Point:")
+    try:
+        point, _ = parse_task_name(args.task, bare_point=False)
+    except ValueError:
+        raise RenderError(f"unknown task {args.task!r}; valid: {', '.join(M.TASKS)}, or Point:<task> "
+                          "(with --policy hgg, mpc or mpc_hgg)") from None
     if point and args.policy in ("scripted", "random"):
         raise RenderError(f"--policy {args.policy} needs a registered task ({', '.join(M.TASKS)}); "
-                         "'Point:<task>' runs with --policy hgg, mpc or mpc_hgg")
-    base = args.task.removeprefix("Point:")
-    if base not in M.TASKS and not (point and base == "Point"):
-        raise RenderError(f"unknown task {args.task!r}; valid: {', '.join(M.TASKS)}, or Point:<task> "
-                         "(with --policy hgg, mpc or mpc_hgg)")
+                          "'Point:<task>' runs with --policy hgg, mpc or mpc_hgg")
     if point and args.video != "none":
         raise RenderError(f"the point env of {args.task} has no 3-D scene to film: pass --video none")
 

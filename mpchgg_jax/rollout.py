@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.env import Env, State
 
 
@@ -35,13 +36,12 @@ def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], jax.Array], key: 
     state0 = jax.vmap(env.reset)(keys)
 
     def obst(s: State) -> jax.Array:
-        n = env.spec.num_obstacles
-        return s.obs.observation[..., 25:].reshape(s.obs.observation.shape[:-1] + (n, 9))[..., 0:3]
+        return layout.obstacles(s.obs.observation, env.spec.num_obstacles)[0]
 
     def body(state: State, _):
         action = jax.vmap(policy)(state.obs.observation, state.obs.desired_goal)
         state = jax.vmap(env.step)(state, action)
-        rec = (state.obs.observation[:, 0:3], state.obs.achieved_goal, obst(state), action, state.reward,
+        rec = (state.obs.observation[:, layout.GRIP_POS], state.obs.achieved_goal, obst(state), action, state.reward,
                state.info.collision, state.info.object_lost, state.info.is_success, qpos(state))
         return state, rec
 
@@ -49,7 +49,7 @@ def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], jax.Array], key: 
     final, recs = jax.lax.scan(body, state0, None, length=steps)
     grip, ag, op, action, reward, coll, lost, succ, qp = (jnp.swapaxes(r, 0, 1) for r in recs)
     cat = lambda first, rest: jnp.concatenate([first[:, None], rest], axis=1)  # noqa: E731
-    traj = Trajectory(grip=cat(state0.obs.observation[:, 0:3], grip), achieved_goal=cat(state0.obs.achieved_goal, ag),
+    traj = Trajectory(grip=cat(state0.obs.observation[:, layout.GRIP_POS], grip), achieved_goal=cat(state0.obs.achieved_goal, ag),
                       desired_goal=state0.obs.desired_goal, obstacle_pos=cat(obst(state0), op), action=action,
                       reward=reward, collision=coll, object_lost=lost, is_success=succ,
                       qpos=cat(qpos(state0), qp))

@@ -171,7 +171,7 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
     import jax
 
     from mpchgg_jax.checkpoint import CheckpointError, write_atomic
-    from mpchgg_jax.training import remove_run_files, run_files, summarise, train
+    from mpchgg_jax.training import remove_run_files, run_files, train
 
     run_dir = run_dir_of(args)
     ckpts = run_dir / "checkpoints"

@@ -39,7 +39,7 @@ import numpy as np
 
 from mpchgg_jax.agents.ddpg import DDPGHyper, hyper_from_config
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
-from mpchgg_jax.envs.tasks import TASKS, TaskSpec, get_task
+from mpchgg_jax.envs.tasks import TaskSpec, get_task, parse_task_name
 from mpchgg_jax.training import CycleMetrics, EvalMetrics, make_train
 
 VMAPPED = frozenset({"ddpg.actor_lr", "ddpg.critic_lr", "ddpg.gamma", "ddpg.polyak", "ddpg.polyak_span",
@@ -74,7 +74,7 @@ def _field_type(key: str):
     return hints[name]
 
 
-def _convert(key: str, tp, value: Any):
+def convert_value(key: str, tp, value: Any):
     """``value`` (a string from the CLI, or a Python value) as type ``tp``; SweepSpecError naming the key."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
@@ -84,7 +84,7 @@ def _convert(key: str, tp, value: Any):
                 return None
         for option in options:
             try:
-                return _convert(key, option, value)
+                return convert_value(key, option, value)
             except SweepSpecError:
                 pass
         raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a {tp}")
@@ -98,7 +98,7 @@ def _convert(key: str, tp, value: Any):
             raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a tuple (write it as 64x64)")
         if not items:
             raise SweepSpecError(f"sweep key {key!r}: empty tuple")
-        return tuple(_convert(key, inner, v) for v in items)
+        return tuple(convert_value(key, inner, v) for v in items)
     if origin is typing.Literal:
         if value not in typing.get_args(tp):
             raise SweepSpecError(f"sweep key {key!r}: {value!r} is not one of {typing.get_args(tp)}")
@@ -135,7 +135,7 @@ def _convert(key: str, tp, value: Any):
 
 def parse_value(key: str, value: Any):
     """One value of ``key`` with its config type (CLI strings are converted)."""
-    return _convert(key, _field_type(key), value)
+    return convert_value(key, _field_type(key), value)
 
 
 def _key(text: str) -> str:
@@ -179,7 +179,7 @@ def parse_random(specs: list[str]) -> dict[str, tuple]:
         tp = _field_type(key)
         if kind in ("log", "uniform", "int"):
             lo, _, hi = rest.partition(":")
-            lo_v, hi_v = _convert(key, float, lo), _convert(key, float, hi)
+            lo_v, hi_v = convert_value(key, float, lo), convert_value(key, float, hi)
             if not lo_v <= hi_v or kind == "log" and lo_v <= 0:
                 raise SweepSpecError(f"sweep key {key!r}: bad range {rest!r} for {kind}")
             if kind == "int" and tp is not int or kind != "int" and tp is not float:
@@ -392,10 +392,7 @@ class EnvFactory:
         Raises ValueError naming the bad value.
         """
         overrides = dict(env_overrides or {})
-        point = self.task == "Point" or self.task.startswith("Point:")
-        name = self.task.split(":", 1)[1] if self.task.startswith("Point:") else self.task
-        if name != "Point" and name not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; valid: Point, {', '.join(TASKS)}, or Point:<task>")
+        point, name = parse_task_name(self.task)
         if point:
             from mpchgg_jax.envs.point import POINT_SPEC  # noqa: PLC0415
             return POINT_SPEC.replace(**overrides) if name == "Point" else get_task(name, **overrides)
@@ -408,7 +405,7 @@ class EnvFactory:
         """What the env of ``env_overrides`` is, as JSON values: the task, the physics it runs on
         ('auto' resolved as the env resolves it on this machine; None for the point env, which has
         one) and every field of its task spec. Part of a sweep group's resume key."""
-        point = self.task == "Point" or self.task.startswith("Point:")
+        point, _ = parse_task_name(self.task)
         physics = None
         if not point:
             physics = self.physics
@@ -420,9 +417,9 @@ class EnvFactory:
 
     def __call__(self, env_overrides: dict, cfg: TrainConfig):
         eta = cfg.ddpg.eta
-        if self.task == "Point" or self.task.startswith("Point:"):
+        point, name = parse_task_name(self.task)
+        if point:
             from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
-            name = "Point" if self.task == "Point" else self.task.split(":", 1)[1]
             return make_point_env(name, eta=eta, **env_overrides)
         import mpchgg_jax  # noqa: PLC0415
         return mpchgg_jax.make_env(self.task, eta=eta, physics=self.physics, **env_overrides)

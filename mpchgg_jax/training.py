@@ -52,6 +52,7 @@ from mpchgg_jax.agents import her
 from mpchgg_jax.agents.ddpg import DDPG, DDPGState, make_ddpg
 from mpchgg_jax.buffers import EpisodeBuffer, Episodes, add_episodes, init_buffer, trajectory_energy
 from mpchgg_jax.configs import TrainConfig, config_to_dict
+from mpchgg_jax.envs import observation as layout
 
 
 @struct.dataclass
@@ -191,7 +192,7 @@ def _noisy_observation(key: jax.Array, obs: jax.Array, std: float) -> jax.Array:
     if std <= 0:
         return obs
     noise = std * jax.random.normal(key, obs.shape[:-1] + (3,))
-    return obs.at[..., 3:6].add(noise).at[..., 6:9].add(noise)
+    return obs.at[..., layout.OBJECT_POS].add(noise).at[..., layout.OBJECT_REL].add(noise)
 
 
 def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):

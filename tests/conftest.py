@@ -99,6 +99,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 import importlib.util
 spec = importlib.util.spec_from_file_location('conftest', sys.argv[1] + '/conftest.py')
 conftest = importlib.util.module_from_spec(spec)
+sys.modules[spec.name] = conftest  # its dataclasses look their module up there
 spec.loader.exec_module(conftest)
 conftest.PRECOMPILED[sys.argv[3]]()
 """

@@ -1,4 +1,5 @@
-"""Data parallelism on a CPU split into 2 devices (in a subprocess: the XLA flag must precede jax)."""
+"""Data parallelism on a CPU split into 2 devices (chex.set_n_cpu_devices, in a subprocess: the
+split must precede JAX's first computation)."""
 
 import json
 import os
@@ -11,6 +12,8 @@ pytestmark = pytest.mark.heavy  # training in child processes on forced CPU devi
 
 SCRIPT = textwrap.dedent("""
     import json
+    import chex
+    chex.set_n_cpu_devices(2)
     import jax, jax.numpy as jnp, numpy as np
     from mpchgg_jax import sharding as shd
     from mpchgg_jax.agents.ddpg import Transition, make_ddpg
@@ -69,7 +72,7 @@ SCRIPT = textwrap.dedent("""
 
 
 def _command():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
     return [sys.executable, "-c", SCRIPT], env
 
 

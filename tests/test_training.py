@@ -175,6 +175,10 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     loaded = ckpt.load_policy(tmp_path / "full" / "final_policy")
     obs, goal = jnp.ones((3, ENV.observation_size)), jnp.ones((3, 3))
     np.testing.assert_array_equal(loaded.action(obs, goal), TRAINER.ddpg.policy_action(full.agent.policy, obs, goal))
+    with pytest.raises(AssertionError, match="shape"):  # an observation of another task's layout
+        loaded.action(jnp.ones((3, ENV.observation_size + 9)), goal)
+    with pytest.raises(AssertionError, match="shape"):  # one goal fewer than observations
+        loaded.action(obs, jnp.ones((2, 3)))
 
 
 @pytest.mark.heavy

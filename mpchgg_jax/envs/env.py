@@ -25,6 +25,7 @@ import numpy as np
 from flax import struct
 
 from mpchgg_jax.envs import scene
+from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.obstacles import ObstacleParams, obstacle_state, sample_obstacle_params
 from mpchgg_jax.envs.physics import MjxPhysics
 from mpchgg_jax.envs.reward import compute_reward, goal_distance
@@ -145,20 +146,23 @@ class Env:
     def _observe(self, data, obstacles: ObstacleParams, t: jax.Array, goal: jax.Array) -> Observation:
         qpos, qvel = self.physics.qpos(data), self.physics.qvel(data)
         i, j = self._obj_qpos, self._obj_qvel
-        grip = self._grip0 + qpos[0:3]
+        grip = self._grip0 + qpos[0:3]  # qpos[0:3]: the gripper's slide joints (the scene's layout)
         grip_vel = qvel[0:3]
         obj = qpos[i:i + 3]
-        parts = [grip, obj, obj - grip, qpos[3:5], _quat_to_euler(qpos[i + 3:i + 7]),
-                 qvel[j:j + 3] - grip_vel, qvel[j + 3:j + 6], grip_vel, qvel[3:5]]
+        pos = vel = half = None
         if self.spec.num_obstacles:
             pos, vel = obstacle_state(obstacles, t)
-            parts.append(jnp.concatenate([pos, obstacles.half_size, vel], axis=1).reshape(-1))
-        return Observation(observation=jnp.concatenate(parts).astype(jnp.float32),
-                           achieved_goal=obj.astype(jnp.float32), desired_goal=goal.astype(jnp.float32))
+            half = obstacles.half_size
+        observation = layout.compose(grip_pos=grip, object_pos=obj, fingers=qpos[3:5],
+                                     object_rot=_quat_to_euler(qpos[i + 3:i + 7]), object_vel=qvel[j:j + 3] - grip_vel,
+                                     object_ang=qvel[j + 3:j + 6], grip_vel=grip_vel, finger_vel=qvel[3:5],
+                                     obstacle_centres=pos, obstacle_half=half, obstacle_vel=vel)
+        return Observation(observation=observation, achieved_goal=obj.astype(jnp.float32),
+                           desired_goal=goal.astype(jnp.float32))
 
     def _info(self, obs: Observation, collided: jax.Array, nonfinite: jax.Array,
               bad_physics: jax.Array) -> StepInfo:
-        lost = jnp.linalg.norm(obs.observation[6:9]) > self.spec.object_lost_distance
+        lost = jnp.linalg.norm(obs.observation[layout.OBJECT_REL]) > self.spec.object_lost_distance
         # A broken-down step is never a success (a NaN distance would read as "not reached" anyway;
         # a reset state could sit at the goal).
         success = goal_distance(obs.achieved_goal, obs.desired_goal) < self.spec.distance_threshold
@@ -200,7 +204,7 @@ class Env:
                      key=key_next, info=self._info(obs, false, false, false))
 
     def _target(self, state: State, action: jax.Array) -> jax.Array:
-        grip = state.obs.observation[0:3]
+        grip = state.obs.observation[layout.GRIP_POS]
         if self.action_mode == "delta":
             target = state.target + self.spec.action_scale * jnp.clip(action[:3], -1.0, 1.0)
             target = jnp.clip(target, self._ws_low, self._ws_high)
@@ -220,7 +224,7 @@ class Env:
         action = action.astype(jnp.float32)
         nonfinite = ~jnp.all(jnp.isfinite(action))
         hold = (jnp.zeros((4,), jnp.float32) if self.action_mode == "delta"
-                else jnp.concatenate([state.obs.observation[0:3], jnp.zeros((1,), jnp.float32)]))
+                else jnp.concatenate([state.obs.observation[layout.GRIP_POS], jnp.zeros((1,), jnp.float32)]))
         action = jnp.where(nonfinite, hold, action)
         target = self._target(state, action)
         ctrl = jnp.concatenate([target - self._grip0, self._finger_ctrl(action[3])])

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.obstacles import ObstacleParams, obstacle_state, sample_obstacle_params
 from mpchgg_jax.envs.reward import compute_reward, goal_distance
 from mpchgg_jax.envs.tasks import HELD_Z, OBJECT_HALF, TaskSpec, get_task
@@ -80,9 +81,10 @@ class PointEnv:
     def _observe(self, pos, vel, goal, obstacles: ObstacleParams, t) -> GoalObs:
         ob_pos, ob_vel = obstacle_state(obstacles, t)
         zeros = jnp.zeros
-        parts = [pos, pos, zeros(3), zeros(2), zeros(3), zeros(3), zeros(3), vel, zeros(2)]
-        per_obstacle = jnp.concatenate([ob_pos, obstacles.half_size, ob_vel], axis=-1).reshape(-1)
-        observation = jnp.concatenate(parts + [per_obstacle]).astype(jnp.float32)
+        # the point is both gripper and object: no fingers, no rotation, no relative motion
+        observation = layout.compose(grip_pos=pos, object_pos=pos, fingers=zeros(2), object_rot=zeros(3),
+                                     object_vel=zeros(3), object_ang=zeros(3), grip_vel=vel, finger_vel=zeros(2),
+                                     obstacle_centres=ob_pos, obstacle_half=obstacles.half_size, obstacle_vel=ob_vel)
         return GoalObs(observation=observation, achieved_goal=pos, desired_goal=goal)
 
     def _collides(self, pos, obstacles: ObstacleParams, t) -> jax.Array:

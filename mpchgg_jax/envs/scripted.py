@@ -13,6 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.tasks import TaskSpec
 
 _CROSS_TIME = 0.35  # s: how far ahead a row crossing must be clear
@@ -27,11 +28,10 @@ def _delta(spec: TaskSpec, grip: jax.Array, target: jax.Array, finger: float) ->
 
 def carry_policy(spec: TaskSpec, obs: jax.Array, goal: jax.Array) -> jax.Array:
     """Delta action (4,) for held-object tasks."""
-    grip = obs[0:3]
+    grip = obs[layout.GRIP_POS]
     target = goal
     if spec.num_obstacles:
-        o = obs[25:].reshape(spec.num_obstacles, 9)
-        centre, half, vel = o[:, 0:3], o[:, 3:6], o[:, 6:9]
+        centre, half, vel = layout.obstacles(obs, spec.num_obstacles)
         taus = jnp.linspace(0.0, _CROSS_TIME, 8)
         future_x = centre[None, :, 0] + taus[:, None] * vel[None, :, 0]  # (8, O)
         lateral_clear = jnp.all(jnp.abs(future_x - grip[0]) > half[None, :, 0] + _X_CLEARANCE, axis=0)
@@ -52,7 +52,7 @@ def carry_policy(spec: TaskSpec, obs: jax.Array, goal: jax.Array) -> jax.Array:
 
 def push_policy(spec: TaskSpec, obs: jax.Array, goal: jax.Array) -> jax.Array:
     """Delta action (4,) for pushed-object tasks (blocked gripper)."""
-    grip, obj = obs[0:3], obs[3:6]
+    grip, obj = obs[layout.GRIP_POS], obs[layout.OBJECT_POS]
     to_goal = goal[:2] - obj[:2]
     direction = to_goal / (jnp.linalg.norm(to_goal) + 1e-6)
     behind = obj[:2] - 0.065 * direction

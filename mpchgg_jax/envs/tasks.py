@@ -219,8 +219,9 @@ class TaskSpec:
 
     @property
     def observation_size(self) -> int:
-        """25 Fetch entries + 9 per obstacle (centre, half-size, velocity)."""
-        return 25 + 9 * self.num_obstacles
+        """25 Fetch entries + 9 per obstacle (centre, half-size, velocity): mpchgg_jax.envs.observation."""
+        from mpchgg_jax.envs import observation  # noqa: PLC0415  (the layout module needs jax; tasks does not)
+        return observation.size(self.num_obstacles)
 
     @property
     def goal_size(self) -> int:
@@ -351,6 +352,20 @@ POINT_TASKS: tuple[str, ...] = ("Point", *(f"Point:{t}" for t in TASKS))
 """The pure-JAX point env: alone ('Point') or with a registered task's obstacles ('Point:<task>')."""
 TaskName = Literal[(*TASKS, *POINT_TASKS)]
 """A task name the command lines take (their ``--help`` lists the choices)."""
+
+
+def parse_task_name(name: str, *, bare_point: bool = True) -> tuple[bool, str]:
+    """The one reading of a task name: ``(point, base)``. 'X' (registered) -> (False, 'X');
+    'Point:X' -> (True, 'X'), the point env with task X's obstacles; 'Point' -> (True, 'Point'), the
+    point env alone (refused when ``bare_point`` is False). Raises ValueError for any other name."""
+    point = name == "Point" or name.startswith("Point:")
+    base = name.split(":", 1)[1] if name.startswith("Point:") else name
+    if base in TASKS or (point and base == "Point" and (bare_point or name != "Point")):
+        return point, base
+    valid = (["Point"] if bare_point else []) + list(TASKS)
+    raise ValueError(f"unknown task {name!r}; valid: {', '.join(valid)}, or Point:<task>")
+
+
 EvalTaskName = Literal[("all", *TASKS, *POINT_TASKS[1:])]
 """A task name of the evaluation tools: 'all' (the four paper tasks), a registered task, or
 'Point:<task>'."""

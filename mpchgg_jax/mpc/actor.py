@@ -42,12 +42,13 @@ import numpy as np
 from flax import struct
 
 from mpchgg_jax.envs import scene, tasks
+from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.mpc import problem
 from mpchgg_jax.mpc.config import MPCConfig
 from mpchgg_jax.mpc.solver import Solution, solve
 
-OBS_GRIP_POS = slice(0, 3)
-OBS_GRIP_VEL = slice(20, 23)
+OBS_GRIP_POS = layout.GRIP_POS
+OBS_GRIP_VEL = layout.GRIP_VEL
 
 COMMAND_RULES = ("paper", "servo")
 """How a plan becomes a position target (see the module docstring)."""

@@ -13,11 +13,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.obstacles import ObstacleParams, constant_velocity_prediction, obstacle_trajectory
 from mpchgg_jax.mpc.config import MPCConfig
 
-OBS_OBSTACLE_START = 25
-"""Index of the first obstacle entry in the observation (the env's observation layout): per obstacle centre, half, velocity."""
+OBS_OBSTACLE_START = layout.OBSTACLES_START
+"""Index of the first obstacle entry in the observation (mpchgg_jax.envs.observation)."""
 
 
 def horizon_offsets(config: MPCConfig) -> jax.Array:
@@ -27,8 +28,7 @@ def horizon_offsets(config: MPCConfig) -> jax.Array:
 
 def obstacles_from_observation(observation: jax.Array, num_obstacles: int):
     """Centres, half-sizes and velocities (O, 3) each from a flat observation (obs_dim,)."""
-    block = observation[OBS_OBSTACLE_START: OBS_OBSTACLE_START + 9 * num_obstacles].reshape(num_obstacles, 3, 3)
-    return block[:, 0], block[:, 1], block[:, 2]
+    return layout.obstacles(observation, num_obstacles)
 
 
 def true_motion(params: ObstacleParams, time: jax.Array, config: MPCConfig) -> jax.Array:
