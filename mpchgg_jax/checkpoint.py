@@ -213,6 +213,11 @@ class CheckpointStore:
             raise CheckpointError(f"checkpoint {where} was made for another setting; changed (checkpoint → now): "
                                   + "; ".join(diff))
         target = jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0))
+        mesh = getattr(self.trainer, "mesh", None)
+        if mesh is not None:  # read back split as the trainer splits it (each process its own part)
+            from mpchgg_jax.sharding import state_shardings  # noqa: PLC0415
+            target = jax.tree.map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
+                                  target, state_shardings(target, mesh))
         try:
             state = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
         except Exception as e:
@@ -226,6 +231,8 @@ class CheckpointStore:
         bad = _bad_statistics(state)
         if bad:
             raise CheckpointDamaged(f"checkpoint {where} holds negative normaliser statistics in {bad[:5]}")
+        if mesh is not None:  # placed as a fresh state from the trainer's jitted init is
+            return state
         # Orbax hands back arrays committed to a device, fresh states are uncommitted: jit keys its
         # cache on that, so without this the first cycle after a resume would compile again.
         return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)

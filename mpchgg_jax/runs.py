@@ -17,6 +17,7 @@ from typing import Annotated, Literal
 import tyro
 
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.distributed import DistributedConfig
 from mpchgg_jax.goals import HGGConfig
 
 
@@ -61,6 +62,14 @@ class RunConfig:
     """HGG settings (used with --algo hgg); max_dist defaults to the task's."""
     train: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()
     """Learner and schedule."""
+    distributed: bool = False
+    """One run over several processes (one per node or GPU, e.g. launched by srun): the envs, the
+    replay buffer and each learner batch split across every process' devices (num_envs, batch_size
+    and eval_episodes must divide by their count); process 0 writes the logs; --resume needs the
+    same process count. The process group comes from --cluster.* or the environment (JAX_*,
+    SLURM_*): see docs/cluster.md."""
+    cluster: DistributedConfig = DistributedConfig()
+    """The process group of --distributed (unset fields from the environment)."""
 
 
 PRESETS = {
@@ -121,7 +130,9 @@ def check_task(args: RunConfig) -> None:
 # earlier run), or that the checkpoint fingerprint covers in its own terms: the learner config
 # (less its schedule), HGG's settings (when HGG runs) and the physics engine as resolved.
 _NOT_RUN_SETTINGS = {"out", "run_name", "resume", "overwrite", "progress", "physics", "train", "hgg",
-                     "total_env_steps"}
+                     "total_env_steps",
+                     # how the processes find each other; their count enters the settings in train_run
+                     "distributed", "cluster"}
 
 
 def run_settings(args: RunConfig) -> dict:
@@ -156,7 +167,24 @@ def build_trainer(args: RunConfig):
     if args.algo == "hgg":
         from mpchgg_jax.goals.hook import hgg_goal_hook
         hook = hgg_goal_hook(env, args.hgg, args.train.num_envs, gamma=args.train.ddpg.gamma)
-    return make_train(env, args.train, goal_hook=hook)
+    mesh = None
+    if args.distributed:  # every process' devices (mpchgg_jax.distributed)
+        from mpchgg_jax.distributed import global_mesh  # noqa: PLC0415
+        mesh = global_mesh()
+    return make_train(env, args.train, goal_hook=hook, mesh=mesh)
+
+
+def _join_process_group(args: RunConfig) -> None:
+    """``--distributed``: join the process group (once per process) before JAX runs anything."""
+    from mpchgg_jax import distributed as dist  # noqa: PLC0415
+    if args.hgg.matching == "scipy" and args.algo == "hgg":
+        raise RunError("--distributed runs HGG's matching on the devices: use --hgg.matching hungarian "
+                       "(scipy's solver runs on one host)")
+    if not dist.is_initialized():
+        try:
+            dist.initialize(args.cluster)
+        except dist.DistributedError as e:
+            raise RunError(str(e)) from None
 
 
 def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, list[dict], float]:
@@ -167,6 +195,11 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
     are closed (a later ``resume=True`` continues from the last checkpoint)."""
     log = log or (lambda line: None)
     check_folder = check_folder or (lambda path: path.mkdir(parents=True, exist_ok=True))
+    from mpchgg_jax import distributed as dist  # noqa: PLC0415
+    if args.distributed:
+        _join_process_group(args)
+        if not dist.is_main_process():
+            log = lambda line: None  # noqa: E731  (process 0 speaks for the run)
     import jax
 
     from mpchgg_jax.checkpoint import CheckpointError, write_atomic
@@ -189,7 +222,8 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
                          "to resume: pass --overwrite to replace them, or another --run-name / --out")
 
     check_folder(run_dir)  # before the compile, which takes minutes
-    if not args.resume and earlier:
+    dist.barrier("run:folder-checked")  # every process has looked before process 0 changes it
+    if not args.resume and earlier and dist.is_main_process():
         remove_run_files(run_dir)
         (run_dir / "args.json").unlink(missing_ok=True)
         log(f"--overwrite: removed the earlier run's {', '.join(earlier)} from {run_dir}")
@@ -197,15 +231,24 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
         trainer = build_trainer(args)
         log(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
               f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
-              f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}")
-        if not (args.resume and (run_dir / "args.json").exists()):
+              f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}"
+              + (f"; {jax.process_count()} processes, {jax.device_count()} devices" if args.distributed else ""))
+        if not (args.resume and (run_dir / "args.json").exists()) and dist.is_main_process():
             # the arguments the run was started with (kept on resume: config.json records what ran last)
-            saved = dataclasses.asdict(dataclasses.replace(args, overwrite=False))
+            # (not the process group's addresses and ranks: each launch, and each process, has its own)
+            saved = dataclasses.asdict(dataclasses.replace(args, overwrite=False, cluster=DistributedConfig()))
             write_atomic(run_dir / "args.json", json.dumps(saved, indent=2, default=str))
+        settings = run_settings(args)
+        if jax.process_count() > 1:  # the buffer's split: a resume needs the same count
+            settings["num_processes"] = jax.process_count()
         t0 = time.perf_counter()
         _, rows = train(trainer, jax.random.PRNGKey(args.seed), run_dir=run_dir, resume=args.resume,
                         progress=args.progress, meta={"task": args.task, "seed": args.seed, "algo": args.algo},
-                        settings=run_settings(args))
+                        settings=settings)
     except CheckpointError as e:
         raise RunError(str(e)) from e
+    except jax.errors.JaxRuntimeError as e:
+        if args.distributed and jax.process_count() > 1:
+            raise dist.lost_process_error(e) from e
+        raise
     return run_dir, rows, time.perf_counter() - t0

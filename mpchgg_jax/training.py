@@ -166,6 +166,7 @@ class Trainer(NamedTuple):
     evaluate: Callable[[TrainState], EvalMetrics]
     initial_states: Callable[[jax.Array, jax.Array | None], Any]
     goal_settings: dict | None = None  # the goal hook's settings (GoalHook.settings)
+    mesh: Any = None  # the device mesh the state is split over (make_train's), None for one device
 
     def with_schedule(self, **fields) -> "Trainer":
         """The same compiled functions with other host-loop settings (num_cycles, eval_every,
@@ -349,7 +350,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
                    capacity_episodes=capacity, init=jax.jit(init), default_starts=jax.jit(default_starts),
                    cycle=jax.jit(cycle, donate_argnums=0), evaluate=jax.jit(evaluate),
                    initial_states=jax.jit(initial_states),
-                   goal_settings=None if goal_hook is None else goal_hook.settings)
+                   goal_settings=None if goal_hook is None else goal_hook.settings, mesh=mesh)
 
 
 # Host loop -----------------------------------------------------------------------------------
@@ -583,8 +584,12 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
       TrainingDiverged: a loss became non-finite (the message names the cycle).
     """
     from mpchgg_jax import checkpoint as ckpt
+    from mpchgg_jax import distributed as dist  # noqa: PLC0415
 
     cfg = trainer.cfg
+    # Several processes (mpchgg_jax.distributed): all of them run the cycles and write the
+    # checkpoints together; process 0 alone writes config.json, the logs and the policies.
+    main = dist.is_main_process()
     run_dir = Path(run_dir) if run_dir is not None else None
     meta = dict(meta or {})
     meta.setdefault("env", ckpt.env_name(trainer.env))
@@ -592,7 +597,8 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         raise ValueError("resume needs a run_dir")
     if run_dir is not None and not resume and run_files(run_dir):
         if overwrite:
-            remove_run_files(run_dir)
+            if main:
+                remove_run_files(run_dir)
         else:
             earlier = run_files(run_dir)
             probe = ckpt.CheckpointStore(run_dir / "checkpoints", trainer) if "checkpoints" in earlier else None
@@ -602,6 +608,8 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
             held = f"checkpoints (cycles {steps})" if steps else "an earlier run's files"
             raise ValueError(f"{run_dir} already holds {held}: {', '.join(earlier)}; resume it, start the new "
                              "run in another folder, or pass overwrite=True to replace it")
+    if run_dir is not None:
+        dist.barrier("train:folder-checked")  # no process finds the files another one writes next
     store = ckpt.CheckpointStore(run_dir / "checkpoints", trainer, settings=settings) if run_dir is not None else None
     if resume:
         state = store.restore_latest()
@@ -609,7 +617,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         state = trainer.init(key)
     start_cycle = int(state.cycle)
     log = None
-    if run_dir is not None:
+    if run_dir is not None and main:
         run_dir.mkdir(parents=True, exist_ok=True)
         config = {"train": config_to_dict(cfg), "meta": meta, "episode_steps": trainer.episode_steps,
                   "updates_per_cycle": trainer.updates_per_cycle, "utd": trainer.utd,
@@ -629,7 +637,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
 
     rows: list[dict] = []
     bar = None
-    if progress:
+    if progress and main:
         from tqdm.auto import tqdm
         bar = tqdm(total=cfg.num_cycles, initial=start_cycle, unit="cycle", dynamic_ncols=True)
     last = stop_after if stop_after is not None else cfg.num_cycles
@@ -668,8 +676,8 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
                 n = cfg.eval_episodes
                 score = (round(row["eval_success"] * n), round(row["eval_collision_free_success"] * n), n)
                 if _is_better_or_equal(score, tuple(int(x) for x in jax.device_get(state.best_score))):
-                    state = state.replace(best_score=jnp.asarray(score, jnp.int32))
-                    if run_dir is not None:
+                    state = state.replace(best_score=_like(state.best_score, score))
+                    if run_dir is not None and main:
                         ckpt.export_policy(run_dir / "best_policy", state.agent.policy, trainer,
                                            {**meta, "cycle": cycle_no, "eval_success": row["eval_success"]})
             rows.append(row)
@@ -684,7 +692,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
             save_now = cfg.checkpoint_every > 0 and cycle_no % cfg.checkpoint_every == 0
             if store is not None and (save_now or cycle_no == cfg.num_cycles):
                 store.save(state)
-        if run_dir is not None and int(state.cycle) == cfg.num_cycles:
+        if run_dir is not None and main and int(state.cycle) == cfg.num_cycles:
             ckpt.export_policy(run_dir / "final_policy", state.agent.policy, trainer,
                                {**meta, "cycle": int(state.cycle)})
     finally:
@@ -695,6 +703,15 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
         if store is not None:
             store.close()
     return state, rows
+
+
+def _like(old: jax.Array, value) -> jax.Array:
+    """``value`` as an int32 array placed as ``old`` is: a process-spanning ``old`` (several
+    processes) gets a global array of the same sharding, so that the next cycle neither recompiles
+    nor mixes one process' array into a global computation."""
+    if old.is_fully_addressable:
+        return jnp.asarray(value, jnp.int32)
+    return jax.device_put(np.asarray(value, np.int32), old.sharding)
 
 
 def _compile_in_parallel(trainer: Trainer, state: TrainState) -> None:
