@@ -167,11 +167,10 @@ def build_trainer(args: RunConfig):
     if args.algo == "hgg":
         from mpchgg_jax.goals.hook import hgg_goal_hook
         hook = hgg_goal_hook(env, args.hgg, args.train.num_envs, gamma=args.train.ddpg.gamma)
-    mesh = None
-    if args.distributed:  # every process' devices (mpchgg_jax.distributed)
+    if args.distributed:  # split over every process' devices (mpchgg_jax.distributed)
         from mpchgg_jax.distributed import global_mesh  # noqa: PLC0415
-        mesh = global_mesh()
-    return make_train(env, args.train, goal_hook=hook, mesh=mesh)
+        return make_train(env, args.train, goal_hook=hook, mesh=global_mesh())
+    return make_train(env, args.train, goal_hook=hook)
 
 
 def _join_process_group(args: RunConfig) -> None:

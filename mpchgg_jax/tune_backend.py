@@ -70,7 +70,8 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
                address: str | None = None, num_cpus: int | None = None,
                cpus_per_trial: float = 1.0, gpus_per_trial: float = 0.0,
                storage_path: str | Path | None = None, name: str | None = None,
-               ship_code: bool | None = None, log: Callable[[str], None] = print) -> None:
+               ship_code: bool | None = None, max_failures: int = 0,
+               log: Callable[[str], None] = print) -> None:
     """Run ``fn(payloads[i])`` as Tune trials; call ``on_done(i, result, error)`` in the driver for each.
 
     Args:
@@ -84,9 +85,13 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
       name: the Tune experiment name (default: a timestamp).
       ship_code: upload this package to the cluster's workers (runtime_env py_modules); default
         True for a remote ``address``, False for a local instance (the workers share this Python).
+      max_failures: times Tune runs a trial again after it failed (its worker died, its node was
+        lost, it raised) before reporting it failed; each run starts the trial afresh.
     """
     if not payloads:
         return
+    if max_failures < 0:
+        raise ValueError(f"max_failures must be >= 0, got {max_failures!r}")
     try:
         import ray  # noqa: PLC0415
         from ray import tune  # noqa: PLC0415
@@ -107,7 +112,8 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
         started = True
     resources = ray.cluster_resources()
     log(f"ray: {len(payloads)} trial(s) on a cluster with {resources.get('CPU', 0):g} CPU, "
-        f"{resources.get('GPU', 0):g} GPU; {cpus_per_trial:g} CPU + {gpus_per_trial:g} GPU per trial")
+        f"{resources.get('GPU', 0):g} GPU; {cpus_per_trial:g} CPU + {gpus_per_trial:g} GPU per trial"
+        + (f"; a failed trial is retried up to {max_failures} time(s)" if max_failures else ""))
 
     reported: set[int] = set()
 
@@ -126,7 +132,7 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
     run_config = tune.RunConfig(
         name=name or time.strftime("sweep-%Y%m%d-%H%M%S"),
         storage_path=None if storage_path is None else str(Path(storage_path).absolute()),
-        failure_config=tune.FailureConfig(max_failures=0, fail_fast=False),
+        failure_config=tune.FailureConfig(max_failures=max_failures, fail_fast=False),
         callbacks=[_Collect()], verbose=0)
     tuner = tune.Tuner(trainable, param_space={"trial": tune.grid_search(list(range(len(payloads))))},
                        tune_config=tune.TuneConfig(reuse_actors=False), run_config=run_config)

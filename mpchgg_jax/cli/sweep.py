@@ -71,13 +71,17 @@ class Args:
     settings_per_trial: int = 0
     """Cut groups into trials of at most this many settings (× all seeds); 0: one trial per group."""
     ray_address: str | None = None
-    """Ray backend: an existing cluster ('auto', 'ray://HOST:10001'); unset starts a local instance."""
+    """Ray backend: an existing cluster ('auto': the one `ray start` started on this machine,
+    'HOST:PORT': its head's address, 'ray://HOST:10001': Ray Client); unset starts a local instance."""
     ray_num_cpus: int | None = None
     """Ray backend, local instance: CPUs it may use (default: all)."""
     ray_cpus_per_trial: float = 1.0
     """Ray backend: CPUs reserved per trial."""
     ray_gpus_per_trial: float = 0.0
     """Ray backend: GPUs per trial (fractions share a card)."""
+    ray_max_failures: int = 1
+    """Ray backend: times a failed trial (a worker or node lost, a crash) is run again before it
+    is reported failed."""
     train: TrainConfig = TrainConfig(num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800,
                                      eval_every=5, eval_episodes=32, replay=ReplayConfig(size=20_000),
                                      ddpg=DDPGConfig(hidden=(64, 64)))
@@ -197,7 +201,8 @@ def run_sweep(args: Args, log=print) -> dict:
             [(groups[gi], seeds) for gi in pending], functools.partial(sw.execute_trial, make_env=factory),
             on_done=lambda i, result, error: finish(pending[i], result, error),
             address=args.ray_address, num_cpus=args.ray_num_cpus, cpus_per_trial=args.ray_cpus_per_trial,
-            gpus_per_trial=args.ray_gpus_per_trial, storage_path=out / "ray", log=log)
+            gpus_per_trial=args.ray_gpus_per_trial, storage_path=out / "ray", max_failures=args.ray_max_failures,
+            log=log)
 
     trials, timing = [], []
     for gi in range(len(groups)):
