@@ -116,8 +116,10 @@ def main(argv: list[str] | None = None) -> Path:
         print("\ninterrupted; " + (f"the last checkpoint is cycle {steps[-1]}; continue with --resume" if steps
                                    else "no checkpoint was saved yet: start the run again"), file=sys.stderr)
         raise SystemExit(130) from None
-    print(summarise(rows))
-    print(f"done in {seconds:.1f}s: {run_dir}")
+    from mpchgg_jax.distributed import is_main_process
+    if is_main_process():  # with --distributed every process has the same rows: one summary
+        print(summarise(rows))
+        print(f"done in {seconds:.1f}s: {run_dir}")
     return run_dir
 
 
