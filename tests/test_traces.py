@@ -27,7 +27,7 @@ def _once(jitted, **jit_kw):
     return jax.jit(chex.assert_max_traces(jitted.__wrapped__, n=1), **jit_kw)
 
 
-@pytest.mark.parametrize("algo", ["her", "hgg"])
+@pytest.mark.parametrize("algo", ["her", pytest.param("hgg", marks=pytest.mark.heavy)])
 def test_training_cycle_and_test_evaluation_trace_once(algo):
     env = make_point_env(TASK)
     cfg = TrainConfig(num_envs=4, batch_size=32, utd=1.0, num_cycles=4, warmup_steps=0, eval_every=1,
@@ -44,6 +44,7 @@ def test_training_cycle_and_test_evaluation_trace_once(algo):
     chex.assert_tree_all_finite((metrics.critic_loss, evaluation.success))
 
 
+@pytest.mark.heavy
 def test_episode_runner_traces_once_over_keys_and_weights():
     env = P.make_eval_env(f"Point:{TASK}", "mpc_hgg", clock_s=0.2)
     cfg = DDPGConfig(hidden=(8, 8))
