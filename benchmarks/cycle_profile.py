@@ -35,14 +35,13 @@ import json
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 T_START = time.perf_counter()
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax  # noqa: E402  (after T_START: the import is timed)
+import jax.numpy as jnp  # noqa: E402  (likewise)
 
 T_IMPORT_JAX = time.perf_counter() - T_START
 
@@ -56,7 +55,7 @@ def _stats(times):
 
 
 def _versions() -> dict:
-    import mujoco  # noqa: PLC0415
+    import mujoco
     dev = jax.devices()[0]
     out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax_version": jax.__version__,
            "mujoco_version": mujoco.__version__, "python_version": platform.python_version(),
@@ -64,7 +63,7 @@ def _versions() -> dict:
            "compile_cache": os.environ.get("MPCHGG_JAX_CACHE", "(default)"),
            "matmul_precision": os.environ.get("JAX_DEFAULT_MATMUL_PRECISION", "(default)")}
     try:
-        from importlib.metadata import version  # noqa: PLC0415
+        from importlib.metadata import version
         out["mujoco_mjx_version"] = version("mujoco-mjx")
         out["jaxlib_version"] = version("jaxlib")
     except Exception:  # noqa: BLE001 - a version we cannot read is just not reported
@@ -86,7 +85,7 @@ class Programs:
         t2 = time.perf_counter()
         try:
             hlo_lines = lowered.as_text().count("\n")
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001  (a version lookup: any failure leaves the field empty)
             hlo_lines = None
         self.compiled[name] = compiled
         self.rows[name] = {"lower_s": t1 - t0, "compile_s": t2 - t1, "total_s": t2 - t0,
@@ -189,13 +188,13 @@ def main(argv=None):
     if not train_argv:
         train_argv = ["gpu-fast", "--task", "DynamicSquareObstacles", "--algo", "hgg", "--physics", "mjx"]
 
-    from mpchgg_jax.cli import train as T  # noqa: PLC0415
-    from mujoco import mjx  # noqa: PLC0415
+    from mujoco import mjx
 
-    from mpchgg_jax import checkpoint as ckpt  # noqa: PLC0415
-    from mpchgg_jax import training  # noqa: PLC0415
-    from mpchgg_jax.agents import her  # noqa: PLC0415
-    from mpchgg_jax.goals.hook import hgg_goal_hook  # noqa: PLC0415
+    from mpchgg_jax import checkpoint as ckpt
+    from mpchgg_jax import training
+    from mpchgg_jax.agents import her
+    from mpchgg_jax.cli import train as T
+    from mpchgg_jax.goals.hook import hgg_goal_hook
 
     info = _versions()
     result = {**info, "train_argv": train_argv, "import_jax_s": T_IMPORT_JAX}

@@ -173,6 +173,7 @@ def contacts(args):
 def _guesses(x0, centers, half, actor):
     """{name: (H, 3) first guess}: the restart guesses and full input along ±x, ±y."""
     import jax.numpy as jnp
+
     from mpchgg_jax.mpc.actor import RESTART_STARTS, restart_guesses
     H, a = actor.mpc.horizon, actor.mpc.a_max
     g = restart_guesses(x0, centers, half, actor.replace(restarts=RESTART_STARTS))
@@ -184,6 +185,7 @@ def _guesses(x0, centers, half, actor):
 
 def restarts(args):
     import jax.numpy as jnp
+
     from mpchgg_jax import policies as P
     from mpchgg_jax.mpc import solve
     env = P.make_eval_env(args.task, "mpc_hgg")

@@ -64,7 +64,7 @@ def _versions() -> dict:
            "host": platform.processor() or platform.machine(), "host_cpus": os.cpu_count(),
            "usable_cores": native.available_cores()}
     try:
-        from importlib.metadata import version  # noqa: PLC0415
+        from importlib.metadata import version
         out["mujoco_mjx_version"] = version("mujoco-mjx")
         out["jaxlib_version"] = version("jaxlib")
     except Exception:  # noqa: BLE001 - a version we cannot read is just not reported
@@ -115,7 +115,7 @@ def _env_rollout(env, batch: int, steps: int, seed: int = 0, compile: bool = Tru
 def _recorded_controls(env, state, actions, lower_only: bool = False):
     """The env's own controls and obstacle poses for ``actions``: ctrl (T, B, nu), mocap (T, S, B, nmocap, 3);
     with ``lower_only`` the lowered program that computes them from (state, actions)."""
-    from mpchgg_jax.envs.obstacles import obstacle_state  # noqa: PLC0415
+    from mpchgg_jax.envs.obstacles import obstacle_state
 
     spec = env.spec
 
@@ -415,7 +415,7 @@ def main(argv=None):
                     rows.append(row)
                     if args.json:
                         _write_json(args.json, rows)
-                    g = lambda k, fmt="9.0f": format(row[k], fmt) if k in row else format("-", ">" + fmt[0])  # noqa: E731
+                    g = lambda k, fmt="9.0f": format(row[k], fmt) if k in row else format("-", ">" + fmt[0])
                     comp = "/".join(f"{row[k]:.1f}" if k in row else "-" for k in
                                     ("env_mjx_compile_s", "raw_mjx_compile_s", "env_native_compile_s"))
                     ratio = f"{row['native_over_mjx']:7.2f}x" if "native_over_mjx" in row else f"{'-':>8s}"

@@ -103,7 +103,7 @@ def main(argv=None) -> list[dict]:
     rows = []
     print(f"device {meta['device']} ({meta['backend']}), jax {meta['jax']}, mujoco {meta['mujoco']}; "
           f"paper: < {PAPER_CLAIM_LATENCY_MS} ms per timestep; "
-          f"{'pinned to core %d' % args.cpu_core if args.cpu_core is not None else 'not pinned'}")
+          f"{f'pinned to core {args.cpu_core}' if args.cpu_core is not None else 'not pinned'}")
     print(f"{'task':24s} {'what':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'p99/3ms':>8s} {'batch':>6s} {'µs/env':>9s}",
           flush=True)
 

@@ -25,10 +25,9 @@ import numpy as np
 
 from mpchgg_jax import get_task
 from mpchgg_jax.envs.obstacles import sample_obstacle_params
-from mpchgg_jax.mpc import MPCConfig, init_state, prediction, solve, step
-from mpchgg_jax.mpc import linsolve
-from mpchgg_jax.policies import actor_summary, default_actor_config
+from mpchgg_jax.mpc import MPCConfig, init_state, linsolve, prediction, solve, step
 from mpchgg_jax.mpc.scenarios import random_scenarios
+from mpchgg_jax.policies import actor_summary, default_actor_config
 from mpchgg_jax.runtime import pin_to_cpu_core
 
 PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
@@ -207,7 +206,7 @@ def main():
     print(f"device {env['device']} ({env['backend']}), jax {env['jax']}, {args.task}, H={mpc.horizon}, "
           f"{mpc.outer_iterations}x{mpc.inner_iterations} iterations, gradient={mpc.gradient}, "
           f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}, "
-          f"{'pinned to core %d' % args.cpu_core if args.cpu_core is not None else 'not pinned'}")
+          f"{f'pinned to core {args.cpu_core}' if args.cpu_core is not None else 'not pinned'}")
     print(f"{'what':33s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'cpu ms':>8s} {'solves/s':>10s} "
           f"{'compile s':>9s}  reference")
     for r in rows:

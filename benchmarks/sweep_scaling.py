@@ -139,7 +139,7 @@ def main(argv=None) -> list[dict]:
     compiled: dict = {}
     t_all = time.perf_counter()
     if args.parallel_compile:
-        from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+        from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(len(jobs)) as pool:
             futures = {name: pool.submit(compile_timed, fn, *xs) for name, (fn, xs) in jobs.items()}
             compiled = {name: f.result() for name, f in futures.items()}
@@ -148,7 +148,7 @@ def main(argv=None) -> list[dict]:
         compiled["lone"] = compile_timed(lone, k1, h1)
     lone_c, lone_compile = compiled["lone"]
     info["parallel_compile"] = args.parallel_compile
-    one = lambda: lone_c(k1, h1)  # noqa: E731
+    one = lambda: lone_c(k1, h1)
     jax.block_until_ready(one())  # first call apart (allocation)
     one_med, one_lo, one_hi = _timed(one, repeats=args.repeats)
 

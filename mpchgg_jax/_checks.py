@@ -38,8 +38,8 @@ def ensure_output_folder(path, name: str = "out"):
     """Create ``path`` (with its parents) and check that a file can be written there; returns it as
     a Path. Call it before the work whose results go there: a run must not end unable to save them.
     Raises :class:`OutputFolderError` naming the folder (``name``: the setting that gave it)."""
-    import tempfile  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
+    import tempfile
+    from pathlib import Path
 
     path = Path(path)
     if path.exists() and not path.is_dir():

@@ -71,8 +71,8 @@ def _finite(tree) -> list[str]:
 def _bad_statistics(tree) -> list[str]:
     """Paths of running normalisers whose count or M2 is negative: NaN after the square root, so the
     whole policy acts with NaN, yet finite (a damaged or hand-edited file; updates never make them)."""
-    from mpchgg_jax.agents.normaliser import NormaliserState  # noqa: PLC0415
-    is_norm = lambda x: isinstance(x, NormaliserState)  # noqa: E731
+    from mpchgg_jax.agents.normaliser import NormaliserState
+    is_norm = lambda x: isinstance(x, NormaliserState)
     leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=is_norm)[0]
     norms = [(path, x) for path, x in leaves if is_norm(x)]
     flags = jax.device_get([jnp.all(x.count >= 0) & jnp.all(x.m2 >= 0) for _, x in norms])
@@ -127,7 +127,8 @@ def physics_name(env) -> str:
 
 def fingerprint(trainer, settings: dict | None = None) -> dict:
     """What a checkpoint of ``trainer`` must match to be resumed: every TrainConfig field but the
-    :data:`RESUMABLE` and :data:`NOT_FINGERPRINTED` ones, the goal hook's settings, the env, its resolved physics engine, the
+    :data:`RESUMABLE` and :data:`NOT_FINGERPRINTED` ones, the goal hook's settings, the env, its
+    resolved physics engine, the
     sizes, and ``settings`` (the caller's own: e.g. `mpchgg train`'s task and seed)."""
     cfg = config_to_dict(trainer.cfg)
     for k in RESUMABLE + NOT_FINGERPRINTED:
@@ -216,7 +217,7 @@ class CheckpointStore:
         target = jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0))
         mesh = getattr(self.trainer, "mesh", None)
         if mesh is not None:  # read back split as the trainer splits it (each process its own part)
-            from mpchgg_jax.sharding import state_shardings  # noqa: PLC0415
+            from mpchgg_jax.sharding import state_shardings
             target = jax.tree.map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
                                   target, state_shardings(target, mesh))
         try:

@@ -148,7 +148,8 @@ class LogConfig:
         if not isinstance(self.wandb_project, str) or not self.wandb_project.strip():
             raise ValueError(f"wandb_project must be a non-empty name, got {self.wandb_project!r}")
         if self.wandb and importlib.util.find_spec("wandb") is None:
-            raise ValueError("Weights & Biases logging (wandb=True, --wandb) needs the wandb package: pip install wandb")
+            raise ValueError("Weights & Biases logging (wandb=True, --wandb) needs the wandb package: "
+                             "pip install wandb")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -219,7 +220,7 @@ class TrainConfig:
         """Gradient updates per cycle for episodes of ``episode_steps`` control steps."""
         return max(1, round(self.utd * self.num_envs * episode_steps / self.batch_size))
 
-    def replace(self, **overrides) -> "TrainConfig":
+    def replace(self, **overrides) -> TrainConfig:
         return dataclasses.replace(self, **overrides)
 
 
@@ -232,8 +233,8 @@ def dataclass_from_dict(cls, d: dict):
     """Inverse of ``dataclasses.asdict`` for a (nested) config dataclass ``cls``: nested dataclasses
     rebuilt, lists back to tuples, strings back to paths. A missing field keeps its default; an
     unknown one is a TypeError naming it."""
-    import typing  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
+    import typing
+    from pathlib import Path
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - names)

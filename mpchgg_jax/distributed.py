@@ -39,6 +39,7 @@ import os
 import re
 import socket
 
+
 def slurm_port(environ=os.environ) -> int:
     """The coordinator port when the address comes from SLURM's node list: JAX_COORDINATOR_PORT,
     else JAX's own choice, one per job in [61440, 65535] (SLURM_JOB_ID mod 4096), else 61440."""
@@ -97,11 +98,11 @@ class DistributedConfig:
                 _split_address(value, name)
 
     @classmethod
-    def from_env(cls, environ=os.environ, **fields) -> "DistributedConfig":
+    def from_env(cls, environ=os.environ, **fields) -> DistributedConfig:
         """A config of ``fields`` with the unset ones read from ``environ`` (JAX_*, then SLURM_*)."""
         return cls(**fields).resolve(environ)
 
-    def resolve(self, environ=os.environ) -> "DistributedConfig":
+    def resolve(self, environ=os.environ) -> DistributedConfig:
         """This config with its unset coordinator, process count, rank and local devices read from
         ``environ``; a DistributedError names what is still missing."""
         slurm = "SLURM_PROCID" in environ and "SLURM_NTASKS" in environ
@@ -139,7 +140,7 @@ class ProcessLost(RuntimeError):
 
 def lost_process_error(error: BaseException) -> ProcessLost:
     """The error a process of a broken group raises instead of XLA's (the first line of which it quotes)."""
-    import jax  # noqa: PLC0415
+    import jax
     first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
     n = jax.process_count()
     return ProcessLost(f"process {jax.process_index()} of {n} stopped: a collective with the other processes failed, "
@@ -186,9 +187,9 @@ def initialize(cfg: DistributedConfig) -> DistributedConfig:
     """Join this process to the group (``jax.distributed.initialize``); call it before JAX runs
     anything. Returns the config as resolved. On the CPU, the Gloo collectives are set up to
     listen on ``collectives_host`` (see the module docstring)."""
-    import jax  # noqa: PLC0415
-    from jax._src import distributed as jax_distributed  # noqa: PLC0415
-    from jax._src import xla_bridge  # noqa: PLC0415
+    import jax
+    from jax._src import distributed as jax_distributed
+    from jax._src import xla_bridge
 
     cfg = cfg.resolve()
     if jax_distributed.global_state.client is not None:
@@ -210,7 +211,7 @@ def initialize(cfg: DistributedConfig) -> DistributedConfig:
 
 
 def _cpu_collectives_are_gloo() -> bool:
-    import jax  # noqa: PLC0415
+    import jax
     return getattr(jax.config, "jax_cpu_collectives_implementation", "gloo") == "gloo"
 
 
@@ -218,9 +219,9 @@ def _listen_gloo_on(host: str) -> None:
     """Replace JAX's CPU backend factory by one whose Gloo collectives bind to ``host`` (JAX's own
     lets Gloo pick the address of the host's name). Needs a JAX that has not made its CPU backend
     yet."""
-    from jax._src import distributed as jax_distributed  # noqa: PLC0415
-    from jax._src import xla_bridge  # noqa: PLC0415
-    from jax._src.lib import _jax  # noqa: PLC0415
+    from jax._src import distributed as jax_distributed
+    from jax._src import xla_bridge
+    from jax._src.lib import _jax
 
     socket.getaddrinfo(host, None)  # an unknown name fails here, not inside XLA
 
@@ -234,17 +235,17 @@ def _listen_gloo_on(host: str) -> None:
 
 def is_initialized() -> bool:
     """Whether this process belongs to a process group of :func:`initialize`."""
-    from jax._src import distributed as jax_distributed  # noqa: PLC0415
+    from jax._src import distributed as jax_distributed
     return jax_distributed.global_state.client is not None
 
 
 def process_index() -> int:
-    import jax  # noqa: PLC0415
+    import jax
     return jax.process_index()
 
 
 def process_count() -> int:
-    import jax  # noqa: PLC0415
+    import jax
     return jax.process_count()
 
 
@@ -255,9 +256,9 @@ def is_main_process() -> bool:
 
 def global_mesh():
     """A 1-D data mesh (axis ``"data"``) over every process' devices, grouped by process."""
-    import jax  # noqa: PLC0415
+    import jax
 
-    from mpchgg_jax.sharding import data_mesh  # noqa: PLC0415
+    from mpchgg_jax.sharding import data_mesh
     devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
     return data_mesh(devices)
 
@@ -265,7 +266,7 @@ def global_mesh():
 def barrier(name: str, timeout_s: int = 600) -> None:
     """Wait until every process reaches ``barrier(name)`` (through the coordinator, no device
     computation); a no-op in a single process."""
-    from jax._src import distributed as jax_distributed  # noqa: PLC0415
+    from jax._src import distributed as jax_distributed
     client = jax_distributed.global_state.client
     if client is None or process_count() == 1:
         return

@@ -45,7 +45,8 @@ import json
 import math
 import time
 import typing
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -68,7 +69,8 @@ STATIC_KEYS = {"no_plan": P.NO_PLAN_RULES}
 DERIVED = {"mpc.margin_scale": float}
 """Sweep-only knobs: ``mpc.margin_scale`` multiplies every obstacle's (mx, my, mz) margins."""
 _UNSWEPT = {"mpc": {"shapes", "planar", "workspace_low", "workspace_high", "margins"}, "actor": {"mpc", "control_dt"}}
-"""Fields not swept: the task fixes them (shapes, planar, workspace, the clock), or a derived key stands in (margins)."""
+"""Fields not swept: the task fixes them (shapes, planar, workspace, the clock), or a derived key
+stands in (margins)."""
 
 
 # Keys and values ------------------------------------------------------------------------------
@@ -272,7 +274,7 @@ def make_group_eval(env, planner, group: EvalGroup, num_episodes: int,
     def ev(key: jax.Array) -> GroupArrays:
         return batched(vals, mode, key)
 
-    ev.lower = lambda key: batched.lower(vals, mode, key)  # noqa: E731  (compile apart from the run)
+    ev.lower = lambda key: batched.lower(vals, mode, key)
     ev.inputs = (vals, mode)
     return ev
 

@@ -75,9 +75,9 @@ class EvalSweepConfig:
 
 
 def _planner(args: EvalSweepConfig, env):
-    import jax  # noqa: PLC0415
+    import jax
 
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import policies as P
     if args.random_planner:
         return P.random_planner(jax.random.key(args.seed), env.observation_size), "random (64, 64)"
     if args.checkpoint is None:
@@ -94,10 +94,10 @@ def run_eval_sweep(args: EvalSweepConfig, *, log=_silent, argv: list[str] | None
     (default: silent); ``argv``: the command line to record in the results. Raises SweepSpecError (a
     ValueError) for a sweep that cannot run, before anything compiles; a group that raises is
     recorded (its ``error``) and the others go on."""
-    import jax  # noqa: PLC0415
+    import jax
 
-    from mpchgg_jax import evaluation as E  # noqa: PLC0415
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import evaluation as E
+    from mpchgg_jax import policies as P
 
     grid = es.parse_grid(list(args.grid))  # unknown keys / wrong types: before anything is built
     grid.setdefault("method", ["mpc_hgg"] if args.checkpoint or args.random_planner else ["mpc"])
@@ -188,7 +188,7 @@ def run_eval_sweep(args: EvalSweepConfig, *, log=_silent, argv: list[str] | None
                "device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__,
                "python": platform.python_version(), "argv": list(argv or [])}
     try:
-        import mujoco  # noqa: PLC0415
+        import mujoco
         results["mujoco"] = mujoco.__version__
     except ImportError:
         pass

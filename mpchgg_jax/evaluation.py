@@ -155,7 +155,7 @@ def collision_report(record, control_dt: float, limit: int | None = None) -> lis
     from its path), ``grip_speed`` (m/s), ``max_slack`` of the onset solve, ``steps`` (length of
     the event) and ``success_before`` (the goal was reached before it).
     """
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
     col = np.asarray(record.collision, bool)
     onset = np.asarray(collision_onsets(jnp.asarray(col)))

@@ -5,12 +5,11 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle, Rectangle
 
-from mpchgg_jax.envs import tasks as T  # noqa: E402
-
+from mpchgg_jax.envs import tasks as T
 
 
 def _draw_table(ax) -> None:

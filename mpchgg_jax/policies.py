@@ -24,8 +24,9 @@ returns an :class:`EpisodeRecord` (per-step flags, paths, sub-goals, plans, pred
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -365,15 +366,15 @@ def make_eval_env(task: str, method: str, *, clock_s: float = PAPER_CLOCK_S, phy
     ``task`` is a registered task, or ``'Point:<task>'`` for the pure-JAX point env with that
     task's obstacles (seconds on a CPU; for tests and smoke runs, not for results).
     """
-    from mpchgg_jax.envs.tasks import get_task  # noqa: PLC0415
+    from mpchgg_jax.envs.tasks import get_task
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     point, name = parse_task_name(task, bare_point=False)
     if point:
-        from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
+        from mpchgg_jax.envs.point import make_point_env
         base = get_task(name) if name != "Point" else make_point_env("Point").spec
         return make_point_env(name, **method_env_overrides(method, base, clock_s, hgg_rate_hz, mpc_rate_hz))
-    from mpchgg_jax import make_env  # noqa: PLC0415
+    from mpchgg_jax import make_env
     spec = get_task(task)
     return make_env(task, physics=physics, **method_env_overrides(method, spec, clock_s, hgg_rate_hz, mpc_rate_hz))
 
@@ -432,7 +433,7 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     G calls. The trajectories match the separate runs' up to float rounding, which depends on the
     batch size and which a closed loop can amplify: a seed reproduces a result at the same batching.
     """
-    from mpchgg_jax.runtime import warn_if_unconfigured  # noqa: PLC0415
+    from mpchgg_jax.runtime import warn_if_unconfigured
     warn_if_unconfigured()
     if getattr(env, "action_mode", policy.action_mode) != policy.action_mode:
         raise ValueError(f"method {policy.method!r} needs an env in {policy.action_mode!r} mode, "
@@ -472,12 +473,13 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
 
         _, (coll, succ, nonfin, action, info, grip, ach, opos, qp, bad) = jax.lax.scan(
             body, (states, carry), None, length=steps)
-        tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, E, ...) -> (E, T, ...)
-        cat = lambda first, rest: jnp.concatenate([first[:, None], tb(rest)], axis=1)  # noqa: E731
+        tb = lambda x: jnp.swapaxes(x, 0, 1)
+        cat = lambda first, rest: jnp.concatenate([first[:, None], tb(rest)], axis=1)
         o0 = states.obs.observation
         return EpisodeRecord(
             collision=tb(coll), success=tb(succ), nonfinite=tb(nonfin), action=tb(action),
-            rl_action=tb(info.rl_action), feasible=tb(info.feasible), fallback=tb(info.fallback), decelerate=tb(info.decelerate),
+            rl_action=tb(info.rl_action), feasible=tb(info.feasible), fallback=tb(info.fallback),
+            decelerate=tb(info.decelerate),
             since_feasible=tb(info.since_feasible), max_slack=tb(info.max_slack), subgoal=tb(info.subgoal),
             plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, layout.GRIP_POS], grip),
             achieved=cat(states.obs.achieved_goal, ach),
@@ -525,7 +527,7 @@ class EpisodeRunner:
     def __call__(self, keys: jax.Array, options=None, params=None) -> EpisodeRecord:
         return self._fn(keys, options, self.params if params is None else params)
 
-    def lower(self, keys: jax.Array, options=None, params=None) -> "_LoweredRunner":
+    def lower(self, keys: jax.Array, options=None, params=None) -> _LoweredRunner:
         return _LoweredRunner(self._fn.lower(keys, options, self.params if params is None else params), self.params)
 
 
@@ -578,7 +580,7 @@ def load_planner(path: str | Path, task: str, observation_size: int):
     Raises FileNotFoundError (with how to train one) when there is none, and ValueError naming both
     sides when it was trained for another task or observation size.
     """
-    from mpchgg_jax import checkpoint as ckpt  # noqa: PLC0415
+    from mpchgg_jax import checkpoint as ckpt
     directory = resolve_policy_dir(path, task)
     try:
         info = json.loads((directory / "policy.json").read_text())
@@ -602,8 +604,8 @@ def random_planner(key: jax.Array, observation_size: int, hidden: tuple[int, ...
     """A randomly initialised planner (zero-mean normalisers), for tests and latency benchmarks.
     ``config`` (a DDPGConfig) gives the architecture of a training run's exports instead of
     ``hidden``: the same program as its checkpoints (the weights are data)."""
-    from mpchgg_jax.agents.ddpg import make_ddpg  # noqa: PLC0415
-    from mpchgg_jax.configs import DDPGConfig  # noqa: PLC0415
+    from mpchgg_jax.agents.ddpg import make_ddpg
+    from mpchgg_jax.configs import DDPGConfig
     ddpg = make_ddpg(DDPGConfig(hidden=tuple(hidden)) if config is None else config, observation_size, 3, 4)
     return ParametricPlanner(params=ddpg.init(key).policy, apply=ddpg.policy_action)
 

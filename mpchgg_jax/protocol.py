@@ -124,7 +124,7 @@ class EvalConfig:
 
 
 def expand_tasks(tasks) -> list[str]:
-    from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, parse_task_name  # noqa: PLC0415
+    from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, parse_task_name
     out: list[str] = []
     for t in tasks:
         names = list(PAPER_TASKS) if t == "all" else [t]
@@ -152,7 +152,7 @@ def actor_overrides(args: EvalConfig) -> tuple[dict, dict]:
     setting given."""
     paper = args.actor == "paper"
     if paper:
-        from mpchgg_jax.policies import PAPER_ACTOR, PAPER_MPC  # noqa: PLC0415
+        from mpchgg_jax.policies import PAPER_ACTOR, PAPER_MPC
     actor = dict(PAPER_ACTOR) if paper else {}
     actor |= {k: getattr(args, k) for k in ("no_plan", "finger", "command", "restarts", "lead", "reach")
               if getattr(args, k) is not None}
@@ -172,7 +172,7 @@ def actor_overrides(args: EvalConfig) -> tuple[dict, dict]:
 def _planners(args: EvalConfig, tasks: list[str]) -> tuple[dict, dict]:
     """(task -> planner, task -> its DDPGConfig); fails before any rollout when a checkpoint is
     missing or does not fit."""
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import policies as P
     need = [m for m in args.methods if m in ("hgg", "mpc_hgg")]
     if not need:
         return {}, {}
@@ -192,7 +192,7 @@ def _planners(args: EvalConfig, tasks: list[str]) -> tuple[dict, dict]:
 
 def _actor_config(env, actor_kw: dict, mpc_kw: dict):
     """The MPC actor of an env at its control rate, with the command line's overrides."""
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import policies as P
     try:
         return P.default_actor_config(env.spec, env.spec.control_dt, actor_overrides=actor_kw, **mpc_kw)
     except ValueError as e:
@@ -218,7 +218,7 @@ def fingerprint(args: EvalConfig) -> dict:
     method); ``settings_sha256`` hashes the protocol settings with the task's resolved MPC actor
     (library defaults included) and physics. Builds each task's env (no compile) and reads the
     checkpoints; raises EvaluationError for a missing or bad one, as the evaluation would."""
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import policies as P
     settings = {k: v for k, v in dataclasses.asdict(args).items() if k not in _NOT_IN_FINGERPRINT}
     settings = json.loads(json.dumps(settings, default=str))
     actor_kw, mpc_kw = actor_overrides(args)
@@ -302,14 +302,14 @@ def check_out(args: EvalConfig, fp: dict) -> dict[str, dict]:
 def _save_task(out: Path, task: str, fp: dict, entries: list, actor, wall_s: float, figure) -> None:
     """One finished task's results (and its figure's episodes), each file written atomically; the
     JSON last, so that its presence means the task is complete."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+    from mpchgg_jax.checkpoint import write_atomic
     path = _task_file(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     title = None
     if figure is not None:
-        import io  # noqa: PLC0415
+        import io
         _, record, title = figure
         buf = io.BytesIO()
         np.savez(buf, **{f.name: np.asarray(getattr(record, f.name)) for f in dataclasses.fields(record)
@@ -321,9 +321,9 @@ def _save_task(out: Path, task: str, fp: dict, entries: list, actor, wall_s: flo
 
 
 def _load_figure(out: Path, task: str, rec: dict, spec):
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from mpchgg_jax.policies import EpisodeRecord  # noqa: PLC0415
+    from mpchgg_jax.policies import EpisodeRecord
     path = _task_file(out, task).with_suffix(".npz")
     if rec.get("figure_title") is None or not path.is_file():
         return None
@@ -360,9 +360,9 @@ def _groups(args: EvalConfig, task: str, planners: dict, actor_kw: dict, mpc_kw:
     HGG runs alone at 25 Hz; the MPC methods share one compiled runner at 100 Hz (MPCMode as data).
     Every (method, predictor, run) of a group is one group of episodes of a batched call.
     """
-    import jax  # noqa: PLC0415
+    import jax
 
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import policies as P
 
     groups = {"hgg": [("hgg", "true")] if "hgg" in args.methods else [],
               "mpc": [(m, p) for m in ("mpc", "mpc_hgg") if m in args.methods for p in args.predictor]}
@@ -417,11 +417,11 @@ def evaluate(args: EvalConfig, *, compiled: CompiledEvaluation | None = None, lo
     finished are read back. ``compiled``: programs from :func:`precompile`; ``log``: called with one
     line per result (default: silent); ``argv``: recorded in the results' meta."""
     log = log or (lambda line: None)
-    import jax  # noqa: PLC0415
-    import mujoco  # noqa: PLC0415
+    import jax
+    import mujoco
 
-    from mpchgg_jax import evaluation as E  # noqa: PLC0415
-    from mpchgg_jax import report as R  # noqa: PLC0415
+    from mpchgg_jax import evaluation as E
+    from mpchgg_jax import report as R
 
     tasks = expand_tasks(args.tasks)
     planners, configs = _planners(args, tasks)
@@ -438,7 +438,7 @@ def evaluate(args: EvalConfig, *, compiled: CompiledEvaluation | None = None, lo
             if rec.get("actor") is not None:
                 actor_settings[task] = rec["actor"]
             if args.figures:
-                from mpchgg_jax import policies as P  # noqa: PLC0415
+                from mpchgg_jax import policies as P
                 spec = P.make_eval_env(task, "mpc", clock_s=args.clock_s, physics=args.physics).spec
                 figure = _load_figure(args.out, task, rec, spec)
                 if figure is not None:

@@ -4,7 +4,8 @@ Offscreen rendering needs an OpenGL backend: on a CPU machine install OSMesa
 (`apt-get install libosmesa6`) and run with `MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa`; on a GPU
 machine use `MUJOCO_GL=egl`. Without one, only the top-down picture is written (`--video none`).
 
-The library side of ``mpchgg render``, e.g. mpchgg render --task DynamicSquareObstacles --policy scripted --out runs/render
+The library side of ``mpchgg render``, e.g.
+mpchgg render --task DynamicSquareObstacles --policy scripted --out runs/render
 """
 
 from __future__ import annotations
@@ -16,12 +17,13 @@ from typing import Literal
 
 import jax
 import numpy as np
+
 import mpchgg_jax as M
 from mpchgg_jax._checks import ensure_output_folder
 from mpchgg_jax.envs.scripted import scripted_policy
+from mpchgg_jax.envs.tasks import EvalTaskName, parse_task_name
 from mpchgg_jax.plotting import plot_episode
 from mpchgg_jax.rollout import episode_stats, rollout
-from mpchgg_jax.envs.tasks import EvalTaskName, parse_task_name
 
 
 class RenderError(ValueError):
@@ -84,7 +86,7 @@ def check_args(args: RenderConfig) -> None:
 
 def check_camera(mj_model, camera: str) -> None:
     """RenderError listing the model's cameras when ``camera`` is not one of them."""
-    import mujoco  # noqa: PLC0415
+    import mujoco
     if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
         names = [mj_model.camera(i).name for i in range(mj_model.ncam)]
         raise RenderError(f"--camera {camera!r} is not a camera of the scene; valid: {', '.join(names)}")
@@ -98,8 +100,8 @@ def make_policy(env, name: str, key):
 
 
 def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: int, fps: float) -> None:
-    import imageio.v2 as imageio  # noqa: PLC0415
-    import mujoco  # noqa: PLC0415
+    import imageio.v2 as imageio
+    import mujoco
 
     # A copy: the env keeps its model. MuJoCo's offscreen buffer is 640x480 unless the model asks for
     # more, and the renderer refuses a larger image, so the copy asks for the video's size.
@@ -109,7 +111,7 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
     d = mujoco.MjData(m)
     try:
         renderer = mujoco.Renderer(m, height, width)
-    except Exception as e:  # noqa: BLE001  (opening the OpenGL context: the failure an install fixes)
+    except Exception as e:
         raise RenderError(f"cannot open a {width}x{height} offscreen OpenGL context ({type(e).__name__}: "
                          f"{e}). Without an OpenGL backend, install one, e.g. `apt-get install libosmesa6` and set "
                          "MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa (MUJOCO_GL=egl on a GPU), or pass --video none"
@@ -131,7 +133,7 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
         imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
         return
     try:
-        import imageio_ffmpeg  # noqa: F401, PLC0415
+        import imageio_ffmpeg  # noqa: F401  (only whether it is installed)
     except ImportError as e:
         raise RenderError("MP4 output needs imageio-ffmpeg: pip install 'mpchgg_jax[render]' "
                          "(or imageio-ffmpeg), or pass --video gif") from e
@@ -141,10 +143,10 @@ def write_video(env, traj, path: pathlib.Path, camera: str, width: int, height: 
 def method_episode(args: RenderConfig, env):
     """One episode of an evaluated method (the evaluation protocol's clock) in ``env`` (``make_eval_env``'s):
     trajectory-like record, picture."""
-    import types  # noqa: PLC0415
+    import types
 
-    from mpchgg_jax import policies as P  # noqa: PLC0415
-    from mpchgg_jax.report import episode_figure  # noqa: PLC0415
+    from mpchgg_jax import policies as P
+    from mpchgg_jax.report import episode_figure
     planner = None
     if args.policy != "mpc":
         if not args.checkpoint:  # an empty path would be the current folder
@@ -153,7 +155,8 @@ def method_episode(args: RenderConfig, env):
             planner = P.load_planner(args.checkpoint, args.task, env.observation_size)[0]
         except (FileNotFoundError, ValueError) as e:
             raise RenderError(f"{e}") from None
-    rec = P.make_episode_runner(env, P.make_policy(args.policy, env.spec, planner=planner), 1)(jax.random.key(args.seed))
+    runner = P.make_episode_runner(env, P.make_policy(args.policy, env.spec, planner=planner), 1)
+    rec = runner(jax.random.key(args.seed))
     traj = types.SimpleNamespace(qpos=rec.qpos, desired_goal=rec.goal, obstacle_pos=rec.obstacle_pos, grip=rec.grip,
                                  achieved_goal=rec.achieved, collision=rec.collision, is_success=rec.success)
     title = f"{args.task} ({args.policy}, seed {args.seed})"
@@ -170,7 +173,7 @@ def render(args: RenderConfig, *, log=_silent) -> dict:
     check_args(args)
     ensure_output_folder(args.out, "out")
     if args.policy in ("hgg", "mpc", "mpc_hgg"):
-        from mpchgg_jax import policies as P  # noqa: PLC0415
+        from mpchgg_jax import policies as P
         env = P.make_eval_env(args.task, args.policy, physics=args.physics)
         if args.video != "none":
             check_camera(env.mj_model, args.camera)

@@ -149,7 +149,7 @@ def summary_line(task: str, method: str, predictor: str | None, mean: dict, tole
 
 
 def _sort_key(e: dict):
-    from mpchgg_jax.envs.tasks import PAPER_TASKS  # noqa: PLC0415
+    from mpchgg_jax.envs.tasks import PAPER_TASKS
     t = PAPER_TASKS.index(e["task"]) if e["task"] in PAPER_TASKS else len(PAPER_TASKS)
     m = list(METHOD_NAMES).index(e["method"]) if e["method"] in METHOD_NAMES else 9
     p = {None: 0, "true": 0, "constant_velocity": 1}.get(e["predictor"], 2)
@@ -170,7 +170,8 @@ def actor_label(actor: dict | None) -> str:
     fingers = f", fingers {actor['finger']}" if actor.get("finger") else ""
     fingers += ", checked fallback" if actor.get("fallback_check") else ""
     fingers += f", restarts {'+'.join(actor['restarts'])}" if actor.get("restarts") else ""
-    return (f"{actor['command']}, {actor['no_plan']}{fingers}, N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms{its}, "
+    return (f"{actor['command']}, {actor['no_plan']}{fingers}, "
+            f"N={actor['horizon']}×{1000 * actor['stage_dt']:.0f} ms{its}, "
             f"r={actor['cube_radius']:.3g}")
 
 
@@ -223,7 +224,7 @@ def markdown_table(results: dict) -> str:
 
 def success_figures(results: dict, predictor: str = "true", variant: str | None = None) -> dict:
     """task -> bar chart of success against N for each method (``predictor`` for the MPC methods)."""
-    from mpchgg_jax.plotting import plot_success_bars  # noqa: PLC0415
+    from mpchgg_jax.plotting import plot_success_bars
     tol = results["tolerances"]
     by_task: dict[str, dict] = {}
     own: set[str] = set()  # tasks with an entry of this variant
@@ -261,9 +262,9 @@ def panel_steps(record, episode: int = 0, panels: int = 4) -> list[int]:
 
 def episode_figure(spec, record, episode: int = 0, steps=None, title=None):
     """A Fig.-7-like top-down picture of episode ``episode`` of an :class:`EpisodeRecord`."""
-    from mpchgg_jax.plotting import plot_mpc_episode  # noqa: PLC0415
+    from mpchgg_jax.plotting import plot_mpc_episode
     steps = panel_steps(record, episode) if steps is None else steps
-    r = lambda x: np.asarray(x[episode])  # noqa: E731
+    r = lambda x: np.asarray(x[episode])
     return plot_mpc_episode(spec, r(record.grip), r(record.goal), r(record.obstacle_pos), r(record.subgoal),
                             r(record.plan), r(record.predicted), steps, collision=r(record.collision), title=title)
 
@@ -312,8 +313,9 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
     ``figures=False``: the JSON and the table only.
     Returns {"json", "markdown", "figures": [...]} paths.
     """
-    import shutil  # noqa: PLC0415
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import shutil
+
+    import matplotlib.pyplot as plt
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     draw, figures = figures, []
@@ -340,7 +342,7 @@ def write_report(folder: str | Path, results: dict, episodes: dict | None = None
             shutil.copyfile(src, dst)
         figures.append(dst)
     json_path = folder / "results.json"
-    from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+    from mpchgg_jax.checkpoint import write_atomic
     write_atomic(json_path, json.dumps(_clean(results), indent=1, allow_nan=False))
     md = ["# Evaluation results (docs/design.md §7)", "",
           "Success rate with collision tolerance N (an episode fails once its collision *events* exceed N; "

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -48,8 +48,9 @@ def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], jax.Array], key: 
     qpos = jax.vmap(lambda s: env.physics.qpos(s.data))
     final, recs = jax.lax.scan(body, state0, None, length=steps)
     grip, ag, op, action, reward, coll, lost, succ, qp = (jnp.swapaxes(r, 0, 1) for r in recs)
-    cat = lambda first, rest: jnp.concatenate([first[:, None], rest], axis=1)  # noqa: E731
-    traj = Trajectory(grip=cat(state0.obs.observation[:, layout.GRIP_POS], grip), achieved_goal=cat(state0.obs.achieved_goal, ag),
+    cat = lambda first, rest: jnp.concatenate([first[:, None], rest], axis=1)
+    traj = Trajectory(grip=cat(state0.obs.observation[:, layout.GRIP_POS], grip),
+                      achieved_goal=cat(state0.obs.achieved_goal, ag),
                       desired_goal=state0.obs.desired_goal, obstacle_pos=cat(obst(state0), op), action=action,
                       reward=reward, collision=coll, object_lost=lost, is_success=succ,
                       qpos=cat(qpos(state0), qp))

@@ -18,8 +18,8 @@ import tyro
 
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.distributed import DistributedConfig
-from mpchgg_jax.goals import HGGConfig
 from mpchgg_jax.envs.tasks import TaskName
+from mpchgg_jax.goals import HGGConfig
 
 
 class RunError(ValueError):
@@ -119,7 +119,7 @@ def run_dir_of(args: RunConfig) -> Path:
 def check_task(args: RunConfig) -> None:
     """RunError naming the task (or its episode length) when the env cannot be built: checked on
     the spec alone, so before any model is built or compiled."""
-    from mpchgg_jax.sweep import EnvFactory  # noqa: PLC0415
+    from mpchgg_jax.sweep import EnvFactory
     overrides = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
     try:
         EnvFactory(task=args.task, physics=args.physics).spec(overrides)
@@ -150,7 +150,7 @@ def with_total_env_steps(args: RunConfig) -> RunConfig:
     if isinstance(args.total_env_steps, bool) or not isinstance(args.total_env_steps, int) \
             or args.total_env_steps < 1:
         raise RunError(f"total_env_steps must be an integer >= 1, got {args.total_env_steps!r}")
-    from mpchgg_jax.sweep import EnvFactory  # noqa: PLC0415
+    from mpchgg_jax.sweep import EnvFactory
     overrides = {} if args.episode_steps is None else {"episode_steps": args.episode_steps}
     steps = EnvFactory(task=args.task, physics=args.physics).spec(overrides).episode_steps
     per_cycle = args.train.num_envs * steps
@@ -169,14 +169,14 @@ def build_trainer(args: RunConfig):
         from mpchgg_jax.goals.hook import hgg_goal_hook
         hook = hgg_goal_hook(env, args.hgg, args.train.num_envs, gamma=args.train.ddpg.gamma)
     if args.distributed:  # split over every process' devices (mpchgg_jax.distributed)
-        from mpchgg_jax.distributed import global_mesh  # noqa: PLC0415
+        from mpchgg_jax.distributed import global_mesh
         return make_train(env, args.train, goal_hook=hook, mesh=global_mesh())
     return make_train(env, args.train, goal_hook=hook)
 
 
 def _join_process_group(args: RunConfig) -> None:
     """``--distributed``: join the process group (once per process) before JAX runs anything."""
-    from mpchgg_jax import distributed as dist  # noqa: PLC0415
+    from mpchgg_jax import distributed as dist
     if args.hgg.matching == "scipy" and args.algo == "hgg":
         raise RunError("--distributed runs HGG's matching on the devices: use --hgg.matching hungarian "
                        "(scipy's solver runs on one host)")
@@ -195,11 +195,11 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
     are closed (a later ``resume=True`` continues from the last checkpoint)."""
     log = log or (lambda line: None)
     check_folder = check_folder or (lambda path: path.mkdir(parents=True, exist_ok=True))
-    from mpchgg_jax import distributed as dist  # noqa: PLC0415
+    from mpchgg_jax import distributed as dist
     if args.distributed:
         _join_process_group(args)
         if not dist.is_main_process():
-            log = lambda line: None  # noqa: E731  (process 0 speaks for the run)
+            log = lambda line: None
     import jax
 
     from mpchgg_jax.checkpoint import CheckpointError, write_atomic
@@ -213,7 +213,8 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
     if args.resume and not has_ckpts:
         raise RunError(f"nothing to resume: {ckpts} holds no checkpoint (start the run without --resume"
                          + (", with --overwrite to replace the earlier run's files)" if run_dir.is_dir() else ")"))
-    earlier = (["args.json"] if (run_dir / "args.json").exists() else []) + (run_files(run_dir) if run_dir.is_dir() else [])
+    earlier = ((["args.json"] if (run_dir / "args.json").exists() else [])
+               + (run_files(run_dir) if run_dir.is_dir() else []))
     if not args.resume and earlier and not args.overwrite:
         if has_ckpts:
             raise RunError(f"{run_dir} already holds a run: continue it with --resume, pass another "
@@ -230,8 +231,9 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
     try:
         trainer = build_trainer(args)
         log(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
-              f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle (UTD {trainer.utd:.2f}), "
-              f"buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; device {jax.devices()[0].device_kind}; run {run_dir}"
+              f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle "
+              f"(UTD {trainer.utd:.2f}), buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; "
+              f"device {jax.devices()[0].device_kind}; run {run_dir}"
               + (f"; {jax.process_count()} processes, {jax.device_count()} devices" if args.distributed else ""))
         if not (args.resume and (run_dir / "args.json").exists()) and dist.is_main_process():
             # the arguments the run was started with (kept on resume: config.json records what ran last)

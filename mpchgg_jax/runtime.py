@@ -6,7 +6,8 @@ XLA thread idle (7 of 7 tries; 400 episodes, or the process on one core, ran thr
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` the same runs finished (5 of 5;
 ``docs/limitations.md``).
 Call :func:`configure` once, first thing (before JAX starts a backend: XLA reads its flags once,
-then): it applies :func:`xla_cpu_workaround`, which adds that flag to ``XLA_FLAGS`` unless the flag is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, the installed
+then): it applies :func:`xla_cpu_workaround`, which adds that flag to ``XLA_FLAGS`` unless the flag
+is set there already, ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default``, the installed
 jaxlib does not have the flag (XLA aborts on an unknown one), or an accelerator plugin is
 installed (GPU machines; unless ``JAX_PLATFORMS=cpu``). It affects
 CPU programs only. Every ``mpchgg`` command calls it; importing ``mpchgg_jax`` does not, and a
@@ -91,7 +92,7 @@ def quiet_mjx_import() -> None:
     buf = io.StringIO()
     try:
         with contextlib.redirect_stdout(buf):
-            import mujoco.mjx  # noqa: F401, PLC0415
+            import mujoco.mjx  # noqa: F401  (imported here so that the lines it prints are caught)
     except ImportError:
         pass  # the code that needs MJX reports it
     finally:
@@ -123,11 +124,11 @@ def warn_if_unconfigured(environ=os.environ) -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if cores > 4:
         return
-    import jax  # noqa: PLC0415
+    import jax
     if jax.default_backend() != "cpu":
         return
     _warned = True
-    import warnings  # noqa: PLC0415
+    import warnings
     warnings.warn(f"mpchgg_jax on a {cores}-core CPU: XLA:CPU's default scheduler can hang large "
                   "evaluations here; call mpchgg_jax.runtime.configure() first thing in the program "
                   "(before JAX runs anything), or set MPCHGG_JAX_XLA_CPU_SCHEDULER=default to silence "

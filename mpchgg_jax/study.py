@@ -37,6 +37,7 @@ import tyro
 
 from mpchgg_jax._checks import ensure_output_folder
 from mpchgg_jax.checkpoint import write_atomic
+from mpchgg_jax.envs.tasks import EvalTaskName
 from mpchgg_jax.protocol import (
     CompiledEvaluation,
     EvalConfig,
@@ -48,7 +49,6 @@ from mpchgg_jax.protocol import (
     precompile,
 )
 from mpchgg_jax.runs import PRESETS, RunConfig, check_task, train_run
-from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 class StudyError(ValueError):
@@ -142,7 +142,7 @@ def train_config(args: StudyConfig, task: str, eta: float) -> tuple[str, RunConf
 def train_task(args: StudyConfig, task: str, eta: float, *, log=_silent) -> tuple[Path, float]:
     """Train (or resume, or skip) one planner; returns its run folder and the wall-clock spent now.
     KeyboardInterrupt propagates once the segment is recorded (a rerun resumes the training)."""
-    from mpchgg_jax.training import summarise  # noqa: PLC0415
+    from mpchgg_jax.training import summarise
 
     name, config = train_config(args, task, eta)
     run_dir = args.out / "train" / name
@@ -222,9 +222,9 @@ class Precompiling:
 def start_precompile(args: StudyConfig, task: str, eta: float, first: bool, *, log=_silent) -> Precompiling | None:
     """Compile the evaluation of (task, η) in a daemon thread with an untrained planner of the
     architecture the training will export (see ``StudyConfig.precompile``); None when there is nothing to do."""
-    import jax  # noqa: PLC0415
+    import jax
 
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import policies as P
 
     wanted = args.precompile == "on" or (args.precompile == "auto" and jax.default_backend() != "cpu")
     if not wanted or (_eval_dir(args, task, eta) / "results.json").is_file():
@@ -357,7 +357,7 @@ def evaluate_task(args: StudyConfig, task: str, eta: float, run_dir: Path, first
     """Evaluate one planner (on ``compiled``'s programs where given), or skip an evaluation of these
     very weights and settings; one of other weights or actor settings (a retrained planner, new
     library defaults) is run again."""
-    from mpchgg_jax import report as R  # noqa: PLC0415
+    from mpchgg_jax import report as R
 
     eval_dir = _eval_dir(args, task, eta)
     config = eval_config(args, task, eta, run_dir, first)
@@ -400,9 +400,8 @@ def run_study(args: StudyConfig, *, log=_silent, argv: list[str] | None = None) 
     in each evaluation's results (None for a library call). Raises :class:`StudyError` (or the
     library's other ValueErrors) for settings that cannot run, before any training;
     KeyboardInterrupt propagates (a rerun with the same settings continues where it stopped)."""
-    from mpchgg_jax import report as R  # noqa: PLC0415
-
-    from mpchgg_jax import compile_cache  # noqa: PLC0415
+    from mpchgg_jax import compile_cache
+    from mpchgg_jax import report as R
 
     tasks = expand_tasks(args.tasks)
     check_settings(args, tasks)

@@ -17,7 +17,8 @@ A sweep is a list of *settings* (dicts ``{"ddpg.gamma": 0.95, ...}`` of dotted T
 
 The library never reads argv or writes files; ``mpchgg sweep`` is the CLI (resume, table,
 JSON, plots). :func:`run_group` runs one group (or a chunk of one, :func:`split_groups`) and is what
-both backends execute: in this process (local) or as a Ray Tune trial (mpchgg_jax.tune_backend). A run's ``episode_return`` is in the env's η (the env is built once per group);
+both backends execute: in this process (local) or as a Ray Tune trial (mpchgg_jax.tune_backend).
+A run's ``episode_return`` is in the env's η (the env is built once per group);
 HGG's c and L are not vmapped here (they are HGGConfig constants inside the goal hook).
 """
 
@@ -31,7 +32,8 @@ import math
 import time
 import types
 import typing
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -394,9 +396,9 @@ class EnvFactory:
         overrides = dict(env_overrides or {})
         point, name = parse_task_name(self.task)
         if point:
-            from mpchgg_jax.envs.point import POINT_SPEC  # noqa: PLC0415
+            from mpchgg_jax.envs.point import POINT_SPEC
             return POINT_SPEC.replace(**overrides) if name == "Point" else get_task(name, **overrides)
-        from mpchgg_jax.envs.env import PHYSICS  # noqa: PLC0415
+        from mpchgg_jax.envs.env import PHYSICS
         if self.physics not in PHYSICS:
             raise ValueError(f"physics must be one of {PHYSICS}, got {self.physics!r}")
         return get_task(self.task, **overrides)
@@ -410,7 +412,7 @@ class EnvFactory:
         if not point:
             physics = self.physics
             if physics == "auto":
-                from mpchgg_jax.envs.env import _native_available  # noqa: PLC0415
+                from mpchgg_jax.envs.env import _native_available
                 physics = "native" if jax.default_backend() == "cpu" and _native_available() else "mjx"
         spec = json.loads(json.dumps(dataclasses.asdict(self.spec(env_overrides)), default=str))
         return {"task": self.task, "physics": physics, "spec": spec}
@@ -419,9 +421,9 @@ class EnvFactory:
         eta = cfg.ddpg.eta
         point, name = parse_task_name(self.task)
         if point:
-            from mpchgg_jax.envs.point import make_point_env  # noqa: PLC0415
+            from mpchgg_jax.envs.point import make_point_env
             return make_point_env(name, eta=eta, **env_overrides)
-        import mpchgg_jax  # noqa: PLC0415
+        import mpchgg_jax
         return mpchgg_jax.make_env(self.task, eta=eta, physics=self.physics, **env_overrides)
 
 
@@ -587,7 +589,7 @@ def tune_mpc_weights(config, scen: ClosedLoopScenarios, steps: int, clearance: f
 
     w0 = config.weights
     logw = jnp.log(jnp.stack([w0.pos, w0.input, w0.slack, w0.terminal_vel]))
-    loss = lambda lw: closed_loop_cost(weights_from_log(lw), scen, config, steps, clearance)  # noqa: E731
+    loss = lambda lw: closed_loop_cost(weights_from_log(lw), scen, config, steps, clearance)
     tx = optax.adam(lr)
 
     @jax.jit
@@ -613,5 +615,5 @@ def tune_mpc_weights(config, scen: ClosedLoopScenarios, steps: int, clearance: f
 def sweep_mpc_weights(config, scen: ClosedLoopScenarios, steps: int, clearance: float, grid: jax.Array):
     """The closed-loop objective of many weight vectors in one vmapped call: grid (W, 4) of
     (w_pos, w_input, w_slack, w_terminal_vel) -> (objective (W,), info of (W,))."""
-    fn = lambda w: closed_loop_cost(weights_from_log(jnp.log(w)), scen, config, steps, clearance)  # noqa: E731
+    fn = lambda w: closed_loop_cost(weights_from_log(jnp.log(w)), scen, config, steps, clearance)
     return jax.jit(jax.vmap(fn))(grid)

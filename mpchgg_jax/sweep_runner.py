@@ -63,9 +63,9 @@ class SweepConfig:
     ray_max_failures: int = 1
     """Ray backend: times a failed trial (a worker or node lost, a crash) is run again before it
     is reported failed."""
-    train: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800,
-                                     eval_every=5, eval_episodes=32, replay=ReplayConfig(size=20_000),
-                                     ddpg=DDPGConfig(hidden=(64, 64)))
+    train: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig(
+        num_envs=16, batch_size=128, utd=4.0, num_cycles=20, warmup_steps=800, eval_every=5, eval_episodes=32,
+        replay=ReplayConfig(size=20_000), ddpg=DDPGConfig(hidden=(64, 64)))
     """The base config every setting overrides (its flags are train's: --num-envs, --ddpg.actor-lr, ...)."""
 
 
@@ -134,7 +134,7 @@ def run_sweep(args: SweepConfig, *, log=_silent) -> dict:
     groups = sw.split_groups(groups, args.settings_per_trial)
     seeds = list(range(args.seeds))
     if args.backend == "ray":
-        from mpchgg_jax import tune_backend  # noqa: PLC0415
+        from mpchgg_jax import tune_backend
         if not tune_backend.available():
             raise sw.SweepSpecError(tune_backend._INSTALL_HINT)
     out = args.out
@@ -146,7 +146,7 @@ def run_sweep(args: SweepConfig, *, log=_silent) -> dict:
     # A group's id keys on everything that alters its result, the task and physics included, so a
     # rerun into the same --out with other settings computes its own groups.
     gids = [g.fingerprint(seeds, settings, env=factory.identity(g.env_overrides)) for g in groups]
-    for gi, group in enumerate(groups):
+    for gi, _group in enumerate(groups):
         gid = gids[gi]
         path = out / "groups" / f"{gid}.json"
         if path.exists():
@@ -174,13 +174,13 @@ def run_sweep(args: SweepConfig, *, log=_silent) -> dict:
         for gi in pending:
             try:
                 result = sw.run_group(groups[gi], seeds, factory)
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:  # noqa: BLE001  (a failing group is recorded; the others go on)
                 log(traceback.format_exc().rstrip())
                 finish(gi, None, f"{type(e).__name__}: {e}")
             else:
                 finish(gi, result, None)
     elif pending:
-        import functools  # noqa: PLC0415
+        import functools
         tune_backend.run_trials(
             [(groups[gi], seeds) for gi in pending], functools.partial(sw.execute_trial, make_env=factory),
             on_done=lambda i, result, error: finish(pending[i], result, error),

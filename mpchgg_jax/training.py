@@ -39,9 +39,10 @@ import json
 import shutil
 import time
 import warnings
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -72,13 +73,13 @@ class StepCount:
     low: jax.Array  # () u32: the count % 2**32
 
     @classmethod
-    def of(cls, n: int) -> "StepCount":
+    def of(cls, n: int) -> StepCount:
         n = int(n)
         if not 0 <= n < 2 ** 64:
             raise ValueError(f"a step count must lie in [0, 2**64), got {n}")
         return cls(high=jnp.asarray(n >> 32, jnp.uint32), low=jnp.asarray(n & 0xFFFFFFFF, jnp.uint32))
 
-    def add(self, n: int) -> "StepCount":
+    def add(self, n: int) -> StepCount:
         """The count plus ``n`` (a Python int in [0, 2**32)), carrying into the high word."""
         if not 0 <= n < 2 ** 32:
             raise ValueError(f"StepCount.add takes 0 <= n < 2**32, got {n}")
@@ -125,7 +126,7 @@ class GoalHook(NamedTuple):
     """
 
     init: Callable[[jax.Array], Any]
-    select: Callable[[jax.Array, Any, Callable, "EpisodeStarts"], tuple[Any, "EpisodeStarts", dict]]
+    select: Callable[[jax.Array, Any, Callable, EpisodeStarts], tuple[Any, EpisodeStarts, dict]]
     observe: Callable[[Any, Episodes], Any]
     settings: dict | None = None
 
@@ -169,7 +170,7 @@ class Trainer(NamedTuple):
     goal_settings: dict | None = None  # the goal hook's settings (GoalHook.settings)
     mesh: Any = None  # the device mesh the state is split over (make_train's), None for one device
 
-    def with_schedule(self, **fields) -> "Trainer":
+    def with_schedule(self, **fields) -> Trainer:
         """The same compiled functions with other host-loop settings (num_cycles, eval_every,
         checkpoint_every): these never enter the jitted code, so nothing recompiles."""
         allowed = {"num_cycles", "eval_every", "checkpoint_every"}
@@ -222,7 +223,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
     episodes and every learner batch are split across its devices, the agent replicated
     (data-parallel gradients); num_envs, batch_size and eval_episodes must divide by its size.
     """
-    from mpchgg_jax.runtime import warn_if_unconfigured  # noqa: PLC0415
+    from mpchgg_jax.runtime import warn_if_unconfigured
     warn_if_unconfigured()
     spec = env.spec
     steps = int(spec.episode_steps)
@@ -249,7 +250,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
         along = functools.partial(shd.constrain_leading, mesh=mesh)
         pin = functools.partial(shd.constrain_state, mesh=mesh)
     else:
-        along = pin = lambda tree: tree  # noqa: E731
+        along = pin = lambda tree: tree
 
     def init(key: jax.Array, hyper=None) -> TrainState:
         """A fresh run; ``hyper`` (a DDPGHyper, default the config's) may be traced (sweeps vmap it)."""
@@ -285,7 +286,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
         final, (seen, achieved, actions, collision, reward, success, broken) = rollout(env, states0, action_fn,
                                                                                       key_act, steps)
         last_seen = _noisy_observation(key_noise, final.obs.observation, cfg.obs_noise_std)
-        tb = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, B, ...) -> (B, T, ...)
+        tb = lambda x: jnp.swapaxes(x, 0, 1)
         achieved = jnp.concatenate([tb(achieved), final.obs.achieved_goal[:, None]], axis=1)
         episodes = Episodes(obs=jnp.concatenate([tb(seen), last_seen[:, None]], axis=1), achieved=achieved,
                             goal=states0.obs.desired_goal, action=tb(actions), collision=tb(collision),
@@ -424,7 +425,7 @@ class RunLog:
 
     def __init__(self, run_dir: Path, resume_cycle: int | None = None, *, resume_env_steps: int | None = None,
                  wandb: bool = False, wandb_project: str = "mpchgg_jax", wandb_config: dict | None = None):
-        from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+        from mpchgg_jax.checkpoint import write_atomic
 
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -471,14 +472,14 @@ class RunLog:
 def _start_wandb(run_dir: Path, project: str, config: dict | None, resume: bool):
     """A Weights & Biases run for ``run_dir`` (its id kept in run_dir/wandb_id, so that a resumed
     run continues it); WANDB_MODE (e.g. offline) and WANDB_DIR are wandb's own."""
-    import os  # noqa: PLC0415
-    import secrets  # noqa: PLC0415
+    import os
+    import secrets
 
     try:
-        import wandb  # noqa: PLC0415
+        import wandb
     except ImportError:
         raise ValueError("Weights & Biases logging (--wandb) needs the wandb package: pip install wandb") from None
-    from mpchgg_jax.checkpoint import write_atomic  # noqa: PLC0415
+    from mpchgg_jax.checkpoint import write_atomic
 
     id_file = run_dir / "wandb_id"
     run_id = id_file.read_text().strip() if resume and id_file.exists() else None
@@ -540,7 +541,7 @@ def _is_better_or_equal(score: tuple[int, int, int], best: tuple[int, int, int])
     reorders success itself); exact, so that an equal later evaluation ties."""
     if best[0] < 0:
         return True
-    rank = lambda k, j, n: Fraction(2 * n * k + j, 2 * n * n)  # noqa: E731
+    rank = lambda k, j, n: Fraction(2 * n * k + j, 2 * n * n)
     return rank(*score) >= rank(*best)
 
 
@@ -585,7 +586,7 @@ def train(trainer: Trainer, key: jax.Array, *, run_dir: str | Path | None = None
       TrainingDiverged: a loss became non-finite (the message names the cycle).
     """
     from mpchgg_jax import checkpoint as ckpt
-    from mpchgg_jax import distributed as dist  # noqa: PLC0415
+    from mpchgg_jax import distributed as dist
 
     cfg = trainer.cfg
     # Several processes (mpchgg_jax.distributed): all of them run the cycles and write the

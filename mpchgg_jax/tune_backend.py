@@ -22,8 +22,9 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 _INSTALL_HINT = 'the ray backend needs Ray Tune: pip install -e ".[sweep]" (or pip install "ray[tune]")'
 
@@ -31,7 +32,7 @@ _INSTALL_HINT = 'the ray backend needs Ray Tune: pip install -e ".[sweep]" (or p
 def available() -> bool:
     """Whether ``ray.tune`` can be imported here."""
     try:
-        import ray.tune  # noqa: F401, PLC0415
+        import ray.tune  # noqa: F401  (only whether it is installed)
     except ImportError:
         return False
     return True
@@ -54,7 +55,7 @@ def _error_text(error: BaseException | None) -> str:
 
 
 def _trainable(config: dict, *, payloads: Sequence[Any], fn: Callable[[Any], dict], gpu_share: bool) -> None:
-    from ray import tune  # noqa: PLC0415
+    from ray import tune
     if gpu_share:
         # Trials sharing a GPU: JAX must not grab 75 % of its memory in each worker. Each Tune
         # trial is a fresh actor process, so this is set before JAX touches a device there.
@@ -93,8 +94,8 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
     if max_failures < 0:
         raise ValueError(f"max_failures must be >= 0, got {max_failures!r}")
     try:
-        import ray  # noqa: PLC0415
-        from ray import tune  # noqa: PLC0415
+        import ray
+        from ray import tune
     except ImportError as e:
         raise ImportError(_INSTALL_HINT) from e
 
@@ -104,7 +105,7 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
         if ship_code is None:
             ship_code = address is not None
         if ship_code:
-            import mpchgg_jax  # noqa: PLC0415
+            import mpchgg_jax
             kw["runtime_env"] = {"py_modules": [str(Path(mpchgg_jax.__file__).parent)]}
         if address is None:
             kw["num_cpus"] = num_cpus

@@ -19,12 +19,12 @@ if "MPCHGG_JAX_CACHE" not in os.environ:
     os.environ["MPCHGG_JAX_CACHE"] = tempfile.mkdtemp(prefix="mpchgg-test-xla-")
     atexit.register(shutil.rmtree, os.environ["MPCHGG_JAX_CACHE"], True)
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import pytest  # noqa: E402
-from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
+import jax
+import jax.numpy as jnp
+import pytest
+from jax.experimental.compilation_cache import compilation_cache
 
-import mpchgg_jax as M  # noqa: E402
+import mpchgg_jax as M
 
 M.runtime.configure()  # the process setup every program using the library makes first
 

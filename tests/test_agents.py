@@ -161,7 +161,7 @@ def test_update_moves_targets_by_polyak_per_update():
     # target' = ρ·target + (1 − ρ)·online_after_update for the actor and the critic alike.
     state = INIT(jax.random.PRNGKey(0))
     other = INIT(jax.random.PRNGKey(7))
-    shift = lambda tree: jax.tree.map(lambda x: x + 0.5, tree)  # noqa: E731
+    shift = lambda tree: jax.tree.map(lambda x: x + 0.5, tree)
     state = state.replace(actor_target=shift(other.actor), critic_target=shift(other.critic))
     new, metrics = UPDATE(state, _batch(jax.random.PRNGKey(1)))
     rho = CFG.polyak ** (1.0 / CFG.polyak_span)

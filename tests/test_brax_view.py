@@ -190,7 +190,7 @@ needs_brax = pytest.mark.skipif(not HAVE_BRAX, reason='brax is not installed (pi
 @pytest.fixture
 def brax_compat():
     """Brax 0.14.2's trainers on jax >= 0.10 (see ensure_jax_compat_for_brax); undone after."""
-    from mpchgg_jax.envs import ensure_jax_compat_for_brax  # noqa: PLC0415
+    from mpchgg_jax.envs import ensure_jax_compat_for_brax
     defined = ensure_jax_compat_for_brax()
     yield
     if defined:
@@ -199,7 +199,7 @@ def brax_compat():
 
 @needs_brax
 def test_view_has_every_member_of_brax_env_interface():
-    from brax.envs.base import Env  # noqa: PLC0415
+    from brax.envs.base import Env
     view = BraxView(make_point_env())
     missing = [name for name in Env.__abstractmethods__ | {"unwrapped"} if not hasattr(view, name)]
     assert not missing
@@ -211,7 +211,7 @@ def test_view_has_every_member_of_brax_env_interface():
 def test_brax_own_auto_reset_repeats_the_first_goal_and_ours_does_not():
     """The reason for ResamplingAutoReset: Brax's training wrap returns each lane to its cached
     first state (the same goal every episode); wrap_for_training draws a new one."""
-    from brax.envs import training  # noqa: PLC0415
+    from brax.envs import training
     view = BraxView(make_point_env("Point", episode_steps=3))
     goals = {}
     for name, wrap in (("brax", training.wrap), ("ours", wrap_for_training)):
@@ -260,7 +260,7 @@ class _GoalRecorder:
 def test_brax_sac_trains_on_the_view(task, brax_compat):
     """Brax's SAC for 400 env steps (4 lanes, 50-step episodes) on C MuJoCo: it runs, its metrics
     are finite, and the lanes' goals changed at their episode ends."""
-    from brax.training.agents.sac import train as sac  # noqa: PLC0415
+    from brax.training.agents.sac import train as sac
     num_envs, log, progress = 4, [], []
     view = BraxView(M.make_env(task, physics="native"))
 
@@ -289,7 +289,7 @@ def test_brax_sac_trains_on_the_view(task, brax_compat):
 def test_brax_ppo_trains_on_the_playground_dict_view(brax_compat):
     """Brax's PPO on Playground's dict observation ({"state": ...}, read by its networks' default
     obs key) of the obstacle task's point env: it runs and its metrics are finite."""
-    from brax.training.agents.ppo import train as ppo  # noqa: PLC0415
+    from brax.training.agents.ppo import train as ppo
     view = BraxView(make_point_env("DynamicSquareObstacles"), obs_mode="playground_dict")
     assert view.observation_size == {"state": (25 + 9 * 2 + 3,)}
     _, _, metrics = ppo.train(

@@ -86,9 +86,9 @@ def test_a_command_help_is_that_tool_s_help(capsys):
 
 def test_task_names_a_task_in_every_tool():
     """--task (train, render, sweep) is also evaluate's and reproduce's flag (--tasks there)."""
-    import tyro  # noqa: PLC0415
+    import tyro
 
-    from mpchgg_jax.cli import evaluate, reproduce  # noqa: PLC0415
+    from mpchgg_jax.cli import evaluate, reproduce
     for module in (evaluate, reproduce):
         assert tyro.cli(module.Args, args=["--task", TASK]).tasks == (TASK,)
         assert tyro.cli(module.Args, args=["--tasks", TASK, "all"]).tasks == (TASK, "all")
@@ -96,7 +96,7 @@ def test_task_names_a_task_in_every_tool():
 
 @pytest.mark.parametrize(("total", "cycles"), [(10_000, 13), (8_000, 10), (1, 1)])
 def test_total_env_steps_sets_the_fewest_cycles_that_reach_it(total, cycles):
-    from mpchgg_jax.cli import train  # noqa: PLC0415
+    from mpchgg_jax.cli import train
     args = train.parse_args(["cpu", "--task", "Point", "--num-envs", "16", "--episode-steps", "50",
                              "--total-env-steps", str(total)])
     assert args.train.num_cycles == cycles  # ceil(total / (16 envs × 50 steps))

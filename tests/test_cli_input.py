@@ -12,26 +12,25 @@ import subprocess
 import sys
 import types
 from pathlib import Path
+from types import SimpleNamespace
 
 import mujoco
 import numpy as np
 import pytest
-from types import SimpleNamespace
 
 from mpchgg_jax import report as R
+from mpchgg_jax import study as study_lib
 from mpchgg_jax import sweep as sw
+from mpchgg_jax.cli import eval_sweep as eval_sweep_cli
+from mpchgg_jax.cli import evaluate as evaluate_cli
+from mpchgg_jax.cli import render as render_cli
+from mpchgg_jax.cli import report as report_cli
+from mpchgg_jax.cli import rollout as rollout_cli
+from mpchgg_jax.cli import run_command
+from mpchgg_jax.cli import sweep as sweep_cli
+from mpchgg_jax.cli import train as train_cli
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-from mpchgg_jax.cli import eval_sweep as eval_sweep_cli  # noqa: E402
-from mpchgg_jax.cli import evaluate as evaluate_cli  # noqa: E402
-from mpchgg_jax.cli import render as render_cli  # noqa: E402
-from mpchgg_jax.cli import report as report_cli  # noqa: E402
-from mpchgg_jax import study as study_lib  # noqa: E402
-from mpchgg_jax.cli import reproduce as reproduce_cli  # noqa: E402
-from mpchgg_jax.cli import run_command  # noqa: E402
-from mpchgg_jax.cli import rollout as rollout_cli  # noqa: E402
-from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
-from mpchgg_jax.cli import train as train_cli  # noqa: E402
 
 TASK = "Point:DynamicSquareObstacles"
 

@@ -78,7 +78,7 @@ def test_mjx_contact_cap_keeps_the_collisions(square_env):
         flags.append(np.stack(hits, 1))
     capped, every = flags
     assert every.any(1).sum() >= 2, "the probe should collide in several envs"
-    first = lambda c: np.where(c.any(1), c.argmax(1), steps)  # noqa: E731
+    first = lambda c: np.where(c.any(1), c.argmax(1), steps)
     np.testing.assert_array_equal(first(capped), first(every))
     upto = np.arange(steps)[None] <= first(every)[:, None]
     np.testing.assert_array_equal(capped[upto], every[upto])
@@ -181,7 +181,7 @@ def test_gradients_are_finite_at_reflections():
     # Times exactly at a reflection of obstacle 0: s = 4aφ + v t = a (mod 4a).
     a, v, phi = p.amplitude[0], p.speed[0], p.phase[0]
     t_ref = ((a - 4 * a * phi) % (4 * a)) / v
-    f = lambda t, speed, phase: O.obstacle_state(p.replace(speed=speed, phase=phase), t)[0][0, 0]  # noqa: E731
+    f = lambda t, speed, phase: O.obstacle_state(p.replace(speed=speed, phase=phase), t)[0][0, 0]
     grads = jax.grad(f, argnums=(0, 1, 2))(t_ref, p.speed, p.phase)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
 
@@ -210,7 +210,7 @@ def test_held_cube_stays_within_1cm_over_50_full_speed_steps(name):
     g0 = np.asarray(spec.gripper_start)
     rng = np.random.default_rng(0)
     target, worst = g0.copy(), 0.0
-    for k in range(50):
+    for _k in range(50):
         a = np.sign(rng.uniform(-1, 1, 3))  # full speed, random direction changes
         grip = d.site("grip").xpos.copy()
         target = np.clip(np.clip(target + spec.action_scale * a, spec.workspace_low, spec.workspace_high),

@@ -2,8 +2,6 @@
 a vmapped group equal to each setting compiled alone, the CLI (table, JSON, a failing group)."""
 
 import json
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -11,8 +9,7 @@ import pytest
 
 from mpchgg_jax import eval_sweep as es
 from mpchgg_jax import policies as P
-
-from mpchgg_jax.cli import eval_sweep as eval_cli  # noqa: E402
+from mpchgg_jax.cli import eval_sweep as eval_cli
 
 TASK = "Point:DynamicSquareObstacles"
 

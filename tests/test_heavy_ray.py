@@ -2,15 +2,13 @@
 trials and run on a local two-CPU Ray instance (bound to 127.0.0.1 only) gives the rows of the
 same sweep run locally as one group."""
 
-import sys
-from pathlib import Path
 
 import pytest
 
 ray = pytest.importorskip("ray", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 pytest.importorskip("ray.tune", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 
-from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402  (after the optional extra's importorskip)
 
 pytestmark = pytest.mark.heavy
 
@@ -31,7 +29,7 @@ def loopback_ray():
     On Linux Ray swaps a loopback node address for the machine's routable one, and its servers
     then listen on every interface, unless its cluster mode is off: off here (the setting's name
     says Windows and macOS; it is read by this process and by the Ray processes it starts)."""
-    from ray._private import ray_constants  # noqa: PLC0415
+    from ray._private import ray_constants
 
     if ray.is_initialized():
         ray.shutdown()
@@ -44,7 +42,7 @@ def loopback_ray():
                 ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
                          _node_ip_address="127.0.0.1")
                 break
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:
                 ray.shutdown()
                 if attempt == 2 or "timed out during startup" not in str(e):
                     raise
@@ -68,9 +66,9 @@ def test_ray_one_setting_trials_equal_the_local_group(loopback_ray, tmp_path):
     local = sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=["--out", str(tmp_path / "local")]
                                                    + GRID + SMALL), log=lambda s: None)
     assert len(list((tmp_path / "local" / "groups").glob("*.json"))) == 1
-    key = lambda t: (t["setting"], t["seed"])  # noqa: E731
+    key = lambda t: (t["setting"], t["seed"])
     by_local = {key(t): t for t in local["trials"]}
-    rows = lambda s: [by_local[s, r][c] for r in (0, 1) for c in CURVES]  # noqa: E731
+    rows = lambda s: [by_local[s, r][c] for r in (0, 1) for c in CURVES]
     assert rows(0) != rows(1), (rows(0), rows(1))
     assert any(x > 0 for r in (0, 1) for x in by_local[0, r]["train_success"] + by_local[1, r]["train_success"])
 

@@ -152,7 +152,7 @@ def test_config_for_task_and_k():
     cfg = goals.HGGConfig.for_task(spec, pool_size=4096)
     assert goals.HGGConfig(pool_size=4096).resolve(spec) == cfg
     with pytest.raises(ValueError, match="resolve"):
-        goals.HGGConfig().lipschitz_scaled
+        _ = goals.HGGConfig().lipschitz_scaled
     assert cfg.max_dist == pytest.approx(spec.max_goal_distance)
     assert cfg.lipschitz_scaled == pytest.approx(5.0 / spec.max_goal_distance / 0.02)
     assert cfg.num_targets_for(64) == 64 and cfg.num_targets_for(4096) == 256

@@ -127,8 +127,8 @@ def test_plan_state_is_the_double_integrator_at_any_time():
 @pytest.mark.heavy
 def test_servo_command_is_the_servo_inverse():
     """'servo': target = p(Δt/2) + (kv/kp)·v(Δt/2) + (m/kp)·a_0, so kp(target − p) − kv·v = m·a."""
-    from mpchgg_jax.mpc.actor import plan_state, servo_inertia
     from mpchgg_jax.envs import scene
+    from mpchgg_jax.mpc.actor import plan_state, servo_inertia
 
     cfg = ActorConfig(mpc=MPC, command="servo")
     assert cfg.servo_lead == pytest.approx(scene.HAND_KV / scene.HAND_KP)

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from mpchgg_jax import get_task
-from mpchgg_jax.mpc import MPCConfig, solve
-from mpchgg_jax.mpc import linsolve
+from mpchgg_jax.mpc import MPCConfig, linsolve, solve
 from mpchgg_jax.mpc.linsolve import spd_solve
 from mpchgg_jax.mpc.scenarios import random_scenarios
 
@@ -67,13 +66,13 @@ def test_own_cholesky_matches_library_and_vmaps(method):
 def test_own_cholesky_gradients_match_library(method):
     rng = np.random.default_rng(1)
     a, b = _spd(rng, (2, 2), 6)
-    loss = lambda m: (lambda a, b: jnp.sum(jnp.sin(3.0 * spd_solve(a, b, m))))  # noqa: E731
+    loss = lambda m: (lambda a, b: jnp.sum(jnp.sin(3.0 * spd_solve(a, b, m))))
     ga_l, gb_l = jax.jit(jax.grad(loss("library"), argnums=(0, 1)))(a, b)
     ga_p, gb_p = jax.jit(jax.grad(loss(method), argnums=(0, 1)))(a, b)
     assert _rel(gb_p, gb_l) < 1e-5
     # The matrix gradient is defined up to its antisymmetric part (the routes fold it differently):
     # what a symmetric perturbation sees must agree.
-    sym = lambda g: 0.5 * (g + jnp.swapaxes(g, -1, -2))  # noqa: E731
+    sym = lambda g: 0.5 * (g + jnp.swapaxes(g, -1, -2))
     assert _rel(sym(ga_p), sym(ga_l)) < 1e-4
     # and against a central difference along a symmetric direction
     d = jnp.asarray(rng.normal(size=a.shape), jnp.float32)

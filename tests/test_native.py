@@ -125,7 +125,7 @@ def test_collisions_agree_with_mjx_when_driving_into_the_rows(square_env, nat):
     _, _, cm, _ = _episode(square_env.step, square_env.reset(keys), actions)
     _, _, cn, _ = _episode(nat.step, nat.reset(keys), actions)
     assert cn.any(), "the probe should collide somewhere"
-    first = lambda c: np.where(c.any(0), c.argmax(0), -1)  # noqa: E731
+    first = lambda c: np.where(c.any(0), c.argmax(0), -1)
     np.testing.assert_array_equal(first(cn), first(cm))
 
 
@@ -172,7 +172,7 @@ def test_rebuilt_warm_start_matches_c_mujoco(nat):
     ctrl = np.r_[rng.uniform(-0.05, 0.05, 3), 0.019, 0.019]
     control = np.concatenate([np.tile(ctrl, (20, 1)), mocap.reshape(20, -1)], 1)[None]
     states, sens = ph.rollout(state[None], np.zeros((1, m.nv)), control)
-    for t in range(20):
+    for _t in range(20):
         d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
     loop = np.empty(ph.layout.nstate)
@@ -275,7 +275,7 @@ def test_thread_count_far_above_cores_is_clamped_with_a_warning():
 
 def test_push_native_step_and_mjcf_argument():
     """Push (no obstacles): no collision sensors, an explicit mjcf gives the same backend."""
-    from mpchgg_jax.envs import scene  # noqa: PLC0415
+    from mpchgg_jax.envs import scene
 
     env = M.make_env("Push", physics="native", num_threads=1)
     s = jax.jit(env.step)(env.reset(jax.random.key(0)), jnp.asarray([0.0, 1.0, 0.0, 0.0]))
@@ -287,7 +287,7 @@ def test_push_native_step_and_mjcf_argument():
 @pytest.mark.slow
 def test_scripted_controller_success_rate_matches_mjx(square_env, nat):
     """The scripted carry controller succeeds as often on both backends (within sampling error)."""
-    from mpchgg_jax.envs.scripted import scripted_policy  # noqa: PLC0415
+    from mpchgg_jax.envs.scripted import scripted_policy
 
     pol = jax.jit(jax.vmap(scripted_policy(square_env.env.spec)))
     rates = []

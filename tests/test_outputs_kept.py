@@ -152,9 +152,8 @@ def test_evaluate_refuses_to_replace_another_evaluation(tmp_path):
 def test_evaluate_main_refuses_an_out_of_other_results_before_any_rollout(tmp_path, monkeypatch, capsys):
     """The same refusal through ``mpchgg evaluate`` in this process (no subprocess): a rollout or a
     write would fail the test."""
-    from mpchgg_jax import cli  # noqa: PLC0415
-
-    from mpchgg_jax import policies as P  # noqa: PLC0415
+    from mpchgg_jax import cli
+    from mpchgg_jax import policies as P
 
     def never(*a, **k):
         raise AssertionError("an episode runner was built: the folder should have been refused before")

@@ -304,7 +304,7 @@ def test_untrained_planner_of_the_training_config_lowers_to_the_checkpoints_prog
     loaded = P.load_planner(planner_dir, TASK, env.observation_size)[0]
     template = P.random_planner(jax.random.key(3), env.observation_size, config=DDPGConfig(hidden=(32, 32)))
     key = jax.random.key(0)
-    text = lambda pl: P.make_episode_runner(env, P.make_policy("hgg", env.spec, planner=pl), E, 5).lower(key).as_text()  # noqa: E731
+    text = lambda pl: P.make_episode_runner(env, P.make_policy("hgg", env.spec, planner=pl), E, 5).lower(key).as_text()
     assert text(template) == text(loaded)
     wider = P.random_planner(jax.random.key(3), env.observation_size, config=DDPGConfig(hidden=(32, 64)))
     assert text(wider) != text(loaded)
@@ -313,10 +313,11 @@ def test_untrained_planner_of_the_training_config_lowers_to_the_checkpoints_prog
 def test_precompiled_evaluation_runs_the_checkpoint_not_the_template(planner_dir, tmp_path, caplog):
     """evaluate.precompile (reproduce.py's background compile) lowers with an untrained planner; the
     evaluation must then run the checkpoint's weights on those programs, not the template's."""
-    import dataclasses  # noqa: PLC0415
+    import dataclasses
 
-    import tyro  # noqa: PLC0415
-    from mpchgg_jax.cli import evaluate as E  # noqa: PLC0415
+    import tyro
+
+    from mpchgg_jax.cli import evaluate as E
 
     def args_for(methods):
         return tyro.cli(E.Args, args=["--tasks", TASK, "--methods", *methods, "--predictor", "true",

@@ -3,7 +3,6 @@ failing trial is reported while the rest continue, a restarted sweep skips finis
 either backend), spec errors stop the sweep before Ray starts."""
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,9 +10,8 @@ import pytest
 ray = pytest.importorskip("ray", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 pytest.importorskip("ray.tune", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 
-from mpchgg_jax import tune_backend  # noqa: E402
-
-from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax import tune_backend  # noqa: E402  (after the optional extra's importorskip)
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402  (after the optional extra's importorskip)
 
 pytestmark = pytest.mark.heavy  # Ray start-up and sweeps through the command line
 

@@ -28,8 +28,8 @@ ray = pytest.importorskip("ray", reason='Ray Tune is an optional extra: pip inst
 pytest.importorskip("ray.tune", reason='Ray Tune is an optional extra: pip install -e ".[sweep]"')
 psutil = pytest.importorskip("psutil")  # a dependency of Ray
 
-from mpchgg_jax import tune_backend  # noqa: E402
-from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
+from mpchgg_jax import tune_backend  # noqa: E402  (after the optional extra's importorskip)
+from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402  (after the optional extra's importorskip)
 
 pytestmark = [pytest.mark.heavy, pytest.mark.distributed]
 
@@ -95,7 +95,7 @@ def ray_cluster():
                         "--node-ip-address=127.0.0.1", "--num-cpus=1", "--disable-usage-stats"], env=env,
                        check=True, capture_output=True, timeout=180)
         # This process drives the sweeps: its Ray driver stays on loopback as well.
-        from ray._private import ray_constants  # noqa: PLC0415
+        from ray._private import ray_constants
         mp.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         mp.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
         yield address, root
@@ -140,7 +140,7 @@ def test_sweep_on_the_cluster_equals_the_local_backend(ray_cluster, tmp_path):
     print(f"cluster sweep: {time.perf_counter() - t0:.1f} s")
     assert not ray.is_initialized()  # the sweep connected, and let go of the cluster at the end
     assert any("2 trial(s) on a cluster with 2 CPU" in m for m in logs), logs
-    key = lambda t: (t["setting"], t["seed"])  # noqa: E731
+    key = lambda t: (t["setting"], t["seed"])
     by_local, by_ray = {key(t): t for t in local["trials"]}, {key(t): t for t in res["trials"]}
     assert set(by_ray) == set(by_local) and len(by_ray) == 4
     assert [by_local[0, r]["train_success"] for r in (0, 1)] != [by_local[1, r]["train_success"] for r in (0, 1)]
@@ -155,7 +155,7 @@ def test_sweep_on_the_cluster_equals_the_local_backend(ray_cluster, tmp_path):
 def _fail_first_run(arg):
     """Trial function: its first run in a fresh marker folder dies (as a lost worker would end it),
     the next run returns the answer; records the node of every run."""
-    import ray as ray_  # noqa: PLC0415
+    import ray as ray_
     folder, x = arg
     runs = sorted(Path(folder).glob(f"{x}-run-*"))
     (Path(folder) / f"{x}-run-{len(runs)}").write_text(ray_.get_runtime_context().get_node_id())

@@ -2,16 +2,13 @@
 
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 
 from mpchgg_jax import evaluation as E
 from mpchgg_jax import report as R
-
-from mpchgg_jax.cli import evaluate as evaluate  # noqa: E402
-from mpchgg_jax.cli import report as report_cli  # noqa: E402
+from mpchgg_jax.cli import evaluate as evaluate
+from mpchgg_jax.cli import report as report_cli
 
 TASK = "Point:DynamicSquareObstacles"
 
@@ -118,7 +115,7 @@ def test_cli_errors(tmp_path, capsys):
 def test_reproduce_smoke(tmp_path):
     """reproduce.py on the point env: train two tiny planners (their evaluations compiled in the
     background meanwhile), evaluate, report, archive; a rerun skips all."""
-    from mpchgg_jax.cli import reproduce as reproduce  # noqa: PLC0415
+    from mpchgg_jax.cli import reproduce as reproduce
     argv = ["--tasks", TASK, "--preset", "cpu", "--episodes", "2", "--runs", "1", "--clock-s", "0.3",
             "--predictor", "true", "--out", str(tmp_path), "--precompile", "on",
             "--train-args=--num-cycles 2 --eval-every 2 --warmup-steps 100 --num-envs 2 --ddpg.hidden 16 16"]

@@ -20,14 +20,13 @@ import pytest
 
 import mpchgg_jax
 from mpchgg_jax import checkpoint as ckpt
-from mpchgg_jax import training
+from mpchgg_jax import cli, training
+from mpchgg_jax.cli import train as train_cli
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
 
 ROOT = Path(mpchgg_jax.__file__).resolve().parents[1]  # the checkout under test (its experiments/ too)
 TRAIN_PY = ROOT / "experiments" / "train.py"
-from mpchgg_jax import cli  # noqa: E402
-from mpchgg_jax.cli import train as train_cli  # noqa: E402
 
 _TIMING = ("wall_s", "env_steps_per_s", "updates_per_s")
 

@@ -70,7 +70,7 @@ def test_the_installed_jaxlib_is_searched_for_the_flag():
 
 
 def test_accelerator_plugins_are_found_under_jax_plugins(tmp_path, monkeypatch):
-    import importlib.util  # noqa: PLC0415
+    import importlib.util
 
     real = importlib.util.find_spec
 
@@ -143,7 +143,7 @@ def test_mjx_evaluation_of_600_episodes_finishes_on_the_cpu(tmp_path):
     tries, every XLA thread idle); with it, ~1 min. The command line calls
     mpchgg_jax.runtime.configure(), which applies it. A stall of the child's CPU time fails it
     (checked: with ``MPCHGG_JAX_XLA_CPU_SCHEDULER=default`` in the child's environment it fails)."""
-    import time  # noqa: PLC0415
+    import time
 
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MPCHGG_JAX_XLA_CPU_SCHEDULER")}
     env["MPCHGG_JAX_CACHE"] = "off"

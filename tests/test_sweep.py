@@ -2,18 +2,15 @@
 diverged trial, a failing group, restart skips finished groups), vmapped run = lone run."""
 
 import json
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
 from mpchgg_jax import sweep as sw
+from mpchgg_jax.cli import sweep as sweep_cli
 from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
-
-from mpchgg_jax.cli import sweep as sweep_cli  # noqa: E402
 
 BASE = TrainConfig(num_envs=8, batch_size=64, utd=1.0, num_cycles=2, warmup_steps=0, eval_every=2,
                    eval_episodes=8, replay=ReplayConfig(size=2000), ddpg=DDPGConfig(hidden=(8, 8)))
@@ -87,7 +84,7 @@ def test_random_search_draws_typed_values_in_range():
 
 
 def test_cli_spec_error_exits_before_compiling(tmp_path, capsys):
-    from mpchgg_jax.cli import run_command  # noqa: PLC0415
+    from mpchgg_jax.cli import run_command
 
     with pytest.raises(sw.SweepSpecError, match="ddpg.gama"):  # the library refuses it ...
         sweep_cli.run_sweep(sweep_cli.tyro.cli(sweep_cli.Args, args=["--grid", "ddpg.gama=0.9", "--out",

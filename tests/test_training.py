@@ -276,7 +276,7 @@ def test_point_env_follows_the_env_api_and_reward():
     np.testing.assert_array_equal(s_goal.obs.observation, s.obs.observation)  # start independent of goal
     np.testing.assert_array_equal(s_goal.obs.desired_goal, goals)
     collided, rewards = 0, set()
-    for t in range(env.spec.episode_steps):  # drive straight through the obstacles' lane
+    for _t in range(env.spec.episode_steps):  # drive straight through the obstacles' lane
         s = step(s, jnp.tile(jnp.asarray([[0.0, -1.0, 0.0, 0.0]]), (64, 1)))
         # the reward written out: η on a collided step (whether or not at the goal), else 0 within
         # the threshold of the goal, else −1
@@ -296,7 +296,7 @@ def test_point_env_follows_the_env_api_and_reward():
     step = jax.jit(jax.vmap(near.step))
     s = jax.jit(jax.vmap(near.reset))(keys, jnp.tile(jnp.asarray([[1.3, 0.8, 0.427]]), (64, 1)))
     kinds = set()
-    for t in range(near.spec.episode_steps):
+    for _t in range(near.spec.episode_steps):
         s = step(s, jnp.tile(jnp.asarray([[0.0, -1.0, 0.0, 0.0]]), (64, 1)))
         hit = np.asarray(s.info.collision)
         at_goal = np.linalg.norm(np.asarray(s.obs.achieved_goal) - np.asarray(s.obs.desired_goal), axis=-1) < 0.15
@@ -395,8 +395,6 @@ def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(tmp_path):
 def test_train_cli_with_hgg_logs_the_curriculum(tmp_path):
     """experiments/train.py --algo hgg: the HGG hook runs in the cycle and its metrics are logged."""
     import json
-    import sys
-    from pathlib import Path
 
     from mpchgg_jax.cli import train as train_cli
 
@@ -415,8 +413,6 @@ def test_train_cli_resume_takes_the_saved_settings_and_extends_the_run(tmp_path)
     non-default task, algo and network), a given --num-cycles extends the run, args.json keeps the
     start's arguments, and a flag the checkpoint cannot take is refused naming the difference."""
     import json
-    import sys
-    from pathlib import Path
 
     from mpchgg_jax.cli import train as train_cli
 
@@ -462,5 +458,5 @@ def test_compile_ahead_compiles_cycle_and_evaluation_once_and_changes_nothing(ca
         threads = [t for m, t in compiles if m.startswith(f"Compiling jit({name})")]
         assert len(threads) == 1 and threads[0] != "MainThread", (name, compiles)
     _, plain = train(trainer, jax.random.PRNGKey(3), progress=False, compile_ahead=False)
-    drop = lambda rows: [{k: v for k, v in r.items() if k not in _TIMING} for r in rows]  # noqa: E731
+    drop = lambda rows: [{k: v for k, v in r.items() if k not in _TIMING} for r in rows]
     assert drop(ahead) == drop(plain)

@@ -19,7 +19,8 @@ states), so runs with different values vmap into one compiled function (mpchgg_j
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -74,7 +75,7 @@ class DDPGHyper:
 
 def hyper_from_config(cfg: DDPGConfig) -> DDPGHyper:
     """The :class:`DDPGHyper` of a (validated) config."""
-    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    f = lambda v: jnp.asarray(v, jnp.float32)
     return DDPGHyper(actor_lr=f(cfg.actor_lr), critic_lr=f(cfg.critic_lr), gamma=f(cfg.gamma),
                      rho=f(cfg.polyak_per_update), eta=f(cfg.eta), q_min=f(cfg.q_min),
                      action_l2=f(cfg.action_l2), noise_std=f(cfg.noise_std), random_eps=f(cfg.random_eps))
@@ -194,7 +195,7 @@ def make_ddpg(cfg: DDPGConfig, obs_size: int, goal_size: int, action_size: int) 
         critic = optax.apply_updates(state.critic, critic_step)
         actor = optax.apply_updates(state.actor, actor_step)
         rho = state.hyper.rho
-        blend = lambda target, online: rho * target + (1.0 - rho) * online  # noqa: E731
+        blend = lambda target, online: rho * target + (1.0 - rho) * online
         new = state.replace(
             actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
             actor_target=jax.tree.map(blend, state.actor_target, actor),

@@ -51,7 +51,7 @@ def _one_line(message) -> str:
 
 def _tyro_message(event) -> str:
     """One line for a parse failure that tyro would draw as a box."""
-    from tyro import _errors as E  # noqa: PLC0415
+    from tyro import _errors as E
 
     def name(arg) -> str:
         return arg.display_name().replace("__tyro-dummy-inner__", "value").replace("__tyro_dummy_inner__", "value")
@@ -82,7 +82,7 @@ def _raise_usage(event) -> None:
 def _tyro_errors_as_exceptions():
     """Turn tyro's parse errors (a box on stderr and SystemExit(2)) into :class:`UsageError`."""
     try:
-        from tyro import _errors  # noqa: PLC0415
+        from tyro import _errors
         hook = _errors.on_parse_error(_raise_usage)
     except (ImportError, AttributeError):  # a tyro without parse-error hooks: its box is shown
         hook = contextlib.nullcontext()
@@ -104,7 +104,7 @@ def usage() -> str:
 
 def run_command(name: str, argv: list[str]) -> int:
     """Run subcommand ``name`` on ``argv``; returns its exit status."""
-    from mpchgg_jax import runtime  # noqa: PLC0415
+    from mpchgg_jax import runtime
     runtime.configure()  # before JAX starts a backend
     module = importlib.import_module(f"mpchgg_jax.cli.{COMMANDS[name][0]}")
     prog, sys.argv[0] = sys.argv[0], f"mpchgg {name}"  # tyro names the program after argv[0]

@@ -14,7 +14,8 @@ MPC-HGG at 100 Hz (240 steps, position actions). Every run resets its episodes f
 every method (paired comparison). Every tolerance N is scored from the same rollouts. MPC and
 MPC-HGG with both predictors share one compiled rollout (the choice is data), so a task compiles
 twice: HGG and the MPC family; and every run of every method of one of these two groups is one
-vmapped batch (up to ``--max-batch`` episodes per call). The MPC methods run with each ``--predictor``; HGG has no predictor.
+vmapped batch (up to ``--max-batch`` episodes per call). The MPC methods run with each
+``--predictor``; HGG has no predictor.
 ``--checkpoint`` is a policy export or a run folder holding best_policy/; ``{task}`` in it is
 replaced by the task name (':' → '-').
 
@@ -36,8 +37,7 @@ from typing import Annotated
 import tyro
 
 from mpchgg_jax.cli._checks import output_folder
-
-
+from mpchgg_jax.envs.tasks import EvalTaskName
 from mpchgg_jax.protocol import (  # noqa: F401  (the engine, in the library; these names stay importable here)
     CompiledEvaluation,
     EvalConfig,
@@ -50,7 +50,6 @@ from mpchgg_jax.protocol import (  # noqa: F401  (the engine, in the library; th
     precompile,
 )
 from mpchgg_jax.protocol import evaluate as _evaluate
-from mpchgg_jax.envs.tasks import EvalTaskName
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -78,9 +77,9 @@ def main(argv: list[str] | None = None, compiled: CompiledEvaluation | None = No
     expand_tasks(args.tasks)  # a bad task name is reported before the folder is made
     # Checked before the rollouts: the full protocol takes hours.
     output_folder(args.out)
-    from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
+    from mpchgg_jax.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
-    from mpchgg_jax import report as R  # noqa: PLC0415
+    from mpchgg_jax import report as R
     results, episodes = evaluate(args, compiled)
     paths = R.write_report(args.out, results, episodes, figures=args.figures)
     print(R.markdown_table(results))

@@ -41,7 +41,7 @@ Args = SweepConfig  # the command line's settings are the sweep's
 def main(argv=None) -> dict:
     """The sweep; returns the results (failed groups included: see :func:`exit_status`)."""
     args = tyro.cli(Args, args=argv, description=__doc__)
-    from mpchgg_jax.compile_cache import enable as enable_compile_cache  # noqa: PLC0415
+    from mpchgg_jax.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
     return run_sweep(args, log=lambda line: print(line, flush=True))
 

@@ -32,8 +32,6 @@ import tyro
 
 from mpchgg_jax.cli._checks import output_folder
 from mpchgg_jax.configs import dataclass_from_dict
-
-
 from mpchgg_jax.runs import (  # noqa: F401  (the run's settings and engine, in the library)
     PRESETS,
     RunConfig,

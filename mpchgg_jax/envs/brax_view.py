@@ -286,7 +286,7 @@ def ensure_jax_compat_for_brax() -> bool:
     the axis name Brax's trainers give ``pmap``, so its arrays and the trainers' pmapped ones agree.
     """
     try:
-        jax.device_put_replicated  # noqa: B018
+        jax.device_put_replicated  # noqa: B018  (whether this JAX still has it)
         return False
     except AttributeError:
         pass

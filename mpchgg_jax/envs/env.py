@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from mpchgg_jax.envs import scene
 from mpchgg_jax.envs import observation as layout
+from mpchgg_jax.envs import scene
 from mpchgg_jax.envs.obstacles import ObstacleParams, obstacle_state, sample_obstacle_params
 from mpchgg_jax.envs.physics import MjxPhysics
 from mpchgg_jax.envs.reward import compute_reward, goal_distance
@@ -99,7 +99,7 @@ class Env:
             physics = "native" if jax.default_backend() == "cpu" and _native_available() else "mjx"
         self.physics_name = physics
         if physics == "native":
-            from mpchgg_jax.envs.native import NativePhysics  # noqa: PLC0415
+            from mpchgg_jax.envs.native import NativePhysics
             self.physics = NativePhysics(self.mj_model, names, num_threads=num_threads, mjcf=self.mjcf)
         else:
             self.physics = MjxPhysics(self.mj_model, names)
@@ -186,7 +186,8 @@ class Env:
             raise ValueError(f"reset's goal must have shape (3,), got {jnp.shape(goal)}; vmap reset for a batch")
         goal = sampled if goal is None else jnp.asarray(goal, jnp.float32)
         obj = jnp.asarray(spec.object_start_position, jnp.float32)
-        obj = obj + jnp.asarray(spec.object_start_range, jnp.float32) * jax.random.uniform(key_obj, (3,), minval=-1.0, maxval=1.0)
+        jitter = jax.random.uniform(key_obj, (3,), minval=-1.0, maxval=1.0)
+        obj = obj + jnp.asarray(spec.object_start_range, jnp.float32) * jitter
         obstacles = sample_obstacle_params(key_obst, spec)
         finger0 = scene.OBJECT_HALF if spec.held else scene.FINGER_CLOSED
         qpos = jnp.zeros((self.mj_model.nq,), jnp.float32)
@@ -253,7 +254,7 @@ class Env:
 
 def _native_available() -> bool:
     try:
-        import mpchgg_jax.envs.native  # noqa: F401, PLC0415
+        import mpchgg_jax.envs.native  # noqa: F401  (only whether it imports)
     except ImportError:
         return False
     return True

@@ -157,7 +157,7 @@ class _Layout:
         # mjSTATE_FULLPHYSICS is ordered time, qpos, qvel, ...
         self.qpos = slice(1, 1 + m.nq)
         self.qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
-        adr = lambda name: int(m.sensor(name).adr[0])  # noqa: E731
+        adr = lambda name: int(m.sensor(name).adr[0])
         self.contact_found = np.asarray([adr(n) for n in obstacle_sensors], np.int64)
         self.contact_dist = self.contact_found + 1
         self.lin = {b: adr(n) for b, n in lin_sensors.items()}
@@ -257,7 +257,7 @@ class _WarmStart:
     def __call__(self, sens: np.ndarray) -> np.ndarray:
         """sensordata (B, nsensordata) of a step → qacc (B, nv)."""
         L = self.layout
-        lin = lambda b: sens[:, L.lin[b]:L.lin[b] + 3]  # noqa: E731
+        lin = lambda b: sens[:, L.lin[b]:L.lin[b] + 3]
         qacc = np.zeros((sens.shape[0], self.nv))
         for kind, b, parent, dofs, pinv in self.terms:
             if kind == "free":

@@ -58,7 +58,7 @@ def _uncapped_check_model(model: mujoco.MjModel, obstacle_ids: np.ndarray):
     if cap < 0:
         return None
     try:  # candidate contacts per (contact dimension, obstacle pair?) from MJX's static grouping
-        from mujoco.mjx._src import collision_driver as cd  # noqa: PLC0415
+        from mujoco.mjx._src import collision_driver as cd
 
         counts: dict[tuple[int, bool], int] = {}
         for key, pairs in cd._geom_groups(model).items():

@@ -76,10 +76,10 @@ def scripted_policy(spec: TaskSpec):
 def bar_crossing_contacts(spec: TaskSpec) -> tuple[int, float]:
     """Carry the held cube over Lifted's static bar at the workspace's top (the moving obstacles
     parked far away, C MuJoCo): (control steps with a penetrating bar contact, final cube y)."""
-    import mujoco  # noqa: PLC0415
-    import numpy as np  # noqa: PLC0415
+    import mujoco
+    import numpy as np
 
-    from mpchgg_jax.envs import scene  # noqa: PLC0415
+    from mpchgg_jax.envs import scene
     m = scene.build_model(spec)
     d = mujoco.MjData(m)
     d.qpos[3:5] = scene.OBJECT_HALF

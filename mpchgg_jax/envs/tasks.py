@@ -220,7 +220,7 @@ class TaskSpec:
     @property
     def observation_size(self) -> int:
         """25 Fetch entries + 9 per obstacle (centre, half-size, velocity): mpchgg_jax.envs.observation."""
-        from mpchgg_jax.envs import observation  # noqa: PLC0415  (the layout module needs jax; tasks does not)
+        from mpchgg_jax.envs import observation
         return observation.size(self.num_obstacles)
 
     @property
@@ -238,7 +238,7 @@ class TaskSpec:
         return math.sqrt(sum((abs(g - p) + r + q) ** 2 for g, p, r, q in
                              zip(self.goal_center, s, self.goal_range, self.object_start_range)))
 
-    def replace(self, **overrides) -> "TaskSpec":
+    def replace(self, **overrides) -> TaskSpec:
         """A copy with fields replaced (validated again)."""
         valid = {f.name for f in dataclasses.fields(self)}
         bad = sorted(set(overrides) - valid)

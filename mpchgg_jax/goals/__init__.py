@@ -1,7 +1,16 @@
 """HGG (docs/design.md §5): achieved-trajectory pool, eq.-8 cost, min-cost matching, goal selection."""
 
-from mpchgg_jax.goals.hgg import (INVALID_COST, HGGConfig, Selection, Targets, ValueFn, cost_matrix,
-                                  pool_values, select_goals, selection_metrics)
+from mpchgg_jax.goals.hgg import (
+                                  INVALID_COST,
+                                  HGGConfig,
+                                  Selection,
+                                  Targets,
+                                  ValueFn,
+                                  cost_matrix,
+                                  pool_values,
+                                  select_goals,
+                                  selection_metrics,
+)
 from mpchgg_jax.goals.matching import Assignment, assign, assignment_cost
 from mpchgg_jax.goals.pool import MIN_DISPLACEMENT, TrajectoryPool, admissible, init_pool, insert
 

@@ -136,11 +136,11 @@ class HGGConfig:
         return k
 
     @classmethod
-    def for_task(cls, spec, **overrides) -> "HGGConfig":
+    def for_task(cls, spec, **overrides) -> HGGConfig:
         """Config with max_dist from a TaskSpec (its max_goal_distance)."""
         return cls(max_dist=spec.max_goal_distance, **overrides)
 
-    def resolve(self, spec, gamma: float | None = None) -> "HGGConfig":
+    def resolve(self, spec, gamma: float | None = None) -> HGGConfig:
         """This config, with what was left None filled in: max_dist from the TaskSpec, and gamma
         from ``gamma`` (the learner's discount; HGG's value estimate must use the critic's γ)."""
         out = self
@@ -160,7 +160,7 @@ class Targets:
     goal: Array  # (K, 3) f32 ĝ, desired goal
 
     @classmethod
-    def from_obs(cls, obs) -> "Targets":
+    def from_obs(cls, obs) -> Targets:
         """From a (K-batched) env observation with .observation, .achieved_goal, .desired_goal."""
         return cls(init_obs=obs.observation, init_goal=obs.achieved_goal, goal=obs.desired_goal)
 

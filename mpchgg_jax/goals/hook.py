@@ -20,7 +20,7 @@ from mpchgg_jax.goals.pool import init_pool, insert
 def hgg_goal_hook(env, cfg: HGGConfig, num_envs: int, gamma: float | None = None):
     """A :class:`mpchgg_jax.training.GoalHook` running HGG for ``num_envs`` envs of ``env``; ``gamma``
     (the learner's discount) fills in ``cfg.gamma`` where that was left None."""
-    from mpchgg_jax.training import EpisodeStarts, GoalHook  # noqa: PLC0415  (training imports goals)
+    from mpchgg_jax.training import EpisodeStarts, GoalHook
 
     cfg = cfg.resolve(env.spec, gamma)
     k = cfg.num_targets_for(num_envs)

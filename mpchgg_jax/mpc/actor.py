@@ -41,8 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mpchgg_jax.envs import scene, tasks
 from mpchgg_jax.envs import observation as layout
+from mpchgg_jax.envs import scene, tasks
 from mpchgg_jax.mpc import problem
 from mpchgg_jax.mpc.config import MPCConfig
 from mpchgg_jax.mpc.solver import Solution, solve
@@ -169,7 +169,7 @@ class ActorConfig:
         """Where the counter of steps since the last feasible plan stops (≥ plan_steps: no plan left)."""
         return max(self.mpc.horizon, self.plan_steps)
 
-    def replace(self, **overrides) -> "ActorConfig":
+    def replace(self, **overrides) -> ActorConfig:
         """A copy with fields replaced (validated again)."""
         return dataclasses.replace(self, **overrides)
 

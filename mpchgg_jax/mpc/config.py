@@ -180,12 +180,12 @@ class MPCConfig:
         return CostWeights(pos=f(self.w_pos), input=f(self.w_input), slack=f(self.w_slack),
                            terminal_vel=f(self.w_terminal_vel))
 
-    def replace(self, **overrides) -> "MPCConfig":
+    def replace(self, **overrides) -> MPCConfig:
         """A copy with fields replaced (validated again)."""
         return dataclasses.replace(self, **overrides)
 
     @classmethod
-    def from_task(cls, spec: TaskSpec, **overrides) -> "MPCConfig":
+    def from_task(cls, spec: TaskSpec, **overrides) -> MPCConfig:
         """A task's defaults (paper §IV-C, original code): weights, keep-out shapes, margins, planar, workspace."""
         kw = dict(
             w_pos=spec.mpc_w_pos, w_slack=spec.mpc_w_slack, cube_radius=spec.mpc_cube_radius,

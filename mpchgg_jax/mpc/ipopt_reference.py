@@ -194,7 +194,8 @@ def summarise(stats: dict) -> dict:
         "ipopt_feasible_rate": float(ipf.mean()),
         "jax_feasible_rate": float(stats["jax_feasible"].mean()),
         "jax_feasible_given_ipopt_feasible": float(stats["jax_feasible"][ipf].mean()) if ipf.any() else float("nan"),
-        "violation_ok_given_ipopt_feasible": float((stats["jax_violation"][ipf] <= 1e-3).mean()) if ipf.any() else float("nan"),
+        "violation_ok_given_ipopt_feasible": (float((stats["jax_violation"][ipf] <= 1e-3).mean()) if ipf.any()
+                                              else float("nan")),
         "different_side_rate": float(1.0 - stats["same_side"][both].mean()) if both.any() else float("nan"),
         "gap_median": float(np.median(gap)) if gap.size else float("nan"),
         "gap_p95": float(np.percentile(gap, 95)) if gap.size else float("nan"),

@@ -165,14 +165,14 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
 
     m, n = b2.shape
     mp = -(-m // _BLOCK) * _BLOCK
-    pow2 = lambda k: 1 << (k - 1).bit_length()  # noqa: E731  (Triton blocks want power-of-two sizes)
+    pow2 = lambda k: 1 << (k - 1).bit_length()
     rows, rows_b = pow2(n * n), pow2(n)
     eye = jnp.eye(n, dtype=a2.dtype).reshape(n * n, 1)
     at = a2.reshape(m, n * n).T  # (n·n, m): one column per system
     at = jnp.concatenate([at, jnp.broadcast_to(eye, (n * n, mp - m))], axis=1)  # padding: identities
     at = jnp.pad(at, ((0, rows - n * n), (0, 0)))
     bt = jnp.pad(b2.T, ((0, rows_b - n), (0, mp - m)))
-    spec = lambda r: pl.BlockSpec((r, _BLOCK), lambda i: (0, i))  # noqa: E731
+    spec = lambda r: pl.BlockSpec((r, _BLOCK), lambda i: (0, i))
     xt, _ = pl.pallas_call(
         functools.partial(_kernel, n=n),
         out_shape=(jax.ShapeDtypeStruct((rows_b, mp), a2.dtype), jax.ShapeDtypeStruct((rows, mp), a2.dtype)),
@@ -185,7 +185,7 @@ def _pallas_call(a2: jax.Array, b2: jax.Array, interpret: bool) -> jax.Array:
     return xt[:n, :m].T
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _solver(kind: Literal["pallas", "interpret", "unrolled"]):
     """Our differentiable, vmappable Cholesky solve: the Pallas kernel (compiled or interpreted)
     or the written-out array code, with the closed-form gradient either way."""

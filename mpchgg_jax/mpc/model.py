@@ -11,9 +11,9 @@ horizon is short, and an unrolled product keeps the solver's iteration body smal
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def rollout_matrices(horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -93,7 +93,7 @@ class _Consts:
         H = config.horizon
         steps, mp, mv = model.rollout_matrices(H, config.dt)
         mp, mv = mp * config.a_max, mv * config.a_max
-        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        f = lambda x: jnp.asarray(x, dtype)
         self.steps = f(steps[:, None])  # (H, 1) s
         self.mp = f(mp)  # (H, H) m per unit u
         self.mv = f(mv)  # (H, H) m/s per unit u
@@ -219,7 +219,7 @@ def _gn_parts(u, p, v, lam, rho, data: _Data, config: MPCConfig, k: _Consts):
         g, n = _max_gap(gaps)
         hinge = jnp.maximum(0.0, g)
         gp = gp + (2.0 * w.slack) * hinge[:, None] * n
-        outer = lambda m: m[:, :, None] * m[:, None, :]  # noqa: E731
+        outer = lambda m: m[:, :, None] * m[:, None, :]
         wp = wp + (2.0 * w.slack) * jnp.stack([
             (hinge > 0).astype(u.dtype)[:, None, None] * outer(n),
             _sum([(gi >= -_NEAR).astype(u.dtype)[:, None, None] * outer(ni) for gi, ni in gaps])])
@@ -307,7 +307,7 @@ def _implicit_vjp(config: MPCConfig, res, u_bar):
     u, lam, rho, data = res
     k = _Consts(config, u.dtype)
     shape = u.shape
-    grad_u = lambda x, dd: jax.grad(lambda y: _merit_u(y.reshape(shape), lam, rho, dd, config, k))(x)  # noqa: E731
+    grad_u = lambda x, dd: jax.grad(lambda y: _merit_u(y.reshape(shape), lam, rho, dd, config, k))(x)
     x = u.ravel()
     hess = jax.jacfwd(grad_u)(x, data)
     free = (jnp.abs(x) < 1.0 - 1e-6).astype(x.dtype)
