@@ -82,6 +82,43 @@ def score(collision: jax.Array, success: jax.Array, tolerances=(0, 1, 2), contro
     return out
 
 
+STALL_WINDOW_S = 0.5
+"""A stall: the object's distance to the goal shrinks by less than :data:`STALL_PROGRESS_M` over
+this many seconds, before the goal is reached."""
+STALL_PROGRESS_M = 0.01
+"""The progress toward the goal, m, that a :data:`STALL_WINDOW_S` window must exceed not to stall."""
+
+
+def stalled_steps(achieved: jax.Array, goal: jax.Array, success: jax.Array, control_dt: float,
+                  window_s: float = STALL_WINDOW_S, progress_m: float = STALL_PROGRESS_M) -> jax.Array:
+    """(E, T) bool: step t ends a window of ``window_s`` in which the object (``achieved``, (E, T+1, 3),
+    index 0 the reset state) came less than ``progress_m`` closer to ``goal`` (E, 3), and the goal
+    had not been reached by step t (``success`` (E, T)). All False when the episode is shorter
+    than the window."""
+    achieved, goal, success = jnp.asarray(achieved), jnp.asarray(goal), jnp.asarray(success, bool)
+    steps = success.shape[1]
+    w = max(1, math.ceil(window_s / control_dt - 1e-9))
+    dist = jnp.linalg.norm(achieved - goal[:, None, :], axis=-1)  # (E, T+1)
+    if w > steps:
+        return jnp.zeros_like(success)
+    # dist[:, 1 + t] is after step t; the window of step t starts w steps earlier
+    before = jnp.concatenate([jnp.full((dist.shape[0], w - 1), jnp.inf), dist[:, : steps + 1 - w]], axis=1)
+    progress = before - dist[:, 1:]
+    reached = jnp.cumsum(success, axis=1) > 0
+    return (progress < progress_m) & ~reached
+
+
+def stall_summary(achieved, goal, success, control_dt: float) -> dict[str, float]:
+    """``stalled``: the fraction of episodes with a stall (:func:`stalled_steps`); ``stall_s``: the
+    mean seconds per episode spent in stalled steps; ``stalled_failures``: the fraction of episodes
+    that stalled and never reached the goal."""
+    st = stalled_steps(achieved, goal, success, control_dt)
+    any_stall = jnp.any(st, axis=1)
+    never = ~jnp.any(jnp.asarray(success, bool), axis=1)
+    return {"stalled": float(jnp.mean(any_stall)), "stall_s": float(jnp.mean(jnp.sum(st, axis=1)) * control_dt),
+            "stalled_failures": float(jnp.mean(any_stall & never))}
+
+
 def summarise(scores: dict, tolerances=(0, 1, 2)) -> dict[str, float]:
     """Means over episodes of :func:`score`'s output (time to goal over successful episodes)."""
     out = {f"success@{n}": float(jnp.mean(scores[f"success@{n}"])) for n in tolerances}
@@ -95,16 +132,17 @@ def summarise(scores: dict, tolerances=(0, 1, 2)) -> dict[str, float]:
     return out
 
 
-def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0, uses_mpc: bool = True) -> dict[str, float]:
+def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0,
+                     uses_mpc: bool = True) -> dict[str, float]:
     """:func:`summarise` of an episode record (``mpchgg_jax.policies.EpisodeRecord``), plus the MPC rates.
 
     Adds ``mpc_infeasible`` (fraction of steps whose solve was infeasible), ``mpc_fallback`` (played
     an older plan), ``mpc_decelerate`` (no plan left), ``events_feasible`` / ``events_fallback`` /
     ``events_no_plan`` (collision events per episode by the branch of Algorithm 2 that played the
-    onset step), ``nonfinite_actions`` (steps), ``nonfinite_physics`` (steps whose physics broke
-    down) and ``nonfinite_physics_episodes`` (episodes with such a step: scored as failed, neither
-    a success nor collision-free), ``episodes`` and ``steps``. The MPC numbers are NaN for a method
-    without MPC.
+    onset step), the stall figures of :func:`stall_summary`, ``nonfinite_actions`` (steps),
+    ``nonfinite_physics`` (steps whose physics broke down) and ``nonfinite_physics_episodes``
+    (episodes with such a step: scored as failed, neither a success nor collision-free),
+    ``episodes`` and ``steps``. The MPC numbers are NaN for a method without MPC.
     """
     broken = getattr(record, "nonfinite_physics", None)
     out = summarise(score(record.collision, record.success, tolerances, control_dt, broken), tolerances)
@@ -122,6 +160,10 @@ def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0, uses
         out["events_feasible"] = out["events_fallback"] = out["events_no_plan"] = nan
     out["nonfinite_actions"] = float(jnp.sum(record.nonfinite))
     out["nonfinite_physics"] = float(jnp.sum(broken)) if broken is not None else 0.0
+    if getattr(record, "achieved", None) is not None and getattr(record, "goal", None) is not None:
+        out |= stall_summary(record.achieved, record.goal, record.success, control_dt)
+    else:  # a record without the object's path (the evaluation sweeps' summaries)
+        out["stalled"] = out["stall_s"] = out["stalled_failures"] = nan
     out["episodes"] = float(record.collision.shape[0])
     out["steps"] = float(record.collision.shape[1])
     return out

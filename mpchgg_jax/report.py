@@ -145,7 +145,7 @@ def summary_line(task: str, method: str, predictor: str | None, mean: dict, tole
     return (f"{task:28s} {method:8s} {(predictor if method != 'hgg' else None) or '-':17s} "
             + " ".join(f"N={n}:{figure(mean.get(f'success@{n}'), 3)}" for n in tolerances)
             + f"  events/ep {figure(mean.get('collision_events'))}  infeasible {figure(mean.get('mpc_infeasible'), 3)}"
-            + f"  ttg {figure(mean.get('time_to_goal'), 2, 's')}")
+            + f"  ttg {figure(mean.get('time_to_goal'), 2, 's')}  stalled {figure(mean.get('stalled'), 3)}")
 
 
 def _sort_key(e: dict):
@@ -176,11 +176,13 @@ def actor_label(actor: dict | None) -> str:
 
 
 def markdown_table(results: dict) -> str:
-    """Mean ± std over runs of success@N, next to the paper's, plus collisions, MPC infeasibility, time to goal."""
+    """Mean ± std over runs of success@N, next to the paper's, plus collisions, MPC infeasibility,
+    time to goal and stalled episodes (no progress toward the goal for 0.5 s: evaluation.stalled_steps)."""
     tol = results["tolerances"]
     head = (["task", "method", "predictor", "planner"] + [f"success N={n}" for n in tol]
             + ["paper N=0/1/2", "Δ N=0 vs paper", "collision events / ep", "steps in collision / ep",
-               "collision-free eps", "MPC infeasible steps", "time to goal (s)", "MPC actor", "episodes × runs"])
+               "collision-free eps", "MPC infeasible steps", "time to goal (s)", "stalled eps",
+               "MPC actor", "episodes × runs"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     nonfinite = []  # rows whose policy gave NaN/inf actions: listed under the table
     broken = []  # rows with episodes whose physics broke down (scored as failed): listed too
@@ -208,7 +210,8 @@ def markdown_table(results: dict) -> str:
         row += [_pm(m["collision_events"], s["collision_events"]), _pm(m["collision_steps"], s["collision_steps"], 1),
                 _pm(m["collision_free"], s["collision_free"]),
                 _pm(m.get("mpc_infeasible", float("nan")), s.get("mpc_infeasible", float("nan")), 3),
-                _pm(m["time_to_goal"], s["time_to_goal"]), actor_label(e.get("actor")),
+                _pm(m["time_to_goal"], s["time_to_goal"]),
+                _pm(m.get("stalled", float("nan")), s.get("stalled", float("nan"))), actor_label(e.get("actor")),
                 f"{int(m.get('episodes', 0))} × {len(e['runs'])}"]
         lines.append("| " + " | ".join(row) + " |")
     if nonfinite:

@@ -96,6 +96,10 @@ class StudyConfig:
     """Study folder (train/, eval/, report/, reproduce.tar.gz)."""
     archive: bool = True
     """Pack report/, eval/ and the planners' policy exports into one archive."""
+    paper_actor: bool = False
+    """Also evaluate MPC-HGG (and MPC) with the paper's actor, Algorithm 2 as written
+    (``mpchgg evaluate --actor paper``), into eval/<task>/eta<η>-paper-actor: the report then has a
+    'paper-actor' row beside each planner's default-actor row."""
     precompile: Literal["auto", "on", "off"] = "auto"
     """Compile each planner's evaluation programs in a background thread while it trains, with an
     untrained planner of the same architecture. The planner's weights are an argument of those
@@ -184,21 +188,31 @@ def _add_segment(path: Path, wall: float, resumed: bool, finished: bool) -> None
     write_atomic(path, json.dumps({"train_s": sum(s["train_s"] for s in segments), "segments": segments}))
 
 
-def _eval_dir(args: StudyConfig, task: str, eta: float) -> Path:
-    return args.out / "eval" / task.replace(":", "-") / _eta_tag(eta)
+def _eval_dir(args: StudyConfig, task: str, eta: float, actor: str = "default") -> Path:
+    tag = _eta_tag(eta) + ("" if actor == "default" else f"-{actor}-actor")
+    return args.out / "eval" / task.replace(":", "-") / tag
 
 
-def eval_config(args: StudyConfig, task: str, eta: float, run_dir: Path, first: bool) -> EvalConfig | None:
-    """The evaluation settings of planner (task, η) from ``run_dir`` (None when there is nothing to
-    evaluate: MPC alone has no planner, and only the first η runs it). Raises ValueError for
-    settings that cannot run."""
+def eval_config(args: StudyConfig, task: str, eta: float, run_dir: Path, first: bool,
+                actor: str = "default") -> EvalConfig | None:
+    """The evaluation settings of planner (task, η) from ``run_dir`` with the MPC ``actor``'s rules
+    (None when there is nothing to evaluate: MPC alone has no planner, and only the first η runs
+    it; HGG alone has no actor, so only the default actor's evaluation runs it). Raises ValueError
+    for settings that cannot run."""
     methods = list(args.methods) if first else [m for m in args.methods if m != "mpc"]
+    if actor != "default":
+        methods = [m for m in methods if m != "hgg"]
     if not methods:
         return None
+    variant = f"eta={eta:g}" + ("" if actor == "default" else f" {actor}-actor")
     return EvalConfig(tasks=(task,), methods=tuple(methods), predictor=tuple(args.predictor),
                       tolerances=tuple(args.tolerances), episodes=args.episodes, runs=args.runs, seed=args.seed,
-                      checkpoint=str(run_dir), variant=f"eta={eta:g}", clock_s=args.clock_s, physics=args.physics,
-                      out=_eval_dir(args, task, eta))
+                      checkpoint=str(run_dir), variant=variant, clock_s=args.clock_s, physics=args.physics,
+                      actor=actor, out=_eval_dir(args, task, eta, actor))
+
+
+def _actors(args: StudyConfig) -> tuple[str, ...]:
+    return ("default", "paper") if args.paper_actor else ("default",)
 
 
 class Precompiling:
@@ -336,12 +350,14 @@ def check_settings(args: StudyConfig, tasks: list[str]) -> None:
             try:
                 name, train = train_config(args, task, eta)
                 check_task(train)
-                evaluation = eval_config(args, task, eta, args.out / "train" / name, first=i == 0)
+                evaluations = {actor: eval_config(args, task, eta, args.out / "train" / name, first=i == 0,
+                                                  actor=actor) for actor in _actors(args)}
             except ValueError as e:
                 raise StudyError(f"planner {name}: {e}") from None
             check_existing_planner(name, args.out / "train" / name, train)
-            if evaluation is not None:
-                check_existing_evaluation(name, _eval_dir(args, task, eta), evaluation)
+            for actor, evaluation in evaluations.items():
+                if evaluation is not None:
+                    check_existing_evaluation(name, _eval_dir(args, task, eta, actor), evaluation)
 
 
 def _saved_fingerprint(path: Path):
@@ -353,14 +369,14 @@ def _saved_fingerprint(path: Path):
 
 def evaluate_task(args: StudyConfig, task: str, eta: float, run_dir: Path, first: bool,
                   compiled: CompiledEvaluation | None = None, *, log=_silent,
-                  argv: list[str] | None = None) -> tuple[Path, float]:
+                  argv: list[str] | None = None, actor: str = "default") -> tuple[Path, float]:
     """Evaluate one planner (on ``compiled``'s programs where given), or skip an evaluation of these
     very weights and settings; one of other weights or actor settings (a retrained planner, new
     library defaults) is run again."""
     from mpchgg_jax import report as R
 
-    eval_dir = _eval_dir(args, task, eta)
-    config = eval_config(args, task, eta, run_dir, first)
+    eval_dir = _eval_dir(args, task, eta, actor)
+    config = eval_config(args, task, eta, run_dir, first, actor)
     if config is None:
         return eval_dir, 0.0
     if (eval_dir / "results.json").is_file() or (eval_dir / "tasks").is_dir():
@@ -377,7 +393,7 @@ def evaluate_task(args: StudyConfig, task: str, eta: float, run_dir: Path, first
         if finished or not resumable:
             log(f"[reproduce] {eval_dir}: {why}; evaluating again")
             config = dataclasses.replace(config, overwrite=True)
-    log(f"[reproduce] evaluate {task} η={eta:g}: {', '.join(config.methods)} into {eval_dir}")
+    log(f"[reproduce] evaluate {task} η={eta:g} ({actor} actor): {', '.join(config.methods)} into {eval_dir}")
     ensure_output_folder(eval_dir, "out")
     t0 = time.perf_counter()
     results, episodes = evaluate(config, compiled=compiled, log=log, argv=argv)
@@ -422,13 +438,20 @@ def run_study(args: StudyConfig, *, log=_silent, argv: list[str] | None = None) 
                 write_atomic(eval_dir / "wall.json", json.dumps({"eval_s": t_eval}))
             walls[f"{task} η={eta:g}"] = {"train_s": _wall(run_dir / "wall.json", "train_s"),
                                           "eval_s": _wall(eval_dir / "wall.json", "eval_s")}
+            for actor in _actors(args)[1:]:
+                other_dir, t_other = evaluate_task(args, task, eta, run_dir, first=i == 0, log=log, argv=argv,
+                                                   actor=actor)
+                if t_other:
+                    write_atomic(other_dir / "wall.json", json.dumps({"eval_s": t_other}))
     results, sources, figures = [], [], []
     for task in tasks:
-        for eta in args.etas:
-            d = _eval_dir(args, task, eta)
-            if (d / "results.json").is_file():
-                results.append(R.load_results(d / "results.json"))
-                sources.append(str(d / "results.json"))
+        for eta, actor in ((eta, actor) for eta in args.etas for actor in _actors(args)):
+            d = _eval_dir(args, task, eta, actor)
+            if not (d / "results.json").is_file():
+                continue
+            results.append(R.load_results(d / "results.json"))
+            sources.append(str(d / "results.json"))
+            if actor == "default":
                 # every planner's episode picture, named with its η (mpchgg evaluate names it by task only)
                 figures += [(p, f"{p.stem}_{_eta_tag(eta)}{p.suffix}") for p in sorted(d.glob("episode_*.png"))]
     try:

@@ -495,3 +495,20 @@ def test_load_results_names_the_file(tmp_path, text, words):
     assert str(path) in str(e.value)
     with pytest.raises(SystemExit, match=words):
         report_cli.main([str(path), "--out", str(tmp_path / "rep")])
+
+
+def test_reproduce_paper_actor_adds_an_evaluation_of_algorithm_2(tmp_path):
+    """--paper-actor: each planner is evaluated a second time with the paper's actor, into its own
+    folder and under its own planner label; HGG alone has no actor and runs once."""
+    args = study_lib.StudyConfig(tasks=(TASK,), preset="cpu", etas=(-4.0, -1.0), paper_actor=True, out=tmp_path)
+    run = tmp_path / "train" / "p"
+    default = study_lib.eval_config(args, TASK, -4.0, run, first=True)
+    paper = study_lib.eval_config(args, TASK, -4.0, run, first=True, actor="paper")
+    assert default.actor == "default" and default.methods == ("hgg", "mpc", "mpc_hgg")
+    assert paper.actor == "paper" and paper.methods == ("mpc", "mpc_hgg")
+    assert paper.variant == "eta=-4 paper-actor" and default.variant == "eta=-4"
+    assert paper.out != default.out and paper.out.parent == default.out.parent
+    later = study_lib.eval_config(args, TASK, -1.0, run, first=False, actor="paper")
+    assert later.methods == ("mpc_hgg",)  # MPC alone only beside the first η
+    study_lib.check_settings(args, [TASK])  # both actors' settings are valid
+    assert study_lib.eval_config(dataclasses.replace(args, methods=("hgg",)), TASK, -4.0, run, True, "paper") is None

@@ -93,3 +93,40 @@ def test_collision_events_by_branch_and_report():
     assert rows[0]["infeasible_for"] == 2 and rows[2]["infeasible_for"] == 3
     assert rows[0]["obstacle_speed"] == pytest.approx(0.8) and rows[0]["grip_speed"] == pytest.approx(1.0)
     assert E.collision_report(rec, 0.01, limit=1) == rows[:1]
+
+
+def _stalled_reference(achieved, goal, success, dt, window_s=0.5, eps=0.01):
+    """The stall rule written out step by step: step t stalls when the object came less than eps
+    closer to the goal over the window that ends after it, and the goal was not reached by then."""
+    e_n, t_n = success.shape
+    w = int(np.ceil(window_s / dt - 1e-9))
+    out = np.zeros((e_n, t_n), bool)
+    for e in range(e_n):
+        d = [float(np.linalg.norm(achieved[e, i] - goal[e])) for i in range(t_n + 1)]
+        for t in range(t_n):
+            if t + 1 - w < 0 or success[e, : t + 1].any():
+                continue
+            out[e, t] = d[t + 1 - w] - d[t + 1] < eps
+    return out
+
+
+def test_stalls_are_windows_without_progress_before_the_goal():
+    dt, t_n = 0.1, 20  # a window of 5 steps
+    goal = np.array([[1.0, 0.0, 0.0]] * 3)
+    x = np.zeros((3, t_n + 1))
+    x[0] = np.linspace(0.0, 0.9, t_n + 1)  # steady progress, never at the goal: no stall
+    x[1, :9] = np.linspace(0.0, 0.4, 9)  # progress, then 12 steps held in place far from the goal
+    x[1, 9:] = 0.4
+    x[2, :6] = np.linspace(0.0, 1.0, 6)  # at the goal after step 4, then held there: not a stall
+    x[2, 6:] = 1.0
+    achieved = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=-1)
+    success = np.abs(achieved[:, 1:, 0] - 1.0) < 0.05
+    got = np.asarray(E.stalled_steps(achieved, goal, success, dt))
+    want = _stalled_reference(achieved, goal, success, dt)
+    np.testing.assert_array_equal(got, want)
+    assert not got[0].any() and not got[2].any()
+    assert got[1].sum() == 8  # steps 12..19: the windows that lie wholly in the hold (from step 8)
+    summary = E.stall_summary(achieved, goal, success, dt)
+    assert summary["stalled"] == pytest.approx(1 / 3)
+    assert summary["stalled_failures"] == pytest.approx(1 / 3)  # episode 1 never reached the goal
+    assert summary["stall_s"] == pytest.approx(8 * dt / 3)
