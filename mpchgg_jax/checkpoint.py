@@ -128,8 +128,8 @@ def physics_name(env) -> str:
 def fingerprint(trainer, settings: dict | None = None) -> dict:
     """What a checkpoint of ``trainer`` must match to be resumed: every TrainConfig field but the
     :data:`RESUMABLE` and :data:`NOT_FINGERPRINTED` ones, the goal hook's settings, the env, its
-    resolved physics engine, the
-    sizes, and ``settings`` (the caller's own: e.g. `mpchgg train`'s task and seed)."""
+    resolved physics engine, the sizes, and ``settings`` (the caller's own: e.g. `mpchgg train`'s
+    task and seed)."""
     cfg = config_to_dict(trainer.cfg)
     for k in RESUMABLE + NOT_FINGERPRINTED:
         cfg.pop(k, None)

@@ -92,7 +92,6 @@ def test_unknown_task_lists_valid_names():
 @pytest.mark.parametrize("kwargs, match", [
     (dict(half_size=(-0.03, 0.03, 0.03)), "half_size"),
     (dict(speed=(0.9, 0.6)), "speed range"),
-    (dict(mpc_margin=(0.0, -1.0, 0.0)), "mpc_margin"),
 ])
 def test_invalid_obstacle_specs_are_rejected(kwargs, match):
     base = dict(name="o", center=(1.3, 0.6, 0.435), half_size=(0.03, 0.03, 0.03))

@@ -69,11 +69,13 @@ def test_config_rejects_inverted_bounds_and_bad_shapes():
 
 @pytest.mark.parametrize("name", PAPER_TASKS)
 def test_config_from_task(name):
+    from mpchgg_jax.mpc.config import TASK_MPC
     spec = get_task(name)
     cfg = MPCConfig.from_task(spec)
-    assert cfg.w_pos == spec.mpc_w_pos and cfg.w_slack == spec.mpc_w_slack
+    own = TASK_MPC[name]
+    assert cfg.w_pos == own.w_pos and cfg.w_slack == own.w_slack and cfg.cube_radius == own.cube_radius
     assert cfg.shapes == tuple(o.shape for o in spec.obstacles)
-    assert cfg.margins == tuple(o.mpc_margin for o in spec.obstacles)
+    assert cfg.margins == tuple(own.margin_of.get(o.name, (0.0, 0.0, 0.0)) for o in spec.obstacles)
     assert cfg.planar == spec.planar and cfg.workspace_low == spec.workspace_low
     assert cfg.reach == pytest.approx(0.08)
     hash(cfg)  # static argument of jit
@@ -258,3 +260,23 @@ def test_bad_input_gives_finite_infeasible_plan():
         for leaf in jax.tree.leaves(sol):
             assert np.all(np.isfinite(np.asarray(leaf)))
         assert float(jnp.max(jnp.abs(sol.inputs))) <= cfg.a_max
+
+
+def test_task_mpc_settings_follow_the_task_by_name():
+    """The MPC's per-task settings (the controller's, not the env's): the documented values, the
+    same for a '-pushed' variant and for the point env with the task's obstacles; defaults for a
+    task without its own; bad values refused."""
+    from mpchgg_jax.envs.point import make_point_env
+    from mpchgg_jax.mpc.config import LIFTED_BAR_MARGIN_Z, TaskMPC, task_mpc
+
+    lifted = MPCConfig.from_task(get_task("DynamicLiftedObstacles"))
+    assert (lifted.w_pos, lifted.w_slack) == (390.0, 1000.0)
+    assert lifted.margins == ((0.0, 0.0, 0.0), (0.075, 0.07, 0.02), (0.055, 0.05, LIFTED_BAR_MARGIN_Z))
+    mixed = MPCConfig.from_task(get_task("DynamicMixedObstacles"))
+    assert MPCConfig.from_task(get_task("DynamicMixedObstacles-pushed")) == mixed
+    assert MPCConfig.from_task(make_point_env("DynamicMixedObstacles").spec).margins == mixed.margins
+    assert task_mpc(get_task("Push")) == TaskMPC()
+    with pytest.raises(ValueError, match="w_slack"):
+        TaskMPC(w_slack=0.0)
+    with pytest.raises(ValueError, match="margins"):
+        TaskMPC(margins=(("o", (0.0, -1.0, 0.0)),))

@@ -51,6 +51,13 @@ FINGER_ARMATURE = 0.5  # kg, reflected inertia of the finger drive (keeps the pa
 HAND_KP = 6000.0  # N/m
 HAND_KV = 280.0  # N·s/m (about critical for hand + cube)
 HAND_FORCE = 100.0  # N per axis: about 30 m/s² with the cube, the MPC model's a_max
+
+
+def gripper_servo(held: bool = True) -> tuple[float, float, float]:
+    """(kp N/m, kv N·s/m, moved mass kg) of the hand's position servo per axis: the hand, its pads
+    and, if ``held``, the cube. The part of the scene a controller may model."""
+    return HAND_KP, HAND_KV, HAND_MASS + 2 * PAD_MASS + (T.OBJECT_MASS if held else 0.0)
+
 PAD_FRICTION = 2.0
 # Contact softness. The pad–cube pairs of a held cube are stiff (a short time constant limits the
 # creep of the friction grasp); everything else keeps MuJoCo's default time constant, since stiff

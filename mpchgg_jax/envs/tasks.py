@@ -50,13 +50,10 @@ class ObstacleSpec:
     """Half-range of the motion along x, m. Default: table half-size in x minus half_size[0]."""
     shape: Literal["cube", "rect"] = "cube"
     """How the MPC keeps out of it: 'cube' by a circle/sphere, 'rect' by a smooth-max box ratio."""
-    mpc_margin: Vec3 = (0.0, 0.0, 0.0)
-    """Margins (mx, my, mz) added to the half-sizes in the MPC's box constraint ('rect'), m."""
 
     def __post_init__(self):
         object.__setattr__(self, "center", _vec3("center", self.center))
         object.__setattr__(self, "half_size", _vec3("half_size", self.half_size))
-        object.__setattr__(self, "mpc_margin", _vec3("mpc_margin", self.mpc_margin))
         if min(self.half_size) <= 0:
             raise ValueError(f"obstacle {self.name!r}: half_size must be > 0, got {self.half_size}")
         lo, hi = (float(s) for s in self.speed)
@@ -71,8 +68,6 @@ class ObstacleSpec:
                 f"half-width {TABLE_HALF[0]}")
         if self.shape not in ("cube", "rect"):
             raise ValueError(f"obstacle {self.name!r}: shape must be 'cube' or 'rect', got {self.shape!r}")
-        if min(self.mpc_margin) < 0:
-            raise ValueError(f"obstacle {self.name!r}: mpc_margin must be >= 0, got {self.mpc_margin}")
 
     @property
     def amplitude(self) -> float:
@@ -86,7 +81,8 @@ class ObstacleSpec:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TaskSpec:
-    """A task: scene, obstacles, object start, goals, rates and MPC defaults."""
+    """A task: scene, obstacles, object start, goals and rates (its MPC defaults are the
+    controller's: mpchgg_jax.mpc.config.TASK_MPC)."""
 
     name: str
     obstacles: tuple[ObstacleSpec, ...] = ()
@@ -139,13 +135,6 @@ class TaskSpec:
     contacts``). C MuJoCo ignores it. The collision flag never depends on it: it reads every
     candidate contact wherever the cap could drop all of a collision's (``envs/physics.py``;
     measured: ``benchmarks/contact_cap.py``)."""
-    # MPC defaults (docs/design.md §6).
-    mpc_w_pos: float = 10.0
-    """MPC weight on ‖p − sub-goal‖²."""
-    mpc_w_slack: float = 100.0
-    """MPC weight on ξ²."""
-    mpc_cube_radius: float = 0.11
-    """MPC keep-out radius around cube obstacles (circle planar, sphere 3-D), m."""
 
     def __post_init__(self):
         for f in ("gripper_start", "object_start_offset", "object_start_range", "goal_center",
@@ -159,12 +148,10 @@ class TaskSpec:
         if self.episode_steps < 1:
             raise ValueError(f"episode_steps must be >= 1, got {self.episode_steps}")
         for f in ("timestep", "distance_threshold", "action_scale", "max_lead",
-                  "object_lost_distance", "mpc_cube_radius"):
+                  "object_lost_distance"):
             v = getattr(self, f)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{f} must be a finite number > 0, got {v!r}")
-        if self.mpc_w_pos < 0 or self.mpc_w_slack <= 0:
-            raise ValueError(f"MPC weights must be w_pos >= 0, w_slack > 0, got {self.mpc_w_pos}, {self.mpc_w_slack}")
         if min(self.goal_range) < 0 or min(self.object_start_range) < 0:
             raise ValueError(f"ranges must be >= 0, got goal_range={self.goal_range}, "
                              f"object_start_range={self.object_start_range}")
@@ -250,7 +237,6 @@ class TaskSpec:
 # The five tasks (docs/design.md §2) ------------------------------------------------------------------
 _CUBE_HALF = (0.03, 0.03, 0.03)
 _RECT_HALF = (0.12, 0.03, 0.03)
-_PLANAR_RECT_MARGIN = (0.03, 0.048, 0.0)
 
 
 def _square() -> TaskSpec:
@@ -260,7 +246,6 @@ def _square() -> TaskSpec:
             ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
             ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
         ),
-        mpc_w_slack=100.0,
     )
 
 
@@ -270,9 +255,8 @@ def _mixed() -> TaskSpec:
         obstacles=(
             ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
             ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.435), half_size=_RECT_HALF,
-                         shape="rect", mpc_margin=_PLANAR_RECT_MARGIN),
+                         shape="rect"),
         ),
-        mpc_w_slack=700.0,
     )
 
 
@@ -282,10 +266,9 @@ def _rect() -> TaskSpec:
         obstacles=(
             ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.435), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
             ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.435), half_size=_RECT_HALF, speed=(0.2, 0.6),
-                         shape="rect", mpc_margin=_PLANAR_RECT_MARGIN),
+                         shape="rect"),
         ),
         blocked_gripper=False,
-        mpc_w_slack=700.0,
     )
 
 
@@ -300,8 +283,7 @@ def _rect() -> TaskSpec:
 # overrides: mpchgg_jax.policies.ACTOR_DEFAULTS). Hence the limit is raised by 2 cm and the margin
 # to 4 cm, which keeps the original's 5 mm band of grip heights that clear the bar in the MPC model
 # ([0.505, 0.51]) and leaves the cube's bottom ≥ 1.5 cm above the bar.
-LIFTED_Z_MAX = 0.51
-LIFTED_BAR_MARGIN_Z = 0.04
+LIFTED_Z_MAX = 0.51  # the MPC's z margin of the bar: mpchgg_jax.mpc.config.LIFTED_BAR_MARGIN_Z
 
 
 def _lifted() -> TaskSpec:
@@ -310,15 +292,13 @@ def _lifted() -> TaskSpec:
         obstacles=(
             ObstacleSpec(name="obstacle0", center=(1.3, 0.60, 0.50), half_size=_CUBE_HALF, speed=(0.6, 0.9)),
             ObstacleSpec(name="obstacle1", center=(1.3, 0.80, 0.465), half_size=(0.12, 0.03, 0.06),
-                         speed=(0.2, 0.6), shape="rect", mpc_margin=(0.075, 0.07, 0.02)),
+                         speed=(0.2, 0.6), shape="rect"),
             ObstacleSpec(name="obstacle2", center=(1.3, 0.60, 0.435), half_size=(0.25, 0.03, 0.03),
-                         shape="rect", mpc_margin=(0.055, 0.05, LIFTED_BAR_MARGIN_Z)),
+                         shape="rect"),
         ),
         planar=False,
         blocked_gripper=False,
         workspace_high=(1.55, 1.10, LIFTED_Z_MAX),
-        mpc_w_pos=390.0,
-        mpc_w_slack=1000.0,
     )
 
 

@@ -42,7 +42,7 @@ import numpy as np
 from flax import struct
 
 from mpchgg_jax.envs import observation as layout
-from mpchgg_jax.envs import scene, tasks
+from mpchgg_jax.envs.scene import gripper_servo
 from mpchgg_jax.mpc import problem
 from mpchgg_jax.mpc.config import MPCConfig
 from mpchgg_jax.mpc.solver import Solution, solve
@@ -61,15 +61,15 @@ FINGER_RULES = ("planner", "closed")
 FINGER_CLOSED_COMMAND = 0.0
 """The env's finger command for a closed grasp (every command <= 0 closes; see the env)."""
 
-SERVO_LEAD = scene.HAND_KV / scene.HAND_KP
+_KP, _KV, HAND_MASS_EMPTY = gripper_servo(held=False)
+SERVO_LEAD = _KV / _KP
 """kv/kp of the env's hand servo, s."""
-HAND_MASS_EMPTY = scene.HAND_MASS + 2 * scene.PAD_MASS
-"""Mass the hand servo moves without the object, kg."""
 
 
 def servo_inertia(held: bool = True) -> float:
     """m/kp of the env's hand servo (hand, pads and, if held, the cube), s²."""
-    return (HAND_MASS_EMPTY + (tasks.OBJECT_MASS if held else 0.0)) / scene.HAND_KP
+    kp, _, mass = gripper_servo(held)
+    return mass / kp
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -186,11 +186,66 @@ class MPCConfig:
 
     @classmethod
     def from_task(cls, spec: TaskSpec, **overrides) -> MPCConfig:
-        """A task's defaults (paper §IV-C, original code): weights, keep-out shapes, margins, planar, workspace."""
+        """A task's defaults (paper §IV-C, original code): the task's MPC weights, radius and margins
+        (:func:`task_mpc`), and from its spec the keep-out shapes, planar and workspace."""
+        own = task_mpc(spec)
         kw = dict(
-            w_pos=spec.mpc_w_pos, w_slack=spec.mpc_w_slack, cube_radius=spec.mpc_cube_radius,
-            shapes=tuple(o.shape for o in spec.obstacles), margins=tuple(o.mpc_margin for o in spec.obstacles),
+            w_pos=own.w_pos, w_slack=own.w_slack, cube_radius=own.cube_radius,
+            shapes=tuple(o.shape for o in spec.obstacles),
+            margins=tuple(own.margin_of.get(o.name, (0.0, 0.0, 0.0)) for o in spec.obstacles),
             planar=spec.planar, workspace_low=spec.workspace_low, workspace_high=spec.workspace_high,
         )
         kw.update(overrides)
         return cls(**kw)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TaskMPC:
+    """The MPC's own settings for one task (docs/design.md §6): what the controller adds to the
+    task's geometry, which :class:`~mpchgg_jax.envs.tasks.TaskSpec` holds."""
+
+    w_pos: float = 10.0
+    """Weight on ‖p − sub-goal‖²."""
+    w_slack: float = 100.0
+    """Weight on ξ²."""
+    cube_radius: float = 0.11
+    """Keep-out radius around cube obstacles (circle planar, sphere 3-D), m."""
+    margins: tuple[tuple[str, tuple[float, float, float]], ...] = ()
+    """(obstacle name, (mx, my, mz)): margins added to that obstacle's half-sizes in the box
+    constraint of a 'rect' obstacle, m (0 for an obstacle not named)."""
+
+    def __post_init__(self):
+        if self.w_pos < 0 or self.w_slack <= 0:
+            raise ValueError(f"MPC weights must be w_pos >= 0, w_slack > 0, got {self.w_pos}, {self.w_slack}")
+        if not (self.cube_radius > 0 and math.isfinite(self.cube_radius)):
+            raise ValueError(f"cube_radius must be a finite number > 0, got {self.cube_radius!r}")
+        for name, m in self.margins:
+            if len(m) != 3 or min(m) < 0:
+                raise ValueError(f"obstacle {name!r}: margins must be three values >= 0, got {m}")
+
+    @property
+    def margin_of(self) -> dict[str, tuple[float, float, float]]:
+        return {name: tuple(float(x) for x in m) for name, m in self.margins}
+
+
+PLANAR_RECT_MARGIN = (0.03, 0.048, 0.0)
+"""The margins of the planar tasks' moving rectangle, m."""
+LIFTED_BAR_MARGIN_Z = 0.04
+"""The z margin of DynamicLiftedObstacles' fixed bar, m: it covers the held cube's half-size and its
+slip in the grasp (the comment above mpchgg_jax.envs.tasks.LIFTED_Z_MAX says why)."""
+
+TASK_MPC: dict[str, TaskMPC] = {
+    "DynamicSquareObstacles": TaskMPC(w_slack=100.0),
+    "DynamicMixedObstacles": TaskMPC(w_slack=700.0, margins=(("obstacle1", PLANAR_RECT_MARGIN),)),
+    "DynamicRectObstacles": TaskMPC(w_slack=700.0, margins=(("obstacle1", PLANAR_RECT_MARGIN),)),
+    "DynamicLiftedObstacles": TaskMPC(w_pos=390.0, w_slack=1000.0,
+                                      margins=(("obstacle1", (0.075, 0.07, 0.02)),
+                                               ("obstacle2", (0.055, 0.05, LIFTED_BAR_MARGIN_Z)))),
+}
+"""The MPC's settings per task name; a '-pushed' variant and the point env with a task's obstacles
+use the task's, any other task (Push, a task of one's own) :class:`TaskMPC`'s defaults."""
+
+
+def task_mpc(spec: TaskSpec) -> TaskMPC:
+    """The MPC settings of ``spec``'s task (:data:`TASK_MPC`, by name)."""
+    return TASK_MPC.get(spec.name.removesuffix("-pushed"), TaskMPC())
