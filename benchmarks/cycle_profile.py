@@ -190,11 +190,11 @@ def main(argv=None):
 
     from mujoco import mjx
 
-    from mpchgg_jax import checkpoint as ckpt
-    from mpchgg_jax import training
-    from mpchgg_jax.agents import her
     from mpchgg_jax.cli import train as T
-    from mpchgg_jax.goals.hook import hgg_goal_hook
+    from mpchgg_jax.hgg.hook import hgg_goal_hook
+    from mpchgg_jax.rl import checkpoint as ckpt
+    from mpchgg_jax.rl import her
+    from mpchgg_jax.rl import train as training
 
     info = _versions()
     result = {**info, "train_argv": train_argv, "import_jax_s": T_IMPORT_JAX}

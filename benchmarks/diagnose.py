@@ -13,7 +13,7 @@
 (moving obstacles parked away, C MuJoCo): control steps with a bar contact.
 ``episodes``: MPC-HGG episodes with a planner: success, collision-free rate, each collision event's
 nearest obstacle (box distance of the held object), the Algorithm-2 branch that played its onset
-(mpchgg_jax.evaluation.collision_report), the grip and object heights, and each failed episode's
+(mpchgg_jax.eval.scoring.collision_report), the grip and object heights, and each failed episode's
 final grip and obstacle positions; how often the planner's finger command opens the grasp and how far
 the cube got from the grip (``--finger planner`` passes that command on, the paper's rule; the
 evaluation's default 'closed' holds the grasp).
@@ -52,8 +52,8 @@ def crossing(args):
 
 
 def episodes(args):
-    from mpchgg_jax import evaluation as E
-    from mpchgg_jax import policies as P
+    from mpchgg_jax.eval import policies as P
+    from mpchgg_jax.eval import scoring as E
     env = P.make_eval_env(args.task, "mpc_hgg")
     planner, _ = P.load_planner(args.checkpoint, args.task, env.spec.observation_size)
     over = {"finger": args.finger} | ({"restarts": ()} if args.no_restarts else {})
@@ -186,7 +186,7 @@ def _guesses(x0, centers, half, actor):
 def restarts(args):
     import jax.numpy as jnp
 
-    from mpchgg_jax import policies as P
+    from mpchgg_jax.eval import policies as P
     from mpchgg_jax.mpc import solve
     env = P.make_eval_env(args.task, "mpc_hgg")
     planner, _ = P.load_planner(args.checkpoint, args.task, env.spec.observation_size)
@@ -230,7 +230,7 @@ def restarts(args):
 
 
 def mpc_paths(args):
-    from mpchgg_jax import policies as P
+    from mpchgg_jax.eval import policies as P
     env = P.make_eval_env(args.task, "mpc")
     for r in (("restarts", None), ("no restarts", ())):
         over = {} if r[1] is None else {"restarts": r[1]}

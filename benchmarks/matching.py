@@ -3,7 +3,7 @@
     python benchmarks/matching.py [--sizes 50x1000,256x4096,1024x4096] [--kinds uniform,hgg]
                                   [--repeats 7] [--selection] [--json PATH]
 
-For each size and cost structure it times `mpchgg_jax.goals.assign` (optax's jittable Hungarian
+For each size and cost structure it times `mpchgg_jax.hgg.assign` (optax's jittable Hungarian
 with the column mask; compile time measured apart) and `scipy.optimize.linear_sum_assignment` on
 the host CPU, on the same matrix, and checks that the totals agree. `cb-in-jit` is
 `assign(..., method="scipy")`, scipy called from inside a jitted function through
@@ -28,7 +28,7 @@ import numpy as np
 import scipy
 from scipy.optimize import linear_sum_assignment
 
-from mpchgg_jax import goals
+from mpchgg_jax import hgg as goals
 
 
 def _versions() -> dict:

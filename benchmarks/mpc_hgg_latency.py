@@ -1,7 +1,7 @@
 """Latency of the whole MPC-HGG step next to the paper's "< 3 ms per timestep".
 
 One step = planner forward + obstacle prediction + MPC solve + Algorithm-2 fallback + conversion to
-the env's position action (``mpchgg_jax.policies.make_policy('mpc_hgg', ...).step``, the evaluation's
+the env's position action (``mpchgg_jax.eval.policies.make_policy('mpc_hgg', ...).step``, the evaluation's
 default actor, recorded in each row), jitted.
 At batch 1 each call is host-synchronised (``block_until_ready``) and timed alone; the env is
 stepped between calls (untimed) so the states, warm starts and fallbacks are those of real
@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mpchgg_jax import policies as P
 from mpchgg_jax.envs.tasks import PAPER_TASKS
-from mpchgg_jax.report import PAPER_CLAIM_LATENCY_MS
+from mpchgg_jax.eval import policies as P
+from mpchgg_jax.eval.report import PAPER_CLAIM_LATENCY_MS
 from mpchgg_jax.runtime import pin_to_cpu_core
 
 

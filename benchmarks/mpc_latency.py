@@ -25,9 +25,9 @@ import numpy as np
 
 from mpchgg_jax import get_task
 from mpchgg_jax.envs.obstacles import sample_obstacle_params
+from mpchgg_jax.eval.policies import actor_summary, default_actor_config
 from mpchgg_jax.mpc import MPCConfig, init_state, linsolve, prediction, solve, step
 from mpchgg_jax.mpc.scenarios import random_scenarios
-from mpchgg_jax.policies import actor_summary, default_actor_config
 from mpchgg_jax.runtime import pin_to_cpu_core
 
 PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
@@ -106,7 +106,7 @@ def main():
         if val:
             kw[name] = val
     mpc = MPCConfig.from_task(spec, **kw)
-    # The actor step is the evaluation's default actor (mpchgg_jax.policies.default_actor_config: its
+    # The actor step is the evaluation's default actor (mpchgg_jax.eval.policies.default_actor_config: its
     # stage length and warm-started iteration count), with --outer/--inner/--horizon if given.
     actor = default_actor_config(spec, **kw)
     env = _env(args, mpc)

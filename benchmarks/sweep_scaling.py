@@ -1,7 +1,7 @@
 """Sweep scaling: S training runs as one jit(vmap(run)) against the same S runs one after another.
 
 Each run is a short training run (``--num-cycles`` cycles of ``--num-envs`` envs, updates,
-evaluations: mpchgg_jax.sweep.make_run) with its own seed and its own γ / learning rate (so the
+evaluations: mpchgg_jax.sweeps.learner.make_run) with its own seed and its own γ / learning rate (so the
 vmapped runs really are S settings). For each S the script times
 
 * ``vmapped``: ``jit(vmap(run))`` over the S (key, hyper) pairs, one call;
@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from mpchgg_jax import sweep as sw
-from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.rl.config import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.sweeps import learner as sw
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -28,9 +28,9 @@ from pathlib import Path
 import jax
 import tyro
 
-from mpchgg_jax.agents import her
-from mpchgg_jax.configs import ReplayConfig, TrainConfig
-from mpchgg_jax.training import make_train, rollout
+from mpchgg_jax.rl import her
+from mpchgg_jax.rl.config import ReplayConfig, TrainConfig
+from mpchgg_jax.rl.train import make_train, rollout
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -24,11 +24,11 @@ from mpchgg_jax.envs.env import Env, State, make_env  # noqa: E402  (after MJX's
 from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec, get_task  # noqa: E402  (likewise)
 
 _LAZY = {
-    "load_policy": "mpchgg_jax.checkpoint",
-    "RunConfig": "mpchgg_jax.runs", "train_run": "mpchgg_jax.runs",
-    "EvalConfig": "mpchgg_jax.protocol", "evaluate": "mpchgg_jax.protocol",
-    "StudyConfig": "mpchgg_jax.study", "run_study": "mpchgg_jax.study",
-    "SweepConfig": "mpchgg_jax.sweep_runner", "run_sweep": "mpchgg_jax.sweep_runner",
+    "load_policy": "mpchgg_jax.rl.checkpoint",
+    "RunConfig": "mpchgg_jax.rl.runs", "train_run": "mpchgg_jax.rl.runs",
+    "EvalConfig": "mpchgg_jax.eval.protocol", "evaluate": "mpchgg_jax.eval.protocol",
+    "StudyConfig": "mpchgg_jax.eval.study", "run_study": "mpchgg_jax.eval.study",
+    "SweepConfig": "mpchgg_jax.sweeps.runner", "run_sweep": "mpchgg_jax.sweeps.runner",
 }
 
 __all__ = ["TASKS", "PAPER_TASKS", "TaskSpec", "get_task", "make_env", "Env", "State", "mpc", *_LAZY]

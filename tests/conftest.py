@@ -13,7 +13,7 @@ import sys
 import tempfile
 import warnings
 
-# The CLIs under test turn on JAX's persistent compilation cache (mpchgg_jax.compile_cache): keep
+# The CLIs under test turn on JAX's persistent compilation cache (mpchgg_jax.runtime.compile_cache): keep
 # the suite's entries in a folder of its own (removed at exit), not in the user's ~/.cache.
 if "MPCHGG_JAX_CACHE" not in os.environ:
     os.environ["MPCHGG_JAX_CACHE"] = tempfile.mkdtemp(prefix="mpchgg-test-xla-")

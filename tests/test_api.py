@@ -14,7 +14,7 @@ def test_every_public_name_resolves():
 
 def test_stable_names():
     from mpchgg_jax import mpc
-    from mpchgg_jax.checkpoint import load_policy
+    from mpchgg_jax.rl.checkpoint import load_policy
 
     assert M.load_policy is load_policy
     assert callable(M.make_env) and "DynamicSquareObstacles" in M.TASKS

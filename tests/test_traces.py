@@ -11,12 +11,12 @@ import jax.numpy as jnp
 import pytest
 
 from mpchgg_jax import get_task, mpc
-from mpchgg_jax import policies as P
-from mpchgg_jax.configs import DDPGConfig, ReplayConfig, TrainConfig
 from mpchgg_jax.envs.point import make_point_env
-from mpchgg_jax.goals import HGGConfig
-from mpchgg_jax.goals.hook import hgg_goal_hook
-from mpchgg_jax.training import make_train
+from mpchgg_jax.eval import policies as P
+from mpchgg_jax.hgg import HGGConfig
+from mpchgg_jax.hgg.hook import hgg_goal_hook
+from mpchgg_jax.rl.config import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.rl.train import make_train
 
 TASK = "DynamicSquareObstacles"
 

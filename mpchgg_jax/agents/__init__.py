@@ -1,7 +1,14 @@
-"""The planner's learner: DDPG (networks, losses, exploration), input normaliser, HER relabelling."""
-from mpchgg_jax.agents.ddpg import DDPG, DDPGState, Policy, Transition, UpdateMetrics, make_ddpg
-from mpchgg_jax.agents.networks import Actor, Critic
-from mpchgg_jax.agents.normaliser import NormaliserState
+"""The old name of :mod:`mpchgg_jax.rl` (an alias: the same package and modules)."""
+import sys
 
-__all__ = ["DDPG", "DDPGState", "Policy", "Transition", "UpdateMetrics", "make_ddpg", "Actor", "Critic",
-           "NormaliserState"]
+import mpchgg_jax.rl as _package
+import mpchgg_jax.rl.ddpg
+import mpchgg_jax.rl.her
+import mpchgg_jax.rl.networks
+import mpchgg_jax.rl.normaliser  # noqa: F401  (registered below)
+
+sys.modules[__name__] = _package
+sys.modules[__name__ + '.ddpg'] = sys.modules['mpchgg_jax.rl.ddpg']
+sys.modules[__name__ + '.her'] = sys.modules['mpchgg_jax.rl.her']
+sys.modules[__name__ + '.networks'] = sys.modules['mpchgg_jax.rl.networks']
+sys.modules[__name__ + '.normaliser'] = sys.modules['mpchgg_jax.rl.normaliser']

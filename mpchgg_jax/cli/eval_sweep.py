@@ -5,7 +5,7 @@
     mpchgg eval-sweep --checkpoint 'runs/{task}-s0' --grid mpc.horizon=8,12 mpc.w_pos=10,30
     mpchgg eval-sweep --grid method=mpc predictor=true,constant_velocity mpc.w_slack=100,1000
 
-Keys (mpchgg_jax.eval_sweep): ``mpc.<MPCConfig field>``, ``mpc.margin_scale``,
+Keys (mpchgg_jax.sweeps.evaluation): ``mpc.<MPCConfig field>``, ``mpc.margin_scale``,
 ``actor.<ActorConfig field>``, ``method`` (mpc | mpc_hgg, default mpc_hgg), ``predictor`` (true |
 constant_velocity, default true), ``no_plan``. Keys the actor uses only as array data (the cost
 weights, radius, margins, α, lead, method, predictor) are vmapped: all their values in one compiled
@@ -28,7 +28,7 @@ import sys
 import tyro
 
 from mpchgg_jax.cli._checks import failed_groups_status
-from mpchgg_jax.eval_sweep_runner import EvalSweepConfig, run_eval_sweep
+from mpchgg_jax.sweeps.eval_runner import EvalSweepConfig, run_eval_sweep
 
 Args = EvalSweepConfig  # the command line's settings are the sweep's
 
@@ -36,7 +36,7 @@ Args = EvalSweepConfig  # the command line's settings are the sweep's
 def main(argv: list[str] | None = None) -> dict:
     """The sweep; returns the results (failed groups included: see :func:`exit_status`)."""
     args = tyro.cli(Args, args=argv, description=__doc__)
-    from mpchgg_jax.compile_cache import enable as enable_compile_cache
+    from mpchgg_jax.runtime.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
     return run_eval_sweep(args, log=lambda line: print(line, flush=True),
                           argv=sys.argv[1:] if argv is None else list(argv))

@@ -5,7 +5,7 @@
     mpchgg evaluate --tasks Point:DynamicSquareObstacles --checkpoint runs/Point-DynamicSquareObstacles-s0
     mpchgg evaluate --actor paper --variant paper-actor ...   # Algorithm 2 as written
 
-The MPC actor's defaults are ``mpchgg_jax.policies.ACTOR_DEFAULTS`` / ``MPC_DEFAULTS`` (documented
+The MPC actor's defaults are ``mpchgg_jax.eval.policies.ACTOR_DEFAULTS`` / ``MPC_DEFAULTS`` (documented
 departures from the paper: the soft no-plan rule, closed fingers, a checked fallback, restarts and
 Ts = 0.02 s); ``--actor paper`` is Algorithm 2 as written, and the flags below override either.
 
@@ -38,7 +38,7 @@ import tyro
 
 from mpchgg_jax.cli._checks import output_folder
 from mpchgg_jax.envs.tasks import EvalTaskName
-from mpchgg_jax.protocol import (  # noqa: F401  (the engine, in the library; these names stay importable here)
+from mpchgg_jax.eval.protocol import (  # noqa: F401  (the engine, in the library; these names stay importable here)
     CompiledEvaluation,
     EvalConfig,
     EvaluationError,
@@ -49,7 +49,7 @@ from mpchgg_jax.protocol import (  # noqa: F401  (the engine, in the library; th
     nonfinite_warning,
     precompile,
 )
-from mpchgg_jax.protocol import evaluate as _evaluate
+from mpchgg_jax.eval.protocol import evaluate as _evaluate
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -66,7 +66,7 @@ class Args(EvalConfig):
 
 
 def evaluate(args: EvalConfig, compiled: CompiledEvaluation | None = None) -> tuple[dict, dict]:
-    """:func:`mpchgg_jax.protocol.evaluate`, printing a line per result."""
+    """:func:`mpchgg_jax.eval.protocol.evaluate`, printing a line per result."""
     return _evaluate(args, compiled=compiled, log=lambda line: print(line, flush=True), argv=sys.argv[1:])
 
 
@@ -77,9 +77,9 @@ def main(argv: list[str] | None = None, compiled: CompiledEvaluation | None = No
     expand_tasks(args.tasks)  # a bad task name is reported before the folder is made
     # Checked before the rollouts: the full protocol takes hours.
     output_folder(args.out)
-    from mpchgg_jax.compile_cache import enable as enable_compile_cache
+    from mpchgg_jax.runtime.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
-    from mpchgg_jax import report as R
+    from mpchgg_jax.eval import report as R
     results, episodes = evaluate(args, compiled)
     paths = R.write_report(args.out, results, episodes, figures=args.figures)
     print(R.markdown_table(results))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import tyro
 
-from mpchgg_jax.render import (  # noqa: F401  (the library's, for callers of this module)
+from mpchgg_jax.eval.render import (  # noqa: F401  (the library's, for callers of this module)
     RenderConfig,
     RenderError,
     check_args,

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv, description=__doc__)
     if not args.threshold >= 0:
         raise SystemExit(f"--threshold must be >= 0, got {args.threshold}")
-    from mpchgg_jax import report as R
+    from mpchgg_jax.eval import report as R
 
     paths = _inputs(args.results)
     try:

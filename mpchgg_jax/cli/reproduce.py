@@ -6,7 +6,7 @@
     mpchgg reproduce --tasks Point:DynamicSquareObstacles --preset cpu \\
         --train-args="--num-cycles 3 --eval-every 3" --episodes 4 --runs 1      # a CPU smoke run
 
-The command line of mpchgg_jax.study.run_study, which trains with mpchgg train's engine and
+The command line of mpchgg_jax.eval.study.run_study, which trains with mpchgg train's engine and
 evaluates with mpchgg evaluate's, in one process. Per task and collision
 reward η (default −4 and −1) it trains a planner with the ``--preset`` schedule into
 ``out/train/<task>-eta<η>`` (its policy-only export ``best_policy/`` is what is evaluated: the best
@@ -30,7 +30,7 @@ import sys
 
 import tyro
 
-from mpchgg_jax.study import StudyConfig, run_study
+from mpchgg_jax.eval.study import StudyConfig, run_study
 
 Args = StudyConfig  # the command line's settings are the study's
 

@@ -18,8 +18,8 @@ import tyro
 import mpchgg_jax as M
 from mpchgg_jax.cli import render  # the same policy choice
 from mpchgg_jax.cli._checks import output_folder
-from mpchgg_jax.plotting import plot_episode
-from mpchgg_jax.rollout import episode_stats, rollout
+from mpchgg_jax.eval.plotting import plot_episode
+from mpchgg_jax.rl.rollout import episode_stats, rollout
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

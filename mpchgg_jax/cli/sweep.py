@@ -6,7 +6,7 @@
     mpchgg sweep --grid ddpg.hidden=32x32,64x64 ddpg.critic_lr=1e-3,3e-4   # 2 groups
 
 Keys are dotted TrainConfig fields (``ddpg.gamma``, ``replay.her_ratio``, ``num_envs``) or
-``env.<TaskSpec field>`` (e.g. ``env.episode_steps``). The vmapped ones (mpchgg_jax.sweep.VMAPPED)
+``env.<TaskSpec field>`` (e.g. ``env.episode_steps``). The vmapped ones (mpchgg_jax.sweeps.learner.VMAPPED)
 share a compile; every other combination is its own compiled group. Unknown keys and values of
 the wrong type stop the sweep before anything compiles.
 
@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import tyro
 
-from mpchgg_jax import sweep as sw  # noqa: F401  (the machinery, for callers of this module)
 from mpchgg_jax.cli._checks import failed_groups_status
-from mpchgg_jax.sweep_runner import SweepConfig, run_sweep, settings_of  # noqa: F401  (settings_of: tests)
+from mpchgg_jax.sweeps import learner as sw  # noqa: F401  (the machinery, for callers of this module)
+from mpchgg_jax.sweeps.runner import SweepConfig, run_sweep, settings_of  # noqa: F401  (settings_of: tests)
 
 Args = SweepConfig  # the command line's settings are the sweep's
 
@@ -41,7 +41,7 @@ Args = SweepConfig  # the command line's settings are the sweep's
 def main(argv=None) -> dict:
     """The sweep; returns the results (failed groups included: see :func:`exit_status`)."""
     args = tyro.cli(Args, args=argv, description=__doc__)
-    from mpchgg_jax.compile_cache import enable as enable_compile_cache
+    from mpchgg_jax.runtime.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
     return run_sweep(args, log=lambda line: print(line, flush=True))
 

@@ -31,8 +31,8 @@ from pathlib import Path
 import tyro
 
 from mpchgg_jax.cli._checks import output_folder
-from mpchgg_jax.configs import dataclass_from_dict
-from mpchgg_jax.runs import (  # noqa: F401  (the run's settings and engine, in the library)
+from mpchgg_jax.rl.config import dataclass_from_dict
+from mpchgg_jax.rl.runs import (  # noqa: F401  (the run's settings and engine, in the library)
     PRESETS,
     RunConfig,
     RunError,
@@ -99,9 +99,9 @@ def parse_args(argv: list[str]) -> Args:
 
 def main(argv: list[str] | None = None) -> Path:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from mpchgg_jax.compile_cache import enable as enable_compile_cache
+    from mpchgg_jax.runtime.compile_cache import enable as enable_compile_cache
     enable_compile_cache()
-    from mpchgg_jax.training import summarise
+    from mpchgg_jax.rl.train import summarise
 
     run_dir = run_dir_of(args)
     try:
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> Path:
         print("\ninterrupted; " + (f"the last checkpoint is cycle {steps[-1]}; continue with --resume" if steps
                                    else "no checkpoint was saved yet: start the run again"), file=sys.stderr)
         raise SystemExit(130) from None
-    from mpchgg_jax.distributed import is_main_process
+    from mpchgg_jax.runtime.distributed import is_main_process
     if is_main_process():  # with --distributed every process has the same rows: one summary
         print(summarise(rows))
         print(f"done in {seconds:.1f}s: {run_dir}")

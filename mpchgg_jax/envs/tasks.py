@@ -280,7 +280,7 @@ def _rect() -> TaskSpec:
 # margin of the bar must cover the cube's half-size and its slip in the friction grasp: at the
 # collisions of MPC-HGG with a 3 cm margin the cube hung 6–9 mm below the grip (most of that slip
 # came from the planner's finger command loosening the grasp, which the evaluation's actor now
-# overrides: mpchgg_jax.policies.ACTOR_DEFAULTS). Hence the limit is raised by 2 cm and the margin
+# overrides: mpchgg_jax.eval.policies.ACTOR_DEFAULTS). Hence the limit is raised by 2 cm and the margin
 # to 4 cm, which keeps the original's 5 mm band of grip heights that clear the bar in the MPC model
 # ([0.505, 0.51]) and leaves the cube's bottom ≥ 1.5 cm above the bar.
 LIFTED_Z_MAX = 0.51  # the MPC's z margin of the bar: mpchgg_jax.mpc.config.LIFTED_BAR_MARGIN_Z

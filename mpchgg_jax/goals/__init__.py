@@ -1,21 +1,14 @@
-"""HGG (docs/design.md §5): achieved-trajectory pool, eq.-8 cost, min-cost matching, goal selection."""
+"""The old name of :mod:`mpchgg_jax.hgg` (an alias: the same package and modules)."""
+import sys
 
-from mpchgg_jax.goals.hgg import (
-                                  INVALID_COST,
-                                  HGGConfig,
-                                  Selection,
-                                  Targets,
-                                  ValueFn,
-                                  cost_matrix,
-                                  pool_values,
-                                  select_goals,
-                                  selection_metrics,
-)
-from mpchgg_jax.goals.matching import Assignment, assign, assignment_cost
-from mpchgg_jax.goals.pool import MIN_DISPLACEMENT, TrajectoryPool, admissible, init_pool, insert
+import mpchgg_jax.hgg as _package
+import mpchgg_jax.hgg.hook
+import mpchgg_jax.hgg.matching
+import mpchgg_jax.hgg.pool
+import mpchgg_jax.hgg.selection  # noqa: F401  (registered below)
 
-__all__ = [
-    "INVALID_COST", "MIN_DISPLACEMENT", "Assignment", "HGGConfig", "Selection", "Targets",
-    "TrajectoryPool", "ValueFn", "admissible", "assign", "assignment_cost", "cost_matrix",
-    "init_pool", "insert", "pool_values", "select_goals", "selection_metrics",
-]
+sys.modules[__name__] = _package
+sys.modules[__name__ + '.hgg'] = sys.modules['mpchgg_jax.hgg.selection']
+sys.modules[__name__ + '.hook'] = sys.modules['mpchgg_jax.hgg.hook']
+sys.modules[__name__ + '.matching'] = sys.modules['mpchgg_jax.hgg.matching']
+sys.modules[__name__ + '.pool'] = sys.modules['mpchgg_jax.hgg.pool']
