@@ -25,7 +25,7 @@ from mpchgg_jax.envs.tasks import PAPER_TASKS, TASKS, TaskSpec, get_task  # noqa
 
 _LAZY = {
     "load_policy": "mpchgg_jax.rl.checkpoint",
-    "RunConfig": "mpchgg_jax.rl.runs", "train_run": "mpchgg_jax.rl.runs",
+    "RunConfig": "mpchgg_jax.runs", "train_run": "mpchgg_jax.runs",
     "EvalConfig": "mpchgg_jax.eval.protocol", "evaluate": "mpchgg_jax.eval.protocol",
     "StudyConfig": "mpchgg_jax.eval.study", "run_study": "mpchgg_jax.eval.study",
     "SweepConfig": "mpchgg_jax.sweeps.runner", "run_sweep": "mpchgg_jax.sweeps.runner",

@@ -32,7 +32,7 @@ import tyro
 
 from mpchgg_jax.cli._checks import output_folder
 from mpchgg_jax.rl.config import dataclass_from_dict
-from mpchgg_jax.rl.runs import (  # noqa: F401  (the run's settings and engine, in the library)
+from mpchgg_jax.runs import (  # noqa: F401  (the run's settings and engine, in the library)
     PRESETS,
     RunConfig,
     RunError,

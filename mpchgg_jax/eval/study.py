@@ -17,7 +17,7 @@ the end the results of every task are merged into ``out/report`` (table next to 
 charts, episode pictures, wall-clock per task) and, with ``archive``, packed into
 ``out/reproduce.tar.gz``.
 
-The training and the evaluation are the library's own :func:`mpchgg_jax.rl.runs.train_run` and
+The training and the evaluation are the library's own :func:`mpchgg_jax.runs.train_run` and
 :func:`mpchgg_jax.eval.protocol.evaluate`, called in-process; an evaluation compiles in a background
 thread while its planner trains (``precompile``) through :func:`mpchgg_jax.eval.protocol.precompile`.
 """
@@ -48,7 +48,7 @@ from mpchgg_jax.eval.protocol import (
     precompile,
 )
 from mpchgg_jax.rl.checkpoint import write_atomic
-from mpchgg_jax.rl.runs import PRESETS, RunConfig, check_task, train_run
+from mpchgg_jax.runs import PRESETS, RunConfig, check_task, train_run
 
 
 class StudyError(ValueError):
