@@ -12,8 +12,11 @@ next cycle has already overwritten. A save that fails (a full disk) leaves the e
 checkpoints as they were.
 
 The policy export is a folder with ``policy.msgpack`` (actor + normalisers, flax serialisation)
-and ``policy.json`` (format, sizes, the learner config, free metadata such as the task, and the
-SHA-256 of ``policy.msgpack``). Both files are replaced atomically, the weights first; the
+and ``policy.json`` (format, sizes, the learner config, free metadata such as the task, the
+storage ``dtype`` of the actor's weights and the SHA-256 of ``policy.msgpack``). An export may
+store the actor's weights in float16 (half the size; :func:`convert_policy`); the loader casts
+them to float32, so a policy always acts in float32. The normalisers stay float32 in every export:
+their counts pass float16's largest value (65504) within a few cycles. Both files are replaced atomically, the weights first; the
 loader checks the hash, so a reader never pairs weights with another export's metadata (after a
 crash between the two replacements it takes the new metadata from ``policy.json.tmp``).
 """
@@ -36,6 +39,8 @@ from mpchgg_jax.agents.ddpg import DDPGConfig, Policy, make_ddpg
 from mpchgg_jax.configs import config_to_dict
 
 POLICY_FORMAT = "mpchgg_jax.policy/1"
+POLICY_DTYPES = ("float32", "float16")
+"""Storage dtypes of a policy export's actor weights (policy.json's ``dtype``; absent: float32)."""
 CHECKPOINT_FORMAT = "mpchgg_jax.train_state/2"
 RESUMABLE = ("num_cycles", "eval_every", "eval_episodes", "checkpoint_every")
 """TrainConfig fields that may change between a run and its resumption (the schedule: they never
@@ -260,15 +265,23 @@ class LoadedPolicy(NamedTuple):
         return self.jit_action(self.policy, obs, goal)
 
 
-def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | None = None) -> Path:
-    """Write the actor + normalisers and their config to ``directory`` (replacing an earlier export)."""
-    directory = Path(directory)
+def _check_dtype(dtype: str) -> str:
+    if dtype not in POLICY_DTYPES:
+        raise CheckpointError(f"policy export dtype must be one of {POLICY_DTYPES}, got {dtype!r}")
+    return dtype
+
+
+def _actor_as(policy: Policy, dtype) -> Policy:
+    """``policy`` with the actor's floating weights in ``dtype`` (the normalisers as they are)."""
+    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+    return policy.replace(actor=jax.tree.map(cast, policy.actor))
+
+
+def _write_export(directory: Path, policy: Policy, info: dict, dtype: str) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
-    env = trainer.env
-    info = {"format": POLICY_FORMAT, "observation_size": int(env.observation_size),
-            "goal_size": int(env.goal_size), "action_size": int(env.action_size),
-            "ddpg": config_to_dict(trainer.cfg.ddpg), "meta": meta or {}}
-    blob = flax.serialization.to_bytes(jax.device_get(policy))
+    info = {**info, "dtype": _check_dtype(dtype)}
+    host = jax.device_get(policy)
+    blob = flax.serialization.to_bytes(_actor_as(host, np.dtype(dtype)) if dtype != "float32" else host)
     info["weights_sha256"] = hashlib.sha256(blob).hexdigest()
     # The new metadata lands in policy.json.tmp first (synced), then the weights replace the old
     # ones, then the metadata does: a crash at any point leaves either the old pair, or the new
@@ -284,6 +297,27 @@ def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | N
     os.replace(meta_tmp, directory / "policy.json")
     _fsync_dir(directory)
     return directory
+
+
+def export_policy(directory: str | Path, policy: Policy, trainer, meta: dict | None = None, *,
+                  dtype: str = "float32") -> Path:
+    """Write the actor + normalisers and their config to ``directory`` (replacing an earlier export);
+    ``dtype``: the storage dtype of the actor's weights (:data:`POLICY_DTYPES`)."""
+    env = trainer.env
+    info = {"format": POLICY_FORMAT, "observation_size": int(env.observation_size),
+            "goal_size": int(env.goal_size), "action_size": int(env.action_size),
+            "ddpg": config_to_dict(trainer.cfg.ddpg), "meta": meta or {}}
+    return _write_export(Path(directory), policy, info, dtype)
+
+
+def convert_policy(source: str | Path, directory: str | Path, dtype: str = "float16") -> Path:
+    """Write the policy export ``source`` again into ``directory`` with the actor's weights stored in
+    ``dtype`` (sizes, learner config and metadata kept; the hash is that of the new weights file).
+    float16 halves the export; it rounds each weight to 11 significant bits, so evaluate the
+    converted planner before relying on it."""
+    loaded = load_policy(source)
+    info = {k: v for k, v in loaded.info.items() if k not in ("weights_sha256", "dtype")}
+    return _write_export(Path(directory), loaded.policy, info, dtype)
 
 
 def _read_info(path: Path) -> dict | None:
@@ -325,15 +359,22 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"policy export {directory}: policy.json lacks or mangles its settings "
                               f"({type(e).__name__}: {e})") from e
+    stored = info.get("dtype", "float32")
+    if stored not in POLICY_DTYPES:
+        raise CheckpointError(f"policy export {directory}: policy.json's dtype {stored!r} is not one of {POLICY_DTYPES}")
     ddpg = make_ddpg(cfg, *sizes)
     template = jax.eval_shape(lambda: ddpg.init(jax.random.PRNGKey(0)).policy)
-    template = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), template)
+    template = _actor_as(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), template), np.dtype(stored))
     try:
         policy = flax.serialization.from_bytes(template, blob)
     except Exception as e:
         raise CheckpointError(f"policy export {directory} is damaged or does not match its config: {e}") from e
-    if jax.tree.map(jnp.shape, policy) != jax.tree.map(jnp.shape, template):
-        raise CheckpointError(f"policy export {directory} holds arrays of other shapes than its config says")
+    layout = lambda tree: jax.tree.map(lambda x: (np.shape(x), np.dtype(x.dtype)), tree)  # noqa: E731
+    if layout(policy) != layout(template):
+        raise CheckpointError(f"policy export {directory} holds arrays of other shapes or dtypes than its "
+                              f"config and dtype ({stored}) say")
+    # Acting is float32 whatever the storage: the same program as a float32 export's.
+    policy = _actor_as(policy, np.float32)
     bad = _finite(policy)
     if bad:
         raise CheckpointError(f"policy export {directory} holds non-finite values in {bad[:5]}")
