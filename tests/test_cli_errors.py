@@ -31,6 +31,8 @@ BAD_INPUTS = [
     (["eval-sweep", "--grid", "foo=1"], "unknown evaluation sweep key 'foo'"),
     (["rollout", "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
     (["report", "{missing}/results.json"], "no results file at"),
+    (["demo", "--task", "Push"], "--task: invalid choice 'Push'; valid: DynamicSquareObstacles,"),
+    (["demo", "--episodes", "0"], "episodes and runs must be >= 1, got 0"),
     (["nothing"], "unknown command 'nothing'; valid: train, evaluate"),
 ]
 
@@ -72,7 +74,7 @@ def test_help_lists_every_command_with_one_line_each(capsys):
         cli.main(["--help"])
     assert e.value.code == 0
     lines = capsys.readouterr().out.splitlines()
-    for name in ("train", "evaluate", "reproduce", "sweep", "eval-sweep", "render", "report", "rollout"):
+    for name in ("train", "evaluate", "reproduce", "sweep", "eval-sweep", "render", "report", "rollout", "demo"):
         assert sum(line.split()[:1] == [name] for line in lines) == 1, name
 
 

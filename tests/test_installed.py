@@ -1,7 +1,7 @@
 """Heavy tier: the package as a user installs it. A wheel built from the sources, installed (not
 editable) into a fresh virtual environment, runs ``mpchgg`` from a folder outside the clone: the
-help of train and reproduce, and a smoke study on a point task, with nothing imported from the
-source tree."""
+help of train, reproduce and demo, the shipped planners, and a smoke study on a point task, with
+nothing imported from the source tree."""
 
 from __future__ import annotations
 
@@ -64,13 +64,30 @@ def test_the_installed_package_is_the_wheel_not_the_clone(installed):
     assert ROOT.resolve() not in where.parents
 
 
-@pytest.mark.parametrize("command, words", [("train", "--total-env-steps"), ("reproduce", "--etas")])
+@pytest.mark.parametrize("command, words", [("train", "--total-env-steps"), ("reproduce", "--etas"),
+                                            ("demo", "--episodes")])
 def test_installed_help(installed, command, words):
     _, mpchgg, work = installed
     done = _run([str(mpchgg), command, "--help"], work)
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith(f"usage: mpchgg {command}") and words in done.stdout
     assert "Failed to import" not in done.stdout
+
+
+def test_installed_package_carries_the_shipped_planners(installed):
+    """Every shipped planner is in the installed package, whole: its hash verifies on load."""
+    py, _, work = installed
+    code = ("import json; from mpchgg_jax import planners, checkpoint as c\n"
+            "print(json.dumps({t: [str(planners.shipped(t)), c.load_policy(planners.shipped(t)).info['meta']['task'],"
+            " planners.provenance(t)['task']] for t in planners.SHIPPED}))")
+    done = _run([str(py), "-c", code], work)
+    assert done.returncode == 0, done.stderr[-3000:]
+    found = json.loads(done.stdout.strip().splitlines()[-1])
+    from mpchgg_jax import planners  # noqa: PLC0415  (the clone's list: the wheel must carry all of them)
+    assert set(found) == set(planners.SHIPPED) and planners.SHIPPED
+    for task, (where, trained, recorded) in found.items():
+        assert py.parent.parent.resolve() in Path(where).resolve().parents, where
+        assert trained == recorded == task
 
 
 def test_installed_smoke_study_on_a_point_task(installed):

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("render", "render an episode of a task and policy: a video or GIF and a picture"),
     "report": ("report", "merge evaluation results into one report next to the paper's numbers"),
     "rollout": ("rollout", "roll out the scripted (or random) controller on every task, with statistics"),
+    "demo": ("demo", "MPC-HGG with a shipped trained planner: the table row in about a minute on a CPU"),
 }
 _ALIASES = {"eval_sweep": "eval-sweep"}
 
