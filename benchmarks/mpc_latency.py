@@ -13,66 +13,11 @@ On a machine without CasADi (the GPU box) pass ``--no-ipopt``: the rows then car
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import os
-import platform
-import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from mpchgg_jax import get_task
-from mpchgg_jax.envs.obstacles import sample_obstacle_params
-from mpchgg_jax.eval.policies import actor_summary, default_actor_config
-from mpchgg_jax.mpc import MPCConfig, init_state, linsolve, prediction, solve, step
-from mpchgg_jax.mpc.scenarios import random_scenarios
+from mpchgg_jax.mpc import linsolve
+from mpchgg_jax.mpc.latency import LatencyConfig, format_table, measure
 from mpchgg_jax.runtime import pin_to_cpu_core
-
-PAPER_STEP_MS = 3.0  # the paper's "< 3 ms per timestep"
-TARGET_STEP_MS = 0.3  # target: actor step at batch 1 on the CPU
-
-
-def _stats(timed) -> dict:
-    """Wall-clock statistics and the median process CPU time (all threads; on an oversubscribed
-    machine the wall time includes waiting for a core, the CPU time does not)."""
-    wall, cpu = timed
-    s = np.asarray(wall) * 1e3
-    return {"ms_median": float(np.median(s)), "ms_p10": float(np.percentile(s, 10)),
-            "ms_p99": float(np.percentile(s, 99)), "ms_min": float(s.min()), "calls": int(s.size),
-            "cpu_ms_median": float(np.median(cpu) * 1e3)}
-
-
-def _timed(fn, args, repeats):
-    jax.block_until_ready(fn(*args))
-    wall, cpu = [], []
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn(*args))
-        wall.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    return wall, cpu
-
-
-def _compile_s(fn, args):
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t
-
-
-def _env(args, mpc: MPCConfig) -> dict:
-    try:
-        import mujoco
-        mj = mujoco.__version__
-    except ImportError:  # pragma: no cover
-        mj = None
-    return {"jax": jax.__version__, "mujoco": mj, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
-            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "task": args.task,
-            "horizon": mpc.horizon, "outer": mpc.outer_iterations, "inner": mpc.inner_iterations,
-            "line_search_steps": mpc.line_search_steps, "gradient": mpc.gradient, "unroll": mpc.unroll,
-            "linear_solver": mpc.linear_solver,
-            "cpu_core": args.cpu_core}
 
 
 def main():
@@ -90,7 +35,8 @@ def main():
     ap.add_argument("--ipopt", type=int, default=50, help="problems timed at batch 1 (IPOPT and JAX)")
     ap.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     ap.add_argument("--cpu-core", type=int, default=None,
-                    help="pin the process to this CPU core before JAX starts (batch-1 latency without cross-core wake-ups; see mpchgg_jax.runtime)")
+                    help="pin the process to this CPU core before JAX starts (batch-1 latency without "
+                         "cross-core wake-ups; see mpchgg_jax.runtime)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.cpu_core is not None:
@@ -98,137 +44,15 @@ def main():
             pin_to_cpu_core(args.cpu_core)
         except (ValueError, NotImplementedError) as e:
             ap.error(str(e))
-
-    spec = get_task(args.task)
-    kw = {"horizon": args.horizon, "linear_solver": args.linear_solver}
-    for name, val in (("outer_iterations", args.outer), ("inner_iterations", args.inner),
-                      ("line_search_steps", args.line_search)):
-        if val:
-            kw[name] = val
-    mpc = MPCConfig.from_task(spec, **kw)
-    # The actor step is the evaluation's default actor (mpchgg_jax.eval.policies.default_actor_config: its
-    # stage length and warm-started iteration count), with --outer/--inner/--horizon if given.
-    actor = default_actor_config(spec, **kw)
-    env = _env(args, mpc)
-    env["load_avg_start"] = os.getloadavg()
-    rows = []
-    n = max(args.ipopt, 1)
-
-    # (a) one solve at batch 1, interleaved with IPOPT on the same problems.
-    sc = random_scenarios(jax.random.key(1), spec, mpc, n)
-    one = jax.jit(lambda x0, g, c, h: solve(x0, g, c, h, mpc))
-    probs = [(sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k]) for k in range(n)]
-    comp = _compile_s(one, probs[0])
-    ref = None
-    if not args.no_ipopt:
-        from mpchgg_jax.mpc.ipopt_reference import IpoptReference
-        ref = IpoptReference(mpc)
-        scn = jax.tree.map(np.asarray, sc)
-    jax_t, jax_c, ip_t = [], [], []
-    for k in range(n):
-        if ref is not None:
-            ip_t.append(ref.solve(scn.x0[k], scn.subgoal[k], scn.centers[k], scn.half_sizes[k]).seconds)
-        w, c = _timed(one, probs[k], args.repeats)
-        jax_t += w
-        jax_c += c
-    ipopt_ms = float(np.median(ip_t) * 1e3) if ip_t else None
-    row = {"what": "solve", "batch": 1, "compile_s": comp, **_stats((jax_t, jax_c))}
-    if ipopt_ms:
-        row.update(ipopt_ms_median=ipopt_ms, ipopt_ms_p10=float(np.percentile(ip_t, 10) * 1e3),
-                   speedup_vs_ipopt=ipopt_ms / row["ms_median"])
-    rows.append(row)
-
-    # (b) the whole actor step at batch 1: prediction (true motion) + solve + fallback + conversion.
-    params = sample_obstacle_params(jax.random.key(0), spec)
-    obs = (jnp.zeros(spec.observation_size).at[0:3].set(jnp.asarray(spec.gripper_start))
-           .at[20:23].set(jnp.array([0.0, -0.4, 0.0])))
-    goal = jnp.asarray(spec.goal_center)
-    rl = jnp.array([0.0, -1.0, 0.0, 0.0])
-    t0 = jnp.float32(0.5)
-
-    # The default actor checks a stored plan before replaying it (fallback_check); the same step
-    # without the check (Algorithm 2's replay) is timed beside it, so the check's cost is the gap.
-    variants = [("actor_step", actor, obs)]
-    if actor.fallback_check:
-        variants.append(("actor_step_unchecked", dataclasses.replace(actor, fallback_check=False), obs))
-    if actor.restarts:
-        # The restarts run only when the warm-started solve is infeasible: time that case too (the
-        # grip inside obstacle 0), with and without them, so their cost on such a step is the gap.
-        inside = obs.at[0:3].set(prediction.true_motion(params, t0, actor.mpc)[0, 0])
-        variants += [("actor_step_infeasible", actor, inside),
-                     ("actor_step_infeasible_no_restarts", dataclasses.replace(actor, restarts=()), inside)]
-    for what, cfg, o in variants:
-        @jax.jit
-        def actor_step(state, obs, t, cfg=cfg):
-            centers = prediction.true_motion(params, t, cfg.mpc)
-            return step(state, obs, goal, rl, centers, params.half_size, cfg)
-
-        st = init_state(cfg)
-        comp = _compile_s(actor_step, (st, o, t0))
-        # A state holding a plan, as after a feasible step: the fallback path has something to check.
-        st = actor_step(st, obs, t0)[1]
-        row = {"what": what, "batch": 1, "compile_s": comp,
-               **_stats(_timed(actor_step, (st, o, t0), args.repeats * 10)),
-               "paper_ms": PAPER_STEP_MS, "target_ms": TARGET_STEP_MS, "actor": actor_summary(cfg)}
-        row["ratio_vs_paper"] = PAPER_STEP_MS / row["ms_median"]
-        if ipopt_ms:
-            row.update(ipopt_ms_median=ipopt_ms, speedup_vs_ipopt=ipopt_ms / row["ms_median"])
-        rows.append(row)
-
-    # (c, d) throughput vs batch size; forward and forward + backward of Σ(cost + a_0,x / a_max)
-    # with respect to the sub-goals, the obstacle centres and the cost weights.
-    def objective(s, w):
-        sol = jax.vmap(lambda x0, g, c, h, w: solve(x0, g, c, h, mpc, weights=w))(
-            s.x0, s.subgoal, s.centers, s.half_sizes, w)
-        return jnp.sum(sol.cost + sol.inputs[:, 0, 0] / mpc.a_max)
-
-    fwd = jax.jit(objective)
-    fwd_bwd = jax.jit(jax.grad(lambda g, c, w, s: objective(s.replace(subgoal=g, centers=c), w), argnums=(0, 1, 2)))
-    for b in [int(x) for x in args.batches.split(",")]:
-        sb = random_scenarios(jax.random.key(b), spec, mpc, b)
-        wb = jax.tree.map(lambda x: jnp.full((b,), x), mpc.weights)
-        reps = max(3, min(20, int(2e4 // b)))
-        for name, fn, a in (("forward", fwd, (sb, wb)), ("forward+backward", fwd_bwd, (sb.subgoal, sb.centers, wb, sb))):
-            comp = _compile_s(fn, a)
-            r = {"what": name, "batch": b, "compile_s": comp, **_stats(_timed(fn, a, reps))}
-            r["solves_per_s"] = b / (r["ms_median"] * 1e-3)
-            if ipopt_ms:
-                r.update(ipopt_solves_per_s=1e3 / ipopt_ms, speedup_vs_ipopt=r["solves_per_s"] * ipopt_ms * 1e-3)
-            rows.append(r)
-    fb = {(r["what"], r["batch"]): r["ms_median"] for r in rows}
-    for r in rows:
-        if r["what"] == "forward+backward":
-            r["backward_over_forward"] = r["ms_median"] / fb[("forward", r["batch"])]
-
-    env["load_avg_end"] = os.getloadavg()
-    for r in rows:
-        r.update(env)
-    print(f"device {env['device']} ({env['backend']}), jax {env['jax']}, {args.task}, H={mpc.horizon}, "
-          f"{mpc.outer_iterations}x{mpc.inner_iterations} iterations, gradient={mpc.gradient}, "
-          f"load {env['load_avg_start'][0]:.1f} -> {env['load_avg_end'][0]:.1f}, "
-          f"{f'pinned to core {args.cpu_core}' if args.cpu_core is not None else 'not pinned'}")
-    print(f"{'what':33s} {'batch':>6s} {'ms med':>8s} {'ms p10':>8s} {'ms p99':>8s} {'cpu ms':>8s} {'solves/s':>10s} "
-          f"{'compile s':>9s}  reference")
-    for r in rows:
-        ref_s = ""
-        if r["what"] == "solve" and "speedup_vs_ipopt" in r:
-            ref_s = f"IPOPT {r['ipopt_ms_median']:.3f} ms/solve: {r['speedup_vs_ipopt']:.1f}x faster"
-        elif r["what"].startswith("actor_step"):
-            ref_s = (f"paper < {PAPER_STEP_MS} ms: {r['ratio_vs_paper']:.1f}x under; target {TARGET_STEP_MS} ms "
-                     f"(actor {r['actor']['iterations']} iterations, Ts {r['actor']['stage_dt']} s)")
-            if "speedup_vs_ipopt" in r:
-                ref_s += f"; IPOPT solve alone {r['speedup_vs_ipopt']:.1f}x slower"
-        elif "speedup_vs_ipopt" in r:
-            ref_s = f"{r['speedup_vs_ipopt']:.1f}x IPOPT's solves/s"
-        if "backward_over_forward" in r:
-            ref_s += f"  (backward/forward {r['backward_over_forward']:.2f}x)"
-        sps = f"{r['solves_per_s']:10.0f}" if "solves_per_s" in r else f"{'':10s}"
-        print(f"{r['what']:33s} {r['batch']:6d} {r['ms_median']:8.3f} {r['ms_p10']:8.3f} {r['ms_p99']:8.3f} "
-              f"{r['cpu_ms_median']:8.3f} {sps} "
-              f"{r['compile_s']:9.1f}  {ref_s}")
+    cfg = LatencyConfig(task=args.task, batches=tuple(int(x) for x in args.batches.split(",")),
+                        horizon=args.horizon, outer_iterations=args.outer, inner_iterations=args.inner,
+                        line_search_steps=args.line_search, linear_solver=args.linear_solver,
+                        repeats=args.repeats, problems=args.ipopt, ipopt=not args.no_ipopt, cpu_core=args.cpu_core)
+    result = measure(cfg)
+    print(format_table(result))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"env": env, "rows": rows}, f, indent=1)
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-sweep": ("eval_sweep", "evaluation sweeps of MPC and actor settings over one trained planner"),
     "render": ("render", "render an episode of a task and policy: a video or GIF and a picture"),
     "report": ("report", "merge evaluation results into one report next to the paper's numbers"),
+    "bench": ("bench", "time the MPC: a solve against IPOPT, the actor step, throughput against batch size"),
     "rollout": ("rollout", "roll out the scripted (or random) controller on every task, with statistics"),
     "demo": ("demo", "MPC-HGG with a shipped trained planner: the table row in about a minute on a CPU"),
 }

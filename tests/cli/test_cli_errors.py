@@ -28,6 +28,7 @@ BAD_INPUTS = [
     (["sweep", "--grid", "ddpg.gama=0.9"], "ddpg.gama"),
     (["train", "--num-cycles", "5", "--total-env-steps", "100"], "pass one of them"),
     (["render", "--policy", "hgg"], "--policy hgg needs --checkpoint"),
+    (["bench", "--batches", "0"], "batches must be >= 1"),
     (["eval-sweep", "--grid", "foo=1"], "unknown evaluation sweep key 'foo'"),
     (["rollout", "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
     (["report", "{missing}/results.json"], "no results file at"),
