@@ -55,8 +55,8 @@ import numpy as np
 from mpchgg_jax import mpc
 from mpchgg_jax.eval import policies as P
 from mpchgg_jax.eval import scoring as E
-from mpchgg_jax.sweeps.learner import SweepSpecError, convert_value, grid_settings
-from mpchgg_jax.sweeps.learner import parse_grid as _parse_grid
+from mpchgg_jax.sweeps.spec import SweepSpecError, convert_value, grid_settings
+from mpchgg_jax.sweeps.spec import parse_grid as _parse_grid
 
 __all__ = ["MODE_KEYS", "EvalGroup", "GroupArrays", "SweepSpecError", "parse_value", "parse_grid", "grid_settings",
            "vmappable", "plan", "with_values", "make_group_eval", "summarise_group", "step_latency",

@@ -28,10 +28,7 @@ import dataclasses
 import hashlib
 import itertools
 import json
-import math
 import time
-import types
-import typing
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -40,201 +37,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpchgg_jax.envs.tasks import TaskSpec, get_task, parse_task_name
-from mpchgg_jax.rl.config import DDPGConfig, ReplayConfig, TrainConfig
+from mpchgg_jax.rl.config import TrainConfig
 from mpchgg_jax.rl.ddpg import DDPGHyper, hyper_from_config
 from mpchgg_jax.rl.train import CycleMetrics, EvalMetrics, make_train
-
-VMAPPED = frozenset({"ddpg.actor_lr", "ddpg.critic_lr", "ddpg.gamma", "ddpg.polyak", "ddpg.polyak_span",
-                     "ddpg.eta", "ddpg.action_l2", "ddpg.noise_std", "ddpg.random_eps"})
-"""Keys whose values are per-run data inside one compiled group."""
-
-_SECTIONS = {"ddpg": DDPGConfig, "replay": ReplayConfig, "env": TaskSpec}
-_SCHEDULE_ONLY = {"checkpoint_every"}  # host-loop settings that a sweep run does not use
-
-
-class SweepSpecError(ValueError):
-    """A bad sweep spec (unknown key, value of the wrong type, invalid setting): raised before compiling."""
-
-
-# Keys and values ------------------------------------------------------------------------------
-
-def _field_type(key: str):
-    """The annotated type of a dotted key, or SweepSpecError naming the key."""
-    parts = key.split(".")
-    if len(parts) == 1:
-        owner, name = TrainConfig, parts[0]
-        if name in _SECTIONS:
-            raise SweepSpecError(f"sweep key {key!r} names a section; give one of its fields, e.g. {key}.<field>")
-    elif len(parts) == 2 and parts[0] in _SECTIONS:
-        owner, name = _SECTIONS[parts[0]], parts[1]
-    else:
-        raise SweepSpecError(f"unknown sweep key {key!r}: use a TrainConfig field, or ddpg.<f>, replay.<f>, env.<f>")
-    hints = typing.get_type_hints(owner)
-    if name not in hints:
-        fields = sorted(f.name for f in dataclasses.fields(owner))
-        raise SweepSpecError(f"unknown sweep key {key!r}: {owner.__name__} has no field {name!r} (fields: {fields})")
-    return hints[name]
-
-
-def convert_value(key: str, tp, value: Any):
-    """``value`` (a string from the CLI, or a Python value) as type ``tp``; SweepSpecError naming the key."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        options = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None or value == "none":
-            if type(None) in typing.get_args(tp):
-                return None
-        for option in options:
-            try:
-                return convert_value(key, option, value)
-            except SweepSpecError:
-                pass
-        raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a {tp}")
-    if origin is tuple:
-        inner = typing.get_args(tp)[0]
-        if isinstance(value, str):
-            items = [v for v in value.replace("x", " ").split()]  # "64x64" -> (64, 64)
-        elif isinstance(value, (list, tuple)):
-            items = list(value)
-        else:
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a tuple (write it as 64x64)")
-        if not items:
-            raise SweepSpecError(f"sweep key {key!r}: empty tuple")
-        return tuple(convert_value(key, inner, v) for v in items)
-    if origin is typing.Literal:
-        if value not in typing.get_args(tp):
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not one of {typing.get_args(tp)}")
-        return value
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        if value in ("true", "True", "1"):
-            return True
-        if value in ("false", "False", "0"):
-            return False
-        raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a bool")
-    if tp is int:
-        if isinstance(value, bool) or isinstance(value, float) and not value.is_integer():
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not an int")
-        try:
-            return int(value) if not isinstance(value, str) else int(value, 10)
-        except ValueError:
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not an int") from None
-    if tp is float:
-        if isinstance(value, bool):
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a float")
-        try:
-            out = float(value)
-        except (TypeError, ValueError):
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not a float") from None
-        if not math.isfinite(out):
-            raise SweepSpecError(f"sweep key {key!r}: {value!r} is not finite")
-        return out
-    if tp is str:
-        return str(value)
-    raise SweepSpecError(f"sweep key {key!r}: its type {tp} cannot be swept")
-
-
-def parse_value(key: str, value: Any):
-    """One value of ``key`` with its config type (CLI strings are converted)."""
-    return convert_value(key, _field_type(key), value)
-
-
-def _key(text: str) -> str:
-    """A sweep key as the configs name it: ``ddpg.actor-lr`` (the flag's spelling) is ``ddpg.actor_lr``."""
-    return text.strip().replace("-", "_")
-
-
-def parse_grid(specs: list[str], parse: Callable[[str, Any], Any] | None = None) -> dict[str, list]:
-    """``["ddpg.gamma=0.95,0.98", "ddpg.hidden=64x64,128x128"]`` -> ``{key: [values]}`` (typed).
-
-    ``parse(key, text)`` types one value (default :func:`parse_value`; the evaluation sweeps pass theirs)."""
-    parse = parse_value if parse is None else parse
-    grid: dict[str, list] = {}
-    for spec in specs:
-        if "=" not in spec:
-            raise SweepSpecError(f"grid entry {spec!r} is not KEY=V1,V2,...")
-        key, _, values = spec.partition("=")
-        key = _key(key)
-        if key in grid:
-            raise SweepSpecError(f"sweep key {key!r} given twice")
-        items = [v.strip() for v in values.split(",") if v.strip()]
-        if not items:
-            raise SweepSpecError(f"sweep key {key!r} has no values")
-        grid[key] = [parse(key, v) for v in items]
-    return grid
-
-
-def grid_settings(grid: dict[str, list]) -> list[dict]:
-    """The Cartesian product of a grid, in the order given (the last key varies fastest)."""
-    keys = list(grid)
-    return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
-
-
-def parse_random(specs: list[str]) -> dict[str, tuple]:
-    """``["ddpg.actor_lr=log:1e-4:1e-2", "ddpg.gamma=uniform:0.9:0.99", "num_envs=choice:16,32"]``."""
-    out: dict[str, tuple] = {}
-    for spec in specs:
-        key, _, dist = spec.partition("=")
-        key = _key(key)
-        kind, _, rest = dist.partition(":")
-        tp = _field_type(key)
-        if kind in ("log", "uniform", "int"):
-            lo, _, hi = rest.partition(":")
-            lo_v, hi_v = convert_value(key, float, lo), convert_value(key, float, hi)
-            if not lo_v <= hi_v or kind == "log" and lo_v <= 0:
-                raise SweepSpecError(f"sweep key {key!r}: bad range {rest!r} for {kind}")
-            if kind == "int" and tp is not int or kind != "int" and tp is not float:
-                raise SweepSpecError(f"sweep key {key!r}: a {kind} distribution does not fit its type {tp}")
-            out[key] = (kind, lo_v, hi_v)
-        elif kind == "choice":
-            out[key] = ("choice", tuple(parse_value(key, v) for v in rest.split(",") if v))
-            if not out[key][1]:
-                raise SweepSpecError(f"sweep key {key!r}: empty choice")
-        else:
-            raise SweepSpecError(f"sweep key {key!r}: unknown distribution {kind!r} (log, uniform, int, choice)")
-    return out
-
-
-def random_settings(key: jax.Array, space: dict[str, tuple], num: int) -> list[dict]:
-    """``num`` settings drawn from :func:`parse_random`'s space (host-side, from one key)."""
-    settings = [dict() for _ in range(num)]
-    for name, k in zip(space, jax.random.split(key, max(len(space), 1))):
-        dist = space[name]
-        u = np.asarray(jax.random.uniform(k, (num,), jnp.float64 if jax.config.x64_enabled else jnp.float32))
-        for s, ui in zip(settings, u.tolist()):
-            if dist[0] == "log":
-                s[name] = float(math.exp(math.log(dist[1]) + ui * (math.log(dist[2]) - math.log(dist[1]))))
-            elif dist[0] == "uniform":
-                s[name] = float(dist[1] + ui * (dist[2] - dist[1]))
-            elif dist[0] == "int":
-                s[name] = int(min(dist[2], math.floor(dist[1] + ui * (dist[2] - dist[1] + 1))))
-            else:
-                s[name] = dist[1][min(int(ui * len(dist[1])), len(dist[1]) - 1)]
-    return settings
-
-
-def apply_overrides(base: TrainConfig, overrides: dict) -> TrainConfig:
-    """``base`` with the TrainConfig keys of ``overrides`` (``env.*`` ignored), validated.
-
-    Raises SweepSpecError naming the setting when a value is invalid (e.g. gamma=1).
-    """
-    top, sections = {}, {"ddpg": {}, "replay": {}}
-    for k, v in overrides.items():
-        parse_value(k, v)  # unknown key / wrong type
-        head, _, tail = k.partition(".")
-        if head == "env":
-            continue
-        if tail:
-            sections[head][tail] = v
-        else:
-            top[k] = v
-    try:
-        return dataclasses.replace(base, ddpg=dataclasses.replace(base.ddpg, **sections["ddpg"]),
-                                   replay=dataclasses.replace(base.replay, **sections["replay"]), **top)
-    except ValueError as e:
-        raise SweepSpecError(f"setting {overrides}: {e}") from None
-
+from mpchgg_jax.sweeps.spec import (  # noqa: F401  (the parser, reachable here too)
+    _SCHEDULE_ONLY,
+    _SECTIONS,
+    VMAPPED,
+    SweepSpecError,
+    _field_type,
+    _key,
+    apply_overrides,
+    convert_value,
+    grid_settings,
+    parse_grid,
+    parse_random,
+    parse_value,
+    random_settings,
+)
 
 # Groups -----------------------------------------------------------------------------------------
 
@@ -498,122 +318,12 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-# MPC weights: evaluation sweep and gradient tuning on a closed-loop point-mass objective -------
-
-class ClosedLoopScenarios(NamedTuple):
-    """Point-mass closed-loop problems: start, goal and the obstacles' true motion over the loop."""
-
-    x0: jax.Array  # (S, 6) start [p (m), v (m/s)]
-    goal: jax.Array  # (S, 3) position to reach, m
-    centers: jax.Array  # (S, K + H, O, 3) obstacle centres at t0 + dt·(1 … K+H), m
-    half_sizes: jax.Array  # (S, O, 3) m
-
-
-def closed_loop_scenarios(key: jax.Array, spec: TaskSpec, config, num: int, steps: int) -> ClosedLoopScenarios:
-    """``num`` problems of a task's obstacle layout: the goal across an obstacle from the start,
-    so that tracking it straight collides; obstacles on their true (triangle-wave) motion."""
-    from mpchgg_jax.envs.obstacles import obstacle_trajectory, sample_obstacle_params
-    from mpchgg_jax.mpc.problem import axis_mask
-
-    mask = jnp.asarray(axis_mask(config), jnp.float32)
-
-    def one(k):
-        k_obs, k_t, k_pick, k_dir, k_d0, k_d1 = jax.random.split(k, 6)
-        params = sample_obstacle_params(k_obs, spec)
-        t0 = jax.random.uniform(k_t, (), minval=0.0, maxval=10.0)
-        times = t0 + config.dt * jnp.arange(0, steps + config.horizon + 1, dtype=jnp.float32)
-        traj, _ = obstacle_trajectory(params, times)  # (K+H+1, O, 3)
-        c = traj[0, jax.random.randint(k_pick, (), 0, spec.num_obstacles)]
-        d = jax.random.normal(k_dir, (3,)) * mask
-        d = d / jnp.linalg.norm(d)
-        p0 = c + d * jax.random.uniform(k_d0, (), minval=0.15, maxval=0.25)
-        goal = c - d * jax.random.uniform(k_d1, (), minval=0.10, maxval=0.20)
-        return jnp.concatenate([p0, jnp.zeros(3)]), jnp.where(mask > 0, goal, p0), traj[1:], params.half_size
-
-    x0, goal, centers, half = jax.vmap(one)(jax.random.split(key, num))
-    return ClosedLoopScenarios(x0=x0, goal=goal, centers=centers, half_sizes=half)
-
-
-def closed_loop_cost(weights, scen: ClosedLoopScenarios, config, steps: int, clearance: float,
-                     clearance_weight: float = 100.0):
-    """Mean over scenarios of Σ_k ‖p_k − g‖² + β·Σ_k relu(clearance − d_k)², and the metrics.
-
-    Each of K steps solves the MPC (mpchgg_jax.mpc.solver.solve, weights as data so gradients reach
-    them) and applies its first input to the exact double integrator for Ts; d_k is the planar
-    distance from the point to the nearest obstacle centre (clearance ~ the keep-out radius).
-    """
-    from mpchgg_jax.mpc import model, solver
-    from mpchgg_jax.mpc.problem import axis_mask
-
-    mask = jnp.asarray(axis_mask(config), jnp.float32)
-    H = config.horizon
-
-    def episode(x0, goal, centers, half):
-        @jax.checkpoint
-        def body(x, k):
-            window = jax.lax.dynamic_slice_in_dim(centers, k, H, axis=0)
-            sol = solver.solve(x, goal, window, half, config, weights=weights)
-            p, v = model.step(x[:3], x[3:], sol.inputs[0], config.dt)
-            gap = jnp.min(jnp.linalg.norm((centers[k][:, :] - p) * mask, axis=-1))
-            track = jnp.sum(jnp.square((p - goal) * mask))
-            pen = jnp.square(jax.nn.relu(clearance - gap))
-            return jnp.concatenate([p, v]), (track, pen, gap, sol.feasible)
-
-        _, (track, pen, gap, feas) = jax.lax.scan(body, x0, jnp.arange(steps))
-        return (jnp.sum(track) + clearance_weight * jnp.sum(pen),
-                {"tracking": jnp.sum(track), "penalty": jnp.sum(pen), "min_gap": jnp.min(gap),
-                 "final_distance": jnp.sqrt(track[-1]), "feasible": jnp.mean(feas.astype(jnp.float32))})
-
-    costs, info = jax.vmap(episode)(scen.x0, scen.goal, scen.centers, scen.half_sizes)
-    return jnp.mean(costs), jax.tree.map(jnp.mean, info) | {"collided": jnp.mean(info["min_gap"] < clearance)}
-
-
-def weights_from_log(logw: jax.Array):
-    from mpchgg_jax.mpc.config import CostWeights
-    w = jnp.exp(logw)
-    return CostWeights(pos=w[0], input=w[1], slack=w[2], terminal_vel=w[3])
-
-
-def tune_mpc_weights(config, scen: ClosedLoopScenarios, steps: int, clearance: float, *,
-                     iterations: int = 50, lr: float = 0.05):
-    """Adam on log(w_pos, w_input, w_slack, w_terminal_vel) through the differentiable solver.
-
-    Works in float32 and float64: the solver's weight gradients are finite in both and agree
-    (tests/mpc/test_mpc_solver.py); a non-finite gradient, should one occur, is zeroed here so the step
-    leaves the weights where they were. Inputs held at the a_max bound pass no gradient, so
-    scenarios that saturate the input on every step give zero gradients too.
-
-    Returns (history of the objective (iterations,), the tuned CostWeights, its objective, info).
-    """
-    import optax
-
-    w0 = config.weights
-    logw = jnp.log(jnp.stack([w0.pos, w0.input, w0.slack, w0.terminal_vel]))
-    loss = lambda lw: closed_loop_cost(weights_from_log(lw), scen, config, steps, clearance)
-    tx = optax.adam(lr)
-
-    @jax.jit
-    def step(lw, opt):
-        (value, _), g = jax.value_and_grad(loss, has_aux=True)(lw)
-        g = jnp.where(jnp.isfinite(g), g, 0.0)
-        upd, opt = tx.update(g, opt, lw)
-        return optax.apply_updates(lw, upd), opt, value
-
-    opt = tx.init(logw)
-    history = []
-    best = (jnp.inf, logw)
-    for _ in range(iterations):
-        new, opt, value = step(logw, opt)
-        if float(value) < float(best[0]):
-            best = (value, logw)
-        history.append(float(value))
-        logw = new
-    final, info = jax.jit(loss)(best[1])
-    return history, weights_from_log(best[1]), float(final), jax.device_get(info)
-
-
-def sweep_mpc_weights(config, scen: ClosedLoopScenarios, steps: int, clearance: float, grid: jax.Array):
-    """The closed-loop objective of many weight vectors in one vmapped call: grid (W, 4) of
-    (w_pos, w_input, w_slack, w_terminal_vel) -> (objective (W,), info of (W,))."""
-    fn = lambda w: closed_loop_cost(weights_from_log(jnp.log(w)), scen, config, steps, clearance)
-    return jax.jit(jax.vmap(fn))(grid)
+# The MPC weight tuning lives in mpc/tuning.py; its names stay reachable here.
+from mpchgg_jax.mpc.tuning import (  # noqa: E402, F401  (re-exported)
+    ClosedLoopScenarios,
+    closed_loop_cost,
+    closed_loop_scenarios,
+    sweep_mpc_weights,
+    tune_mpc_weights,
+    weights_from_log,
+)
