@@ -5,7 +5,7 @@
         --compare runs/ship_eval/DynamicSquareObstacles-float32/results.json \
         --command "mpchgg train cpu --task DynamicSquareObstacles ..." --machine "2-core CPU, 1 core pinned"
 
-``--run`` is a training run folder (its best_policy/ is shipped, in ``--dtype``); ``--eval`` the
+``--run`` is a training run folder (its best_policy/, or ``--policy``, is shipped in ``--dtype``); ``--eval`` the
 ``mpchgg evaluate --methods mpc_hgg`` results of that export, ``--compare`` those of the other
 dtype (recorded beside it). Afterwards add the task to ``mpchgg_jax.planners.SHIPPED``.
 """
@@ -44,6 +44,7 @@ def _mpc_hgg(results_path: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--policy", type=Path, help="the export to ship (default: the run's best_policy/)")
     ap.add_argument("--dtype", choices=ckpt.POLICY_DTYPES, default="float16")
     ap.add_argument("--eval", type=Path, required=True)
     ap.add_argument("--compare", type=Path)
@@ -52,7 +53,8 @@ def main() -> None:
     ap.add_argument("--commit", required=True, help="the commit the planner was trained at")
     args = ap.parse_args()
 
-    best = ckpt.load_policy(args.run / "best_policy")
+    source = args.policy or args.run / "best_policy"
+    best = ckpt.load_policy(source)
     meta = best.info["meta"]
     task, cycle = meta["task"], int(meta["cycle"])
     rows = _rows(args.run)
@@ -60,7 +62,7 @@ def main() -> None:
     evals = [(r["cycle"], r["env_steps"], round(r["eval_success"], 4)) for r in rows if "eval_success" in r]
     target = ROOT / task
     with tempfile.TemporaryDirectory() as tmp:
-        ckpt.convert_policy(args.run / "best_policy", Path(tmp) / task, args.dtype)
+        ckpt.convert_policy(source, Path(tmp) / task, args.dtype)
         if target.exists():
             shutil.rmtree(target)
         shutil.copytree(Path(tmp) / task, target)
