@@ -19,7 +19,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-SHIPPED: tuple[str, ...] = ("DynamicSquareObstacles", "DynamicMixedObstacles", "DynamicRectObstacles")
+SHIPPED: tuple[str, ...] = ("DynamicSquareObstacles", "DynamicMixedObstacles", "DynamicRectObstacles",
+                             "DynamicLiftedObstacles")
 """The tasks with a shipped planner, in the paper's order."""
 
 ROOT = Path(__file__).resolve().parent
