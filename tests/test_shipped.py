@@ -140,7 +140,7 @@ DEMO_TASK = "DynamicSquareObstacles"
 DEMO_EPISODES = 16
 DEMO_BOUND = 0.7
 """MPC-HGG success at N=0 that the shipped planner clearly passes on the demo's 16 episodes and a
-random planner clearly fails (measured: see docs/benchmarks.md, shipped planners)."""
+random planner clearly fails (measured: docs/benchmarks.md §11)."""
 
 
 def _success(text: str) -> float:
