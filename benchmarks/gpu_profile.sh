@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The GPU profile in two device calls, each writing a few small files under $OUT (the device tool
-# returns at most 8). Run from the repository root with the wheels of ../shared/device/wheels.sh in
-# .whl; the scripts are read from this file's folder, so a copy of benchmarks/ elsewhere works too.
+# The GPU profile in two calls on a GPU machine, each writing a few small files under $OUT (the
+# folder a remote job copies back). Run from the repository root with the wheels of the machine's
+# missing packages (MuJoCo, MJX, tyro, tensorboardX) in .whl; the scripts are read from this
+# file's folder, so a copy of benchmarks/ elsewhere works too.
 #
 #   bash benchmarks/gpu_profile.sh throughput   # env_throughput on every task, B = 256..16384, beside
 #                                               # bare mjx.step; then native C MuJoCo with 1, 4, 16 threads

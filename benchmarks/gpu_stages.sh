@@ -1,15 +1,13 @@
 #!/usr/bin/env bash
 # One GPU-machine call: install the carried wheels, then run the named stages in order, each under
-# its own time limit, writing everything small under $OUT (the device tool returns at most 8 files).
+# its own time limit, writing small result files under $OUT (the folder a remote job copies back).
 #
-#   bash benchmarks/gpu_session.sh mpc_latency:120          # ~95 s on an H100
-#   bash benchmarks/gpu_session.sh reproduce:DynamicSquareObstacles   # gpu-fast (H100): train 109 s + evaluate 10 s
+#   bash benchmarks/gpu_stages.sh mpc_latency:120          # ~95 s on an H100
+#   bash benchmarks/gpu_stages.sh reproduce:DynamicSquareObstacles   # gpu-fast (H100): train 109 s + evaluate 10 s
 #
 # Measured (H100): mpc_parts 42 s; mpc_latency 85 s; mpc_hgg_latency with MJX ran past 100 s (it now
-# times Square only and prints each row as it comes). Starts often fail (a failed start can cost
-# minutes of device time) and calls of more than ~6 minutes were taken back before:
-# one long stage per call, and chain the next call at once while the machine is warm (it is let go
-# after 30 s idle).
+# times Square only and prints each row as it comes). On machines lent for a few minutes at a
+# time, run one long stage per call and the next call while the machine is still warm.
 #
 # Stages: pallas_check[:S] (run it first: the MPC's GPU linear solver, with a fallback for later stages),
 #         mpc_routes[:S[:routes]] (the own Cholesky routes' plans against the library route's; routes
@@ -30,7 +28,7 @@
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
 # A stage past its limit is killed and the next one runs; the log says which. Several invocations in
 # one call append to the same log; TAG=<word> keeps their train files apart, e.g. to compare
-# XLA_FLAGS: MPCHGG_JAX_CACHE=off TAG=a XLA_FLAGS=... bash benchmarks/gpu_session.sh train:...
+# XLA_FLAGS: MPCHGG_JAX_CACHE=off TAG=a XLA_FLAGS=... bash benchmarks/gpu_stages.sh train:...
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
