@@ -24,6 +24,17 @@ def base(env):
     return P.default_actor_config(env.spec, env.spec.control_dt)
 
 
+def _refused(capsys, command: str, argv: list[str]) -> str:
+    """``mpchgg <command> <argv>`` as a user runs it: exit status 2 and one ``error:`` line, returned."""
+    from mpchgg_jax.cli import run_command
+
+    capsys.readouterr()
+    code = run_command(command, list(argv))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err and err[-1].startswith("error: "), (code, err)
+    return err[-1]
+
+
 @pytest.mark.parametrize("entry, words", [
     ("mpc.w_slak=1", ["mpc.w_slak", "w_slak"]),
     ("mpc.horizon=2.5", ["mpc.horizon", "2.5"]),
@@ -110,9 +121,9 @@ def test_vmapped_group_matches_the_settings_compiled_alone(env, base):
 
 
 @pytest.mark.heavy
-def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
-    with pytest.raises(SystemExit, match="mpc.w_slak"):
-        eval_cli.main(["--grid", "mpc.w_slak=1", "--task", TASK, "--out", str(tmp_path / "bad")])
+def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch, capsys):
+    assert "mpc.w_slak" in _refused(capsys, "eval-sweep", ["--grid", "mpc.w_slak=1", "--task", TASK, "--out",
+                                                           str(tmp_path / "bad")])
     assert not (tmp_path / "bad").exists()
 
     real = es.make_group_eval
@@ -153,7 +164,7 @@ def test_cli_table_json_failing_group_and_spec_error(tmp_path, monkeypatch):
 
 
 @pytest.mark.heavy
-def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch):
+def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch, capsys):
     """Interrupted in its second group, the sweep keeps the first in partial.json; run again with the
     same arguments it runs only the second; other arguments are refused unless --no-resume."""
     argv = ["--task", TASK, "--random-planner", "--grid", "mpc.horizon=4,8", "--episodes", "2",
@@ -172,8 +183,7 @@ def test_cli_resumes_an_interrupted_sweep(tmp_path, monkeypatch):
         eval_cli.main(argv)
     saved = json.loads((tmp_path / "partial.json").read_text())
     assert len(saved["timing"]) == 1 and not (tmp_path / "results.json").exists()
-    with pytest.raises(SystemExit, match="another sweep"):
-        eval_cli.main(argv[:-2] + ["--episodes", "3", "--out", str(tmp_path)])
+    assert "another sweep" in _refused(capsys, "eval-sweep", argv[:-2] + ["--episodes", "3", "--out", str(tmp_path)])
     built.clear()
     monkeypatch.setattr(es, "make_group_eval", lambda *a, **k: (built.append(a[2].actor.mpc.horizon), real(*a, **k))[1])
     res = eval_cli.main(argv)

@@ -46,9 +46,12 @@ def test_trials_report_results_and_a_failure(local_ray, tmp_path):
     assert ray.is_initialized()  # an instance it did not start is left running
 
 
-def test_cli_spec_error_before_ray(local_ray, tmp_path):
-    with pytest.raises(SystemExit, match="ddpg.gama"):
-        sweep_cli.main(["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY)
+def test_cli_spec_error_before_ray(local_ray, tmp_path, capsys):
+    from mpchgg_jax.cli import run_command
+
+    assert run_command("sweep", ["--backend", "ray", "--grid", "ddpg.gama=0.9", "--out", str(tmp_path)] + TINY) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: ") and "ddpg.gama" in err[-1]
     assert not (tmp_path / "groups").exists()
 
 
