@@ -74,6 +74,17 @@ def _finite(tree) -> list[str]:
     return [jax.tree_util.keystr(path) for path, ok in jax.tree_util.tree_flatten_with_path(flags)[0] if not ok]
 
 
+def _check_values(tree, what: str, error: type[Exception]) -> None:
+    """Raise ``error`` naming ``what`` when ``tree`` (a training state or a policy) holds NaN/inf
+    or negative normaliser statistics: values no training writes."""
+    bad = _finite(tree)
+    if bad:
+        raise error(f"{what} holds non-finite values in {bad[:5]}")
+    bad = _bad_statistics(tree)
+    if bad:
+        raise error(f"{what} holds negative normaliser statistics in {bad[:5]}")
+
+
 def _bad_statistics(tree) -> list[str]:
     """Paths of running normalisers whose count or M2 is negative: NaN after the square root, so the
     whole policy acts with NaN, yet finite (a damaged or hand-edited file; updates never make them)."""
@@ -233,12 +244,7 @@ class CheckpointStore:
         shapes = jax.tree.map(lambda x: (x.shape, x.dtype), state)
         if shapes != jax.tree.map(lambda x: (x.shape, x.dtype), target):
             raise CheckpointDamaged(f"checkpoint {where} holds arrays of other shapes than this setting")
-        bad = _finite(state)
-        if bad:
-            raise CheckpointDamaged(f"checkpoint {where} holds non-finite values in {bad[:5]}")
-        bad = _bad_statistics(state)
-        if bad:
-            raise CheckpointDamaged(f"checkpoint {where} holds negative normaliser statistics in {bad[:5]}")
+        _check_values(state, f"checkpoint {where}", CheckpointDamaged)
         if mesh is not None:  # placed as a fresh state from the trainer's jitted init is
             return state
         # Orbax hands back arrays committed to a device, fresh states are uncommitted: jit keys its
@@ -389,10 +395,5 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
                               f"config and dtype ({stored}) say")
     # Acting is float32 whatever the storage: the same program as a float32 export's.
     policy = _actor_as(policy, np.float32)
-    bad = _finite(policy)
-    if bad:
-        raise CheckpointError(f"policy export {directory} holds non-finite values in {bad[:5]}")
-    bad = _bad_statistics(policy)
-    if bad:
-        raise CheckpointError(f"policy export {directory} holds negative normaliser statistics in {bad[:5]}")
+    _check_values(policy, f"policy export {directory}", CheckpointError)
     return LoadedPolicy(policy=policy, config=cfg, info=info, ddpg=ddpg, jit_action=jax.jit(ddpg.policy_action))
