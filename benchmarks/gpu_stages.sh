@@ -24,6 +24,10 @@
 #           through runs/study: unpack study.tar.gz into runs/ and carry runs/study; STUDY=<name>
 #           uses runs/<name> and <name>.tar.gz instead, e.g. STUDY=study-s1 SEED=1 for a second seed,
 #           whose planners would otherwise count as trained already),
+#         planners:<task>[:S[:cycles]] (gpu-fast HGG planners for SEEDS="0 1 2" and ETAS="-1 -4", MJX;
+#           best_policy/ and metrics to $OUT/planners/<task>-eta<η>-s<seed>),
+#         stall[:S[:escapes]] (benchmarks/stall_escape.py, MJX, over STALL_PLANNERS="TASK=PATH ..."; the
+#           per-evaluation folders under $OUT/stall<TAG>, so a rerun with them carried back resumes),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
 #           e.g. train:DynamicSquareObstacles:200:--num-envs,256,--utd,128,--num-cycles,16
 # A stage past its limit is killed and the next one runs; the log says which. Several invocations in
@@ -126,6 +130,25 @@ print('PALLAS_OK')"
       run_stage "$spec" "${limit:-200}" python3 experiments/train.py gpu --task "$task" --algo hgg --physics mjx \
         --no-progress --out /tmp/train-runs --run-name "t${TAG:-}$n" ${flags//,/ }
       cp /tmp/train-runs/t${TAG:-}$n/metrics.jsonl "$OUT/train-${TAG:-}$n-$task.jsonl" 2>>"$LOG" ;;
+    planners)
+      # gpu-fast planners of one task for each seed in SEEDS and η in ETAS; best_policy/ to $OUT/planners
+      IFS=: read -r _ task limit cycles <<<"$spec"
+      for eta in ${ETAS:--1}; do for seed in ${SEEDS:-0}; do
+        name="$task-eta$eta-s$seed"
+        run_stage "planners:$name" "${limit:-200}" python3 -m mpchgg_jax train gpu-fast --task "$task" --algo hgg \
+          --physics mjx --no-progress --seed "$seed" --ddpg.eta "$eta" --num-cycles "${cycles:-20}" \
+          --out /tmp/planner-runs --run-name "$name"
+        mkdir -p "$OUT/planners/$name"
+        cp -r /tmp/planner-runs/$name/best_policy /tmp/planner-runs/$name/metrics.jsonl "$OUT/planners/$name/" 2>>"$LOG"
+      done; done ;;
+    stall)
+      # benchmarks/stall_escape.py over the planners in $STALL_PLANNERS (space-separated TASK=PATH)
+      IFS=: read -r _ limit escapes <<<"$spec"
+      n=$((n + 1))
+      planners=(); for p in ${STALL_PLANNERS:-}; do planners+=(--planner "$p"); done
+      run_stage "$spec" "${limit:-500}" python3 benchmarks/stall_escape.py "${planners[@]}" \
+        --escapes "${escapes:-off,detour}" --episodes "${EPISODES:-200}" --runs "${RUNS:-3}" --physics mjx \
+        --out "$OUT/stall${TAG:-}" --json "$OUT/stall_gpu_${TAG:-}$n.json" ;;
     *) echo "unknown stage $stage" >>"$LOG" ;;
   esac
 done

@@ -97,7 +97,8 @@ actor step from 0.42 to 0.30 ms on the CPU with MPC-HGG unchanged on Square (1.0
 Mixed, but 0.983 against 0.990 on Rect and, with the closed-finger actor, 0.983 against 0.995 on
 Lifted (200 × 3 episodes each); pass
 ``outer_iterations=2`` (``mpchgg evaluate --outer-iterations 2``) for the faster actor."""
-PAPER_ACTOR: dict = {"no_plan": "decelerate", "finger": "planner", "fallback_check": False, "restarts": ()}
+PAPER_ACTOR: dict = {"no_plan": "decelerate", "finger": "planner", "fallback_check": False, "restarts": (),
+                     "stall_escape": "off"}
 """Actor rules that undo :data:`ACTOR_DEFAULTS`: with :data:`PAPER_MPC`, Algorithm 2 as written
 (``mpchgg evaluate --actor paper``)."""
 PAPER_MPC: dict = {"dt": 0.01}
@@ -155,6 +156,7 @@ class PolicyInfo:
     plan: jax.Array  # (H, 3) f32: this step's solved plan positions p_1..p_N, m
     predicted: jax.Array  # (H, O, 3) f32: predicted obstacle centres at t + k·Ts, m
     max_slack: jax.Array  # () f32: max ξ of this solve
+    escaping: jax.Array  # () bool: the actor's stall escape chose the sub-goal (ActorConfig.stall_escape)
 
 
 class Policy(NamedTuple):
@@ -189,7 +191,7 @@ def actor_summary(config: mpc.ActorConfig) -> dict:
     m = config.mpc
     return {"command": config.command, "no_plan": config.no_plan, "finger": config.finger,
             "fallback": config.fallback, "fallback_check": config.fallback_check, "lead": config.lead,
-            "reach": config.goal_reach, "restarts": list(config.restarts),
+            "reach": config.goal_reach, "restarts": list(config.restarts), "stall_escape": config.stall_escape,
             "horizon": m.horizon, "stage_dt": m.dt, "lookahead_s": m.horizon * m.dt,
             "iterations": f"{m.outer_iterations}x{m.inner_iterations}", "cube_radius": m.cube_radius,
             "w_slack": m.w_slack, "w_pos": m.w_pos, "subgoal_scale": config.subgoal_scale}
@@ -255,7 +257,7 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
             info = PolicyInfo(rl_action=a, subgoal=obs[layout.GRIP_POS] + spec.action_scale * a[:3], feasible=true,
                               fallback=~true, decelerate=~true, since_feasible=jnp.zeros((), jnp.int32),
                               plan=jnp.zeros((H, 3), jnp.float32), predicted=jnp.zeros((H, O, 3), jnp.float32),
-                              max_slack=jnp.zeros((), jnp.float32))
+                              max_slack=jnp.zeros((), jnp.float32), escaping=~true)
             return a, carry + 1, info
 
         return Policy(method=method, predictor=predictor, action_mode="delta", control_dt=float(control_dt),
@@ -275,7 +277,8 @@ def make_policy(method: str, spec: TaskSpec, *, planner: Planner | None = None, 
             action, carry, ai = mpc.step(carry, obs, goal, rl, centers, half, actor_config)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=carry.since_feasible,
-                          plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
+                          plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack,
+                          escaping=ai.escaping)
         return action, carry, info
 
     return Policy(method=method, predictor=predictor, action_mode="position", control_dt=float(control_dt),
@@ -334,12 +337,17 @@ def make_mpc_family(spec: TaskSpec, *, planner: Planner | None = None, control_d
             rl = jnp.where(mode.use_planner, jnp.clip(_act(planner, params, obs, goal), -1.0, 1.0),
                            0.0).astype(jnp.float32)
             use = mode.use_planner
-        sub = jnp.where(use, subgoal_from_action(obs[layout.GRIP_POS], goal, rl, actor_config), goal)
+        grip = obs[layout.GRIP_POS]
+        planned, actor, escaping = mpc.escape_subgoal(carry.actor, grip, goal,
+                                                      subgoal_from_action(grip, goal, rl, actor_config),
+                                                      centers, half, actor_config)
+        sub = jnp.where(use, planned, goal)
         finger = jnp.where(use, rl[3], 0.0).astype(jnp.float32)
-        action, actor, ai = mpc.step_to_subgoal(carry.actor, obs, sub, finger, centers, half, actor_config)
+        action, actor, ai = mpc.step_to_subgoal(actor, obs, sub, finger, centers, half, actor_config)
         info = PolicyInfo(rl_action=rl, subgoal=ai.subgoal, feasible=ai.feasible, fallback=ai.fallback,
                           decelerate=ai.decelerate, since_feasible=actor.since_feasible,
-                          plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack)
+                          plan=ai.solution.positions, predicted=centers, max_slack=ai.solution.max_slack,
+                          escaping=escaping & use)
         return action, FamilyCarry(actor=actor, mode=mode), info
 
     return Policy(method="mpc_family", predictor="mode", action_mode="position", control_dt=float(control_dt),

@@ -76,6 +76,12 @@ class EvalConfig:
     """Infeasible warm-started solve: solve again from these first guesses and keep the best plan
     (mpchgg_jax.mpc.actor); 'none' turns restarts off (Algorithm 2). Default:
     mpchgg_jax.eval.policies.ACTOR_DEFAULTS."""
+    stall_escape: Literal["off", "detour", "goal"] | None = None
+    """MPC-HGG when the grip stalls (no 1 cm of progress toward the goal in 0.5 s; mpchgg_jax.mpc.stall):
+    'off' (Algorithm 2), 'detour' (pass the blocking obstacle at its end with room) or 'goal' (track
+    the final goal for a while). Default: mpchgg_jax.eval.policies.ACTOR_DEFAULTS."""
+    stall_window_s: float | None = None
+    """Seconds without 1 cm of progress toward the goal that count as a stall (default 0.5)."""
     lead: float | None = None
     """'paper' command rule: target = p + lead·v, s (original 0.035)."""
     reach: float | None = None
@@ -154,8 +160,8 @@ def actor_overrides(args: EvalConfig) -> tuple[dict, dict]:
     if paper:
         from mpchgg_jax.eval.policies import PAPER_ACTOR, PAPER_MPC
     actor = dict(PAPER_ACTOR) if paper else {}
-    actor |= {k: getattr(args, k) for k in ("no_plan", "finger", "command", "restarts", "lead", "reach")
-              if getattr(args, k) is not None}
+    given = ("no_plan", "finger", "command", "restarts", "stall_escape", "stall_window_s", "lead", "reach")
+    actor |= {k: getattr(args, k) for k in given if getattr(args, k) is not None}
     if not args.fallback:
         actor["fallback"] = False
     if not args.fallback_check:

@@ -44,6 +44,7 @@ class EpisodeRecord:
     goal: jax.Array  # (E, 3) f32, m
     qpos: Any = None  # (E, T+1, nq) physics positions (for rendering), None for an env without physics
     nonfinite_physics: Any = None  # (E, T) bool: the physics broke down in step t (StepInfo.nonfinite_physics)
+    escaping: Any = None  # (E, T) bool: the actor's stall escape chose step t's sub-goal
 
 
 def _obstacle_pos(observation: jax.Array, num_obstacles: int) -> jax.Array:
@@ -124,7 +125,8 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
             plan=tb(info.plan), predicted=tb(info.predicted), grip=cat(o0[:, layout.GRIP_POS], grip),
             achieved=cat(states.obs.achieved_goal, ach),
             obstacle_pos=cat(jax.vmap(lambda o: _obstacle_pos(o, O))(o0), opos), goal=states.obs.desired_goal,
-            qpos=None if qp is None else cat(qpos(states), qp), nonfinite_physics=tb(bad))
+            qpos=None if qp is None else cat(qpos(states), qp), nonfinite_physics=tb(bad),
+            escaping=tb(info.escaping))
 
     def grouped(keys: jax.Array, options, params) -> EpisodeRecord:
         """len(keys) groups of E episodes; ``options`` stacked along the same leading axis (or None)."""

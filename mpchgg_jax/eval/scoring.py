@@ -139,7 +139,9 @@ def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0,
     Adds ``mpc_infeasible`` (fraction of steps whose solve was infeasible), ``mpc_fallback`` (played
     an older plan), ``mpc_decelerate`` (no plan left), ``events_feasible`` / ``events_fallback`` /
     ``events_no_plan`` (collision events per episode by the branch of Algorithm 2 that played the
-    onset step), the stall figures of :func:`stall_summary`, ``nonfinite_actions`` (steps),
+    onset step), ``mpc_escaping`` (fraction of steps whose sub-goal the actor's stall escape chose)
+    and ``escaped`` (fraction of episodes with such a step), the stall figures of
+    :func:`stall_summary`, ``nonfinite_actions`` (steps),
     ``nonfinite_physics`` (steps whose physics broke down) and ``nonfinite_physics_episodes``
     (episodes with such a step: scored as failed, neither a success nor collision-free),
     ``episodes`` and ``steps``. The MPC numbers are NaN for a method without MPC.
@@ -158,6 +160,9 @@ def summarise_record(record, tolerances=(0, 1, 2), control_dt: float = 1.0,
             out[f"events_{name}"] = float(jnp.sum(onset & jnp.asarray(flag, bool)) / onset.shape[0])
     else:
         out["events_feasible"] = out["events_fallback"] = out["events_no_plan"] = nan
+    escaping = getattr(record, "escaping", None)
+    out["mpc_escaping"] = float(jnp.mean(escaping)) if uses_mpc and escaping is not None else nan
+    out["escaped"] = float(jnp.mean(jnp.any(escaping, axis=1))) if uses_mpc and escaping is not None else nan
     out["nonfinite_actions"] = float(jnp.sum(record.nonfinite))
     out["nonfinite_physics"] = float(jnp.sum(broken)) if broken is not None else 0.0
     if getattr(record, "achieved", None) is not None and getattr(record, "goal", None) is not None:

@@ -44,8 +44,10 @@ from flax import struct
 from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.scene import gripper_servo
 from mpchgg_jax.mpc import problem
+from mpchgg_jax.mpc import stall as stall_escape
 from mpchgg_jax.mpc.config import MPCConfig
 from mpchgg_jax.mpc.solver import Solution, solve
+from mpchgg_jax.mpc.stall import STALL_ESCAPES, StallState
 
 OBS_GRIP_POS = layout.GRIP_POS
 OBS_GRIP_VEL = layout.GRIP_VEL
@@ -115,9 +117,24 @@ class ActorConfig:
     """The finger command of the env action: 'planner' passes the given one (a_RL[3] in MPC-HGG:
     "we still need RL action to control the gripper", paper §IV-D) or 'closed' holds the grasp
     (what the MPC-only baseline commands)."""
+    stall_escape: Literal["off", "detour", "goal"] = "off"
+    """MPC-HGG, when the grip stalls (mpchgg_jax.mpc.stall): 'off' (Algorithm 2), 'detour' (the
+    sub-goal passes the blocking obstacle at the end with room, then the planner leads again) or
+    'goal' (track the final goal for ``detour_timeout_s``). The MPC baseline never escapes."""
+    stall_window_s: float = 0.5
+    """A stall: this long without coming ``stall_progress`` closer to the goal, s."""
+    stall_progress: float = 0.01
+    """Progress toward the goal that resets the stall clock, m."""
+    detour_clearance: float = 0.02
+    """How far outside the keep-out the detour's corners lie (and how near counts as reached), m."""
+    detour_step: float = 0.05
+    """Largest sub-goal step toward a detour corner, m (the planner's own is 0.05 per axis)."""
+    detour_timeout_s: float = 1.0
+    """An escape ends after this long at the latest, s."""
 
     def __post_init__(self):
-        for f in ("subgoal_scale", "control_dt"):
+        for f in ("subgoal_scale", "control_dt", "stall_window_s", "stall_progress", "detour_clearance",
+                  "detour_step", "detour_timeout_s"):
             v = getattr(self, f)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{f} must be a finite number > 0, got {v!r}")
@@ -141,6 +158,8 @@ class ActorConfig:
             raise ValueError(f"restart_lanes must be None or an integer >= 1, got {self.restart_lanes!r}")
         if self.restart_lanes is not None:
             object.__setattr__(self, "restart_lanes", int(self.restart_lanes))
+        if self.stall_escape not in STALL_ESCAPES:
+            raise ValueError(f"stall_escape must be one of {STALL_ESCAPES}, got {self.stall_escape!r}")
         if self.finger not in FINGER_RULES:
             raise ValueError(f"finger must be one of {FINGER_RULES}, got {self.finger!r}")
         if self.reach is not None and not (self.reach >= 0 and math.isfinite(self.reach)):
@@ -186,6 +205,7 @@ class ActorState:
     since_feasible: jax.Array  # () i32: control steps since the last feasible plan
     has_plan: jax.Array  # () bool: a feasible plan has been found this episode
     target: jax.Array  # (3,) f32: the last commanded position (NaN before the first finite one), m
+    stall: StallState  # the stall escape's state (mpchgg_jax.mpc.stall)
 
 
 @struct.dataclass
@@ -195,6 +215,7 @@ class ActorInfo:
     decelerate: jax.Array  # () bool: no plan left (the no_plan rule acted)
     subgoal: jax.Array  # (3,) the tracked sub-goal, m
     solution: Solution
+    escaping: jax.Array  # () bool: the stall escape chose the sub-goal
 
 
 def init_state(config: ActorConfig) -> ActorState:
@@ -203,7 +224,7 @@ def init_state(config: ActorConfig) -> ActorState:
     z = jnp.zeros((H, 3), jnp.float32)
     return ActorState(positions=z, velocities=z, plan_inputs=z, start=jnp.zeros((6,), jnp.float32), inputs=z,
                       since_feasible=jnp.asarray(config.since_cap, jnp.int32), has_plan=jnp.asarray(False),
-                      target=jnp.full((3,), jnp.nan, jnp.float32))
+                      target=jnp.full((3,), jnp.nan, jnp.float32), stall=stall_escape.init_stall())
 
 
 def subgoal_from_action(grip: jax.Array, goal: jax.Array, rl_action: jax.Array, config: ActorConfig) -> jax.Array:
@@ -411,17 +432,33 @@ def step_to_subgoal(state: ActorState, observation: jax.Array, subgoal: jax.Arra
     action = jnp.concatenate([target, jnp.reshape(finger, (1,)).astype(jnp.float32)])
     new = ActorState(positions=positions, velocities=velocities, plan_inputs=plan_inputs, start=start,
                      inputs=sol.inputs, since_feasible=jnp.minimum(since, config.since_cap).astype(jnp.int32),
-                     has_plan=has_plan, target=target)
+                     has_plan=has_plan, target=target, stall=state.stall)
     info = ActorInfo(feasible=feasible, fallback=~feasible & usable, decelerate=~usable, subgoal=subgoal,
-                     solution=sol)
+                     solution=sol, escaping=jnp.zeros((), bool))
     return action, new, info
+
+
+def escape_subgoal(state: ActorState, grip: jax.Array, goal: jax.Array, subgoal: jax.Array,
+                   centers: jax.Array, half_sizes: jax.Array, config: ActorConfig):
+    """``config.stall_escape`` on the planner's ``subgoal`` (3,): (sub-goal, state, escaping ()).
+
+    ``centers`` (H, O, 3) the MPC's obstacle prediction. With 'off' the sub-goal and state pass
+    through unchanged."""
+    if config.stall_escape == "off":
+        return subgoal, state, jnp.zeros((), bool)
+    sub, stall, escaping = stall_escape.escape(state.stall, grip, goal, subgoal, centers, half_sizes, config)
+    return sub, state.replace(stall=stall), escaping
 
 
 def step(state: ActorState, observation: jax.Array, goal: jax.Array, rl_action: jax.Array,
          centers: jax.Array, half_sizes: jax.Array, config: ActorConfig):
-    """Algorithm 2, one step: the planner's action (4,) in [−1, 1] → a position-mode env action (4,)."""
-    sub = subgoal_from_action(observation[OBS_GRIP_POS], goal, rl_action, config)
-    return step_to_subgoal(state, observation, sub, rl_action[3], centers, half_sizes, config)
+    """Algorithm 2, one step: the planner's action (4,) in [−1, 1] → a position-mode env action (4,),
+    with ``config.stall_escape`` between the planner's sub-goal and the solve."""
+    grip = observation[OBS_GRIP_POS]
+    sub = subgoal_from_action(grip, goal, rl_action, config)
+    sub, state, escaping = escape_subgoal(state, grip, goal, sub, centers, half_sizes, config)
+    action, new, info = step_to_subgoal(state, observation, sub, rl_action[3], centers, half_sizes, config)
+    return action, new, info.replace(escaping=escaping)
 
 
 def mpc_only_step(state: ActorState, observation: jax.Array, goal: jax.Array, centers: jax.Array,
