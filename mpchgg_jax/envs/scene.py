@@ -79,16 +79,16 @@ def _fmt(v) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.atleast_1d(v))
 
 
-def build_mjcf(spec: T.TaskSpec) -> str:
-    """The MJCF text of a task's scene."""
-    tx, ty = T.TABLE_CENTER
-    hx, hy = T.TABLE_HALF
-    g = np.asarray(spec.gripper_start)
-    o = np.asarray(spec.object_start_position)
-    obstacles = "\n".join(
+def _obstacle_bodies(spec: T.TaskSpec) -> str:
+    """The ``<body>`` elements of the task's obstacles (mocap bodies of one box geom each)."""
+    return "\n".join(
         f'    <body name="{ob.name}" mocap="true" pos="{_fmt(ob.center)}">\n'
         f'      <geom name="{ob.name}" type="box" size="{_fmt(ob.half_size)}" rgba="0.8 0.2 0.2 0.8"/>\n'
         f'    </body>' for ob in spec.obstacles)
+
+
+def _contact_pairs(spec: T.TaskSpec) -> list[str]:
+    """The scene's ``<pair>`` elements: the only contacts it generates (see the module docstring)."""
     pad_pairs = []
     # A welded cube needs no friction grasp: without the pad–cube pairs the constraint solver sees
     # the weld alone (plus obstacle contacts) instead of two stiff sticking contacts. The fingers
@@ -104,6 +104,17 @@ def build_mjcf(spec: T.TaskSpec) -> str:
     for ob in spec.obstacles:
         for other in ("object", "pad_l", "pad_r", "palm"):
             pairs.append(f'    <pair geom1="{ob.name}" geom2="{other}" condim="3"/>')
+    return pairs
+
+
+def build_mjcf(spec: T.TaskSpec) -> str:
+    """The MJCF text of a task's scene."""
+    tx, ty = T.TABLE_CENTER
+    hx, hy = T.TABLE_HALF
+    g = np.asarray(spec.gripper_start)
+    o = np.asarray(spec.object_start_position)
+    obstacles = _obstacle_bodies(spec)
+    pairs = _contact_pairs(spec)
     cap = spec.max_contacts
     custom = (f'  <custom>\n    <numeric name="max_contact_points" data="{cap}"/>\n  </custom>'
               if cap > 0 else "")

@@ -23,7 +23,7 @@ import numpy as np
 
 from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.obstacles import sample_obstacle_params
-from mpchgg_jax.envs.tasks import TaskName, get_task
+from mpchgg_jax.envs.tasks import TaskName, TaskSpec, get_task
 from mpchgg_jax.mpc import linsolve, prediction
 from mpchgg_jax.mpc.actor import init_state, step
 from mpchgg_jax.mpc.config import MPCConfig
@@ -116,7 +116,7 @@ def _env(args: LatencyConfig, mpc: MPCConfig) -> dict:
 def measure(args: LatencyConfig) -> dict:
     """Time the MPC as ``args`` sets; returns ``{"env": machine and settings, "rows": [...]}``, each
     row with its median / p10 / p99 ms, compile seconds and its ratio to the references."""
-    from mpchgg_jax.eval.policies import actor_summary, default_actor_config
+    from mpchgg_jax.eval.policies import default_actor_config
 
     spec = get_task(args.task)
     kw = {"horizon": args.horizon, "linear_solver": args.linear_solver}
@@ -130,10 +130,18 @@ def measure(args: LatencyConfig) -> dict:
     actor = default_actor_config(spec, **kw)
     env = _env(args, mpc)
     env["load_avg_start"] = os.getloadavg()
-    rows = []
-    n = max(args.problems, 1)
+    solve_row, ipopt_ms = _solve_row(args, spec, mpc)
+    rows = [solve_row, *_actor_rows(args, spec, actor, ipopt_ms), *_throughput_rows(args, spec, mpc, ipopt_ms)]
+    env["load_avg_end"] = os.getloadavg()
+    for r in rows:
+        r.update(env)
+    return {"env": env, "rows": rows}
 
-    # (a) one solve at batch 1, interleaved with IPOPT on the same problems.
+
+def _solve_row(args: LatencyConfig, spec: TaskSpec, mpc: MPCConfig) -> tuple[dict, float | None]:
+    """One solve at batch 1 over ``args.problems`` problems, interleaved with IPOPT on the same ones
+    (where asked for and CasADi is there); returns the row and IPOPT's median ms (None without it)."""
+    n = max(args.problems, 1)
     sc = random_scenarios(jax.random.key(1), spec, mpc, n)
     one = jax.jit(lambda x0, g, c, h: solve(x0, g, c, h, mpc))
     probs = [(sc.x0[k], sc.subgoal[k], sc.centers[k], sc.half_sizes[k]) for k in range(n)]
@@ -155,9 +163,15 @@ def measure(args: LatencyConfig) -> dict:
     if ipopt_ms:
         row.update(ipopt_ms_median=ipopt_ms, ipopt_ms_p10=float(np.percentile(ip_t, 10) * 1e3),
                    speedup_vs_ipopt=ipopt_ms / row["ms_median"])
-    rows.append(row)
+    return row, ipopt_ms
 
-    # (b) the whole actor step at batch 1: prediction (true motion) + solve + fallback + conversion.
+
+def _actor_rows(args: LatencyConfig, spec: TaskSpec, actor, ipopt_ms: float | None) -> list[dict]:
+    """The whole actor step at batch 1: prediction (true motion) + solve + fallback + conversion, as
+    the default actor runs it; beside it the same without its plan check, and a step from inside
+    an obstacle with and without its restarts (each gap is that part's cost)."""
+    from mpchgg_jax.eval.policies import actor_summary
+
     params = sample_obstacle_params(jax.random.key(0), spec)
     obs = (jnp.zeros(spec.observation_size).at[layout.GRIP_POS].set(jnp.asarray(spec.gripper_start))
            .at[layout.GRIP_VEL].set(jnp.array([0.0, -0.4, 0.0])))
@@ -176,6 +190,7 @@ def measure(args: LatencyConfig) -> dict:
         inside = obs.at[layout.GRIP_POS].set(prediction.true_motion(params, t0, actor.mpc)[0, 0])
         variants += [("actor_step_infeasible", actor, inside),
                      ("actor_step_infeasible_no_restarts", dataclasses.replace(actor, restarts=()), inside)]
+    rows = []
     for what, cfg, o in variants:
         @jax.jit
         def actor_step(state, obs, t, cfg=cfg):
@@ -193,9 +208,12 @@ def measure(args: LatencyConfig) -> dict:
         if ipopt_ms:
             row.update(ipopt_ms_median=ipopt_ms, speedup_vs_ipopt=ipopt_ms / row["ms_median"])
         rows.append(row)
+    return rows
 
-    # (c, d) throughput vs batch size; forward and forward + backward of Σ(cost + a_0,x / a_max)
-    # with respect to the sub-goals, the obstacle centres and the cost weights.
+
+def _throughput_rows(args: LatencyConfig, spec: TaskSpec, mpc: MPCConfig, ipopt_ms: float | None) -> list[dict]:
+    """Throughput against batch size: forward and forward + backward of Σ(cost + a_0,x / a_max) with
+    respect to the sub-goals, the obstacle centres and the cost weights."""
     def objective(s, w):
         sol = jax.vmap(lambda x0, g, c, h, w: solve(x0, g, c, h, mpc, weights=w))(
             s.x0, s.subgoal, s.centers, s.half_sizes, w)
@@ -203,6 +221,7 @@ def measure(args: LatencyConfig) -> dict:
 
     fwd = jax.jit(objective)
     fwd_bwd = jax.jit(jax.grad(lambda g, c, w, s: objective(s.replace(subgoal=g, centers=c), w), argnums=(0, 1, 2)))
+    rows = []
     for b in args.batches:
         sb = random_scenarios(jax.random.key(b), spec, mpc, b)
         wb = jax.tree.map(lambda x: jnp.full((b,), x), mpc.weights)
@@ -219,11 +238,7 @@ def measure(args: LatencyConfig) -> dict:
     for r in rows:
         if r["what"] == "forward+backward":
             r["backward_over_forward"] = r["ms_median"] / fb[("forward", r["batch"])]
-
-    env["load_avg_end"] = os.getloadavg()
-    for r in rows:
-        r.update(env)
-    return {"env": env, "rows": rows}
+    return rows
 
 
 def format_table(result: dict) -> str:

@@ -117,6 +117,12 @@ class DDPG(NamedTuple):
 
 
 def make_ddpg(cfg: DDPGConfig, obs_size: int, goal_size: int, action_size: int) -> DDPG:
+    """The learner of ``cfg`` for these observation, goal and action sizes: a :class:`DDPG` of pure
+    functions (see the module docstring).
+
+    Long because its six functions are closures over the same two networks, their optimisers and
+    ``cfg``, which the :class:`DDPG` tuple hands out together; apart, each would take them all.
+    """
     actor_net = Actor(hidden=tuple(cfg.hidden), action_size=action_size)
     critic_net = Critic(hidden=tuple(cfg.hidden))
     # Learning rates live in the optimiser states, so that they can differ between vmapped runs.

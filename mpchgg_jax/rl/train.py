@@ -205,59 +205,39 @@ def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
     return jax.lax.scan(body, env_states, jax.random.split(key, steps))
 
 
-def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh=None) -> Trainer:
-    """Build the jitted pure functions of a run of ``cfg`` on ``env`` (see the module docstring).
-
-    ``goal_hook``: optional in-jit goal selection (HGG), applied to the ``starts`` of every cycle.
-    ``mesh``: a 1-D device mesh (:func:`mpchgg_jax.runtime.sharding.data_mesh`): the envs, the buffer's
-    episodes and every learner batch are split across its devices, the agent replicated
-    (data-parallel gradients); num_envs, batch_size and eval_episodes must divide by its size.
-    """
-    from mpchgg_jax.runtime import warn_if_unconfigured
-    warn_if_unconfigured()
-    spec = env.spec
-    steps = int(spec.episode_steps)
-    threshold = float(spec.distance_threshold)
+def _checked_sizes(env, cfg: TrainConfig, steps: int) -> tuple[int, int]:
+    """The replay capacity (episodes) and updates per cycle of ``cfg`` on ``env``; raises ValueError
+    for a batch larger than the buffer, a cycle of 2**32 env steps or more (the step count adds it as
+    one uint32), or an env whose collision reward is not the learner's."""
     b = cfg.num_envs
-    obs_size, goal_size, action_size = int(env.observation_size), int(env.goal_size), int(env.action_size)
-    ddpg = make_ddpg(cfg.ddpg, obs_size, goal_size, action_size)
     capacity = cfg.replay.capacity_episodes(b, steps)
     if cfg.batch_size > capacity * steps:
         raise ValueError(f"batch_size {cfg.batch_size} exceeds the replay buffer ({capacity * steps} transitions)")
     n_updates = cfg.updates_per_cycle(steps)
     if b * steps >= 2 ** 32:
         raise ValueError(f"num_envs × episode_steps = {b * steps} env steps per cycle must be below 2**32")
-    prioritise = cfg.replay.priority == "energy"
     eta = cfg.ddpg.eta
     env_eta = getattr(env, "eta", None)
     if env_eta is not None and float(env_eta) != eta:
         raise ValueError(f"the env's collision reward eta={env_eta!r} differs from the learner's {eta!r}; "
                          "build the env with the same eta")
-    reset = jax.vmap(env.reset)
-    if mesh is not None:
-        from mpchgg_jax.runtime import sharding as shd
-        shd.check_divisible(mesh, num_envs=b, batch_size=cfg.batch_size, eval_episodes=cfg.eval_episodes)
-        along = functools.partial(shd.constrain_leading, mesh=mesh)
-        pin = functools.partial(shd.constrain_state, mesh=mesh)
-    else:
-        along = pin = lambda tree: tree
+    return capacity, n_updates
 
-    def init(key: jax.Array, hyper=None) -> TrainState:
-        """A fresh run; ``hyper`` (a DDPGHyper, default the config's) may be traced (sweeps vmap it)."""
-        key_agent, key_train, key_eval = jax.random.split(key, 3)
-        return pin(TrainState(agent=ddpg.init(key_agent, hyper),
-                          buffer=init_buffer(capacity, steps, obs_size, goal_size, action_size),
-                          key=key_train, eval_key=key_eval, cycle=jnp.zeros((), jnp.int32),
-                          env_steps=StepCount.of(0), best_score=jnp.asarray([-1, -1, 1], jnp.int32),
-                          goals=None if goal_hook is None else goal_hook.init(jax.random.fold_in(key, 0x60A1))))
 
-    def default_starts(state: TrainState) -> EpisodeStarts:
-        # A stream apart from the cycle's own splits of state.key.
-        return EpisodeStarts(keys=jax.random.split(jax.random.fold_in(state.key, 0x5EED), b), goals=None)
+def _placement(mesh, cfg: TrainConfig):
+    """``(along, pin)``: constraints that split a batch along ``mesh`` (leading axis) and place a
+    TrainState as the trainer keeps it; both the identity without a mesh."""
+    if mesh is None:
+        return (lambda tree: tree,) * 2
+    from mpchgg_jax.runtime import sharding as shd
+    shd.check_divisible(mesh, num_envs=cfg.num_envs, batch_size=cfg.batch_size, eval_episodes=cfg.eval_episodes)
+    return functools.partial(shd.constrain_leading, mesh=mesh), functools.partial(shd.constrain_state, mesh=mesh)
 
-    def initial_states(keys: jax.Array, goals: jax.Array | None = None):
-        return reset(keys) if goals is None else reset(keys, goals)
 
+def _make_collect(env, ddpg: DDPG, cfg: TrainConfig, steps: int, along: Callable,
+                  initial_states: Callable) -> Callable:
+    """The cycle's exploring episodes: ``collect(state, starts, key) -> (episodes, stats)``, one
+    episode of ``steps`` steps on each of the B envs from ``starts`` (random actions during the warm-up)."""
     def collect(state: TrainState, starts: EpisodeStarts, key: jax.Array):
         key_act, key_noise = jax.random.split(key)
         states0 = along(initial_states(along(starts.keys), starts.goals))
@@ -280,13 +260,76 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
         achieved = jnp.concatenate([tb(achieved), final.obs.achieved_goal[:, None]], axis=1)
         episodes = Episodes(obs=jnp.concatenate([tb(seen), last_seen[:, None]], axis=1), achieved=achieved,
                             goal=states0.obs.desired_goal, action=tb(actions), collision=tb(collision),
-                            energy=trajectory_energy(achieved, float(spec.control_dt), cfg.replay.energy_clip))
+                            energy=trajectory_energy(achieved, float(env.spec.control_dt), cfg.replay.energy_clip))
         final_dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
         stats = dict(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(final_dist),
                      collision_rate=jnp.mean(collision.astype(jnp.float32)),
                      episode_return=jnp.mean(jnp.sum(reward, axis=0)),
                      nonfinite_physics=jnp.sum(broken.astype(jnp.float32)))
         return episodes, stats
+
+    return collect
+
+
+def _make_evaluate(env, ddpg: DDPG, cfg: TrainConfig, steps: int, reset: Callable, along: Callable) -> Callable:
+    """The test evaluation: ``evaluate(state) -> EvalMetrics`` over ``cfg.eval_episodes``
+    deterministic episodes of ``steps`` steps, reset from the state's evaluation key and cycle."""
+    def evaluate(state: TrainState) -> EvalMetrics:
+        n = cfg.eval_episodes
+        key_reset, key_run = jax.random.split(jax.random.fold_in(state.eval_key, state.cycle))
+        states0 = along(reset(along(jax.random.split(key_reset, n))))
+        policy = state.agent.policy
+
+        def action_fn(k, obs):
+            return ddpg.policy_action(policy, obs.observation, obs.desired_goal), obs.observation
+
+        final, (_, _, _, collision, reward, success, _) = rollout(env, states0, action_fn, key_run, steps)
+        dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
+        clean = ~jnp.any(collision, axis=0)
+        return EvalMetrics(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(dist),
+                           collision_rate=jnp.mean(collision.astype(jnp.float32)),
+                           episode_return=jnp.mean(jnp.sum(reward, axis=0)),
+                           collision_free_success=jnp.mean(jnp.logical_and(success[-1] > 0, clean).astype(jnp.float32)))
+
+    return evaluate
+
+
+def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh=None) -> Trainer:
+    """Build the jitted pure functions of a run of ``cfg`` on ``env`` (see the module docstring).
+
+    ``goal_hook``: optional in-jit goal selection (HGG), applied to the ``starts`` of every cycle.
+    ``mesh``: a 1-D device mesh (:func:`mpchgg_jax.runtime.sharding.data_mesh`): the envs, the buffer's
+    episodes and every learner batch are split across its devices, the agent replicated
+    (data-parallel gradients); num_envs, batch_size and eval_episodes must divide by its size.
+    """
+    from mpchgg_jax.runtime import warn_if_unconfigured
+    warn_if_unconfigured()
+    steps, threshold = int(env.spec.episode_steps), float(env.spec.distance_threshold)
+    b = cfg.num_envs
+    obs_size, goal_size, action_size = int(env.observation_size), int(env.goal_size), int(env.action_size)
+    ddpg = make_ddpg(cfg.ddpg, obs_size, goal_size, action_size)
+    capacity, n_updates = _checked_sizes(env, cfg, steps)
+    prioritise = cfg.replay.priority == "energy"
+    reset = jax.vmap(env.reset)
+    along, pin = _placement(mesh, cfg)
+
+    def init(key: jax.Array, hyper=None) -> TrainState:
+        """A fresh run; ``hyper`` (a DDPGHyper, default the config's) may be traced (sweeps vmap it)."""
+        key_agent, key_train, key_eval = jax.random.split(key, 3)
+        return pin(TrainState(agent=ddpg.init(key_agent, hyper),
+                          buffer=init_buffer(capacity, steps, obs_size, goal_size, action_size),
+                          key=key_train, eval_key=key_eval, cycle=jnp.zeros((), jnp.int32),
+                          env_steps=StepCount.of(0), best_score=jnp.asarray([-1, -1, 1], jnp.int32),
+                          goals=None if goal_hook is None else goal_hook.init(jax.random.fold_in(key, 0x60A1))))
+
+    def default_starts(state: TrainState) -> EpisodeStarts:
+        # A stream apart from the cycle's own splits of state.key.
+        return EpisodeStarts(keys=jax.random.split(jax.random.fold_in(state.key, 0x5EED), b), goals=None)
+
+    def initial_states(keys: jax.Array, goals: jax.Array | None = None):
+        return reset(keys) if goals is None else reset(keys, goals)
+
+    collect = _make_collect(env, ddpg, cfg, steps, along, initial_states)
 
     def cycle(state: TrainState, starts: EpisodeStarts):
         key, key_collect, key_norm, key_updates = jax.random.split(state.key, 4)
@@ -321,22 +364,7 @@ def make_train(env, cfg: TrainConfig, goal_hook: GoalHook | None = None, *, mesh
                             env_steps=state.env_steps.add(b * steps), goals=goals)
         return pin(new), metrics, episodes
 
-    def evaluate(state: TrainState) -> EvalMetrics:
-        n = cfg.eval_episodes
-        key_reset, key_run = jax.random.split(jax.random.fold_in(state.eval_key, state.cycle))
-        states0 = along(reset(along(jax.random.split(key_reset, n))))
-        policy = state.agent.policy
-
-        def action_fn(k, obs):
-            return ddpg.policy_action(policy, obs.observation, obs.desired_goal), obs.observation
-
-        final, (_, _, _, collision, reward, success, _) = rollout(env, states0, action_fn, key_run, steps)
-        dist = jnp.linalg.norm(final.obs.achieved_goal - final.obs.desired_goal, axis=-1)
-        clean = ~jnp.any(collision, axis=0)
-        return EvalMetrics(success=jnp.mean(success[-1].astype(jnp.float32)), final_distance=jnp.mean(dist),
-                           collision_rate=jnp.mean(collision.astype(jnp.float32)),
-                           episode_return=jnp.mean(jnp.sum(reward, axis=0)),
-                           collision_free_success=jnp.mean(jnp.logical_and(success[-1] > 0, clean).astype(jnp.float32)))
+    evaluate = _make_evaluate(env, ddpg, cfg, steps, reset, along)
 
     return Trainer(env=env, cfg=cfg, ddpg=ddpg, episode_steps=steps, updates_per_cycle=n_updates,
                    capacity_episodes=capacity, init=jax.jit(init), default_starts=jax.jit(default_starts),

@@ -94,10 +94,8 @@ def run_eval_sweep(args: EvalSweepConfig, *, log=_silent, argv: list[str] | None
     (default: silent); ``argv``: the command line to record in the results. Raises SweepSpecError (a
     ValueError) for a sweep that cannot run, before anything compiles; a group that raises is
     recorded (its ``error``) and the others go on."""
-    import jax
 
     from mpchgg_jax.eval import policies as P
-    from mpchgg_jax.eval import scoring as E
 
     grid = es.parse_grid(list(args.grid))  # unknown keys / wrong types: before anything is built
     grid.setdefault("method", ["mpc_hgg"] if args.checkpoint or args.random_planner else ["mpc"])
@@ -114,14 +112,37 @@ def run_eval_sweep(args: EvalSweepConfig, *, log=_silent, argv: list[str] | None
     groups = es.plan(base, settings, env, planner, vmap=args.vmap, log=log)  # validated before compiling
     log(f"{len(settings)} settings in {len(groups)} compiled group(s); vmapped: {list(groups[0].vmapped) or 'none'}")
 
-    rows: dict[int, dict] = {}
-    timing = []
     partial = args.out / "partial.json"
+    fingerprint = _fingerprint(args, planner_name, settings, groups)
+    rows, timing, done = _resumed(args, partial, fingerprint, log)
+    ensure_output_folder(args.out, "out")
+
+    def checkpoint():  # atomic: an interruption leaves the old file or the new one
+        write_atomic(partial, json.dumps({"sweep": fingerprint, "rows": rows, "timing": timing}))
+
+    for gi, group in enumerate(groups):
+        if gi in done:
+            continue
+        _run_group(args, env, planner, gi, group, settings, rows, timing, log)
+        checkpoint()
+    return _write_results(args, env, planner_name, settings, rows, timing, partial, log, argv)
+
+
+def _fingerprint(args: EvalSweepConfig, planner_name: str | None, settings: list[dict], groups) -> dict:
+    """What makes a sweep this one (partial.json holds it): an interrupted sweep resumes only into
+    the same; as it reads back from the file."""
     fingerprint = {"task": args.task, "planner": planner_name, "settings": settings, "episodes": args.episodes,
                    "runs": args.runs, "seed": args.seed, "clock_s": args.clock_s, "physics": args.physics,
                    "tolerances": list(args.tolerances), "vmap": args.vmap,
                    "groups": [list(g.settings) for g in groups]}
-    fingerprint = json.loads(json.dumps(fingerprint))  # as it reads back from the file
+    return json.loads(json.dumps(fingerprint))
+
+
+def _resumed(args: EvalSweepConfig, partial: Path, fingerprint: dict, log) -> tuple[dict[int, dict], list, set[int]]:
+    """The rows, group timings and finished groups of an interrupted run of this sweep (``partial``,
+    with ``args.resume``), else none; raises SweepSpecError where partial.json holds another sweep."""
+    rows: dict[int, dict] = {}
+    timing = []
     done: set[int] = set()
     if args.resume and partial.is_file():
         saved = json.loads(partial.read_text())
@@ -133,49 +154,57 @@ def run_eval_sweep(args: EvalSweepConfig, *, log=_silent, argv: list[str] | None
         timing = saved["timing"]
         done = {t["group"] for t in timing}
         log(f"resuming from {partial}: group(s) {sorted(done)} done already")
-    ensure_output_folder(args.out, "out")
+    return rows, timing, done
 
-    def checkpoint():  # atomic: an interruption leaves the old file or the new one
-        write_atomic(partial, json.dumps({"sweep": fingerprint, "rows": rows, "timing": timing}))
 
-    for gi, group in enumerate(groups):
-        if gi in done:
-            continue
-        t0 = time.perf_counter()
-        try:
-            ev = es.make_group_eval(env, planner, group, args.episodes)
-            compiled = ev.lower(jax.random.key(args.seed)).compile()
-            t1 = time.perf_counter()
-            per_run = []
-            for r in range(args.runs):
-                arrays = jax.block_until_ready(compiled(*ev.inputs, jax.random.fold_in(jax.random.key(args.seed), r)))
-                per_run.append(es.summarise_group(arrays, args.tolerances, env.spec.control_dt))
-            t2 = time.perf_counter()
-            latency = es.step_latency(env, planner, group, steps=args.latency_steps) if args.latency_steps else {}
-        except Exception as e:  # noqa: BLE001  (a failing group is reported; the others go on)
-            msg = f"{type(e).__name__}: {e}"
-            log(f"group {gi} {group.static} FAILED: {msg}")
-            log(traceback.format_exc().rstrip())
-            for i in group.settings:
-                rows[i] = {"setting": i, "overrides": settings[i], "group": gi, "runs": 0, "error": msg,
-                           "mean": {}, "std": {}}
-            timing.append({"group": gi, "static": group.static, "settings": list(group.settings), "error": msg})
-            checkpoint()
-            continue
-        steps = env.spec.episode_steps
-        timing.append({"group": gi, "static": group.static, "settings": list(group.settings),
-                       "vmapped": list(group.vmapped), "compile_s": t1 - t0, "run_s": (t2 - t1) / args.runs,
-                       "us_per_env_step": (t2 - t1) / args.runs / (len(group.settings) * args.episodes * steps) * 1e6,
-                       **latency})
-        for n, i in enumerate(group.settings):
-            runs = [run[n] for run in per_run]
-            agg = E.aggregate_runs(runs)
-            rows[i] = {"setting": i, "overrides": settings[i], "group": gi, "runs": len(runs),
-                       "mean": agg["mean"], "std": agg["std"], "per_run": runs, "latency": latency}
-        log(f"group {gi} {group.static or ''}: {len(group.settings)} settings × {args.episodes} episodes × "
-            f"{steps} steps, compile {t1 - t0:.1f}s, run {(t2 - t1) / args.runs:.2f}s per run"
-            + (f", step {latency['step_ms']:.2f} ms" if latency else ""))
-        checkpoint()
+def _run_group(args: EvalSweepConfig, env, planner, gi: int, group, settings: list[dict], rows: dict[int, dict],
+               timing: list, log) -> None:
+    """Compile and run group ``gi`` (``args.runs`` runs, then its step latency) and put its settings'
+    rows and its timing into ``rows`` and ``timing``; a group that raises gets rows holding the error."""
+    import jax
+
+    from mpchgg_jax.eval import scoring as E
+
+    t0 = time.perf_counter()
+    try:
+        ev = es.make_group_eval(env, planner, group, args.episodes)
+        compiled = ev.lower(jax.random.key(args.seed)).compile()
+        t1 = time.perf_counter()
+        per_run = []
+        for r in range(args.runs):
+            arrays = jax.block_until_ready(compiled(*ev.inputs, jax.random.fold_in(jax.random.key(args.seed), r)))
+            per_run.append(es.summarise_group(arrays, args.tolerances, env.spec.control_dt))
+        t2 = time.perf_counter()
+        latency = es.step_latency(env, planner, group, steps=args.latency_steps) if args.latency_steps else {}
+    except Exception as e:  # noqa: BLE001  (a failing group is reported; the others go on)
+        msg = f"{type(e).__name__}: {e}"
+        log(f"group {gi} {group.static} FAILED: {msg}")
+        log(traceback.format_exc().rstrip())
+        for i in group.settings:
+            rows[i] = {"setting": i, "overrides": settings[i], "group": gi, "runs": 0, "error": msg,
+                       "mean": {}, "std": {}}
+        timing.append({"group": gi, "static": group.static, "settings": list(group.settings), "error": msg})
+        return
+    steps = env.spec.episode_steps
+    timing.append({"group": gi, "static": group.static, "settings": list(group.settings),
+                   "vmapped": list(group.vmapped), "compile_s": t1 - t0, "run_s": (t2 - t1) / args.runs,
+                   "us_per_env_step": (t2 - t1) / args.runs / (len(group.settings) * args.episodes * steps) * 1e6,
+                   **latency})
+    for n, i in enumerate(group.settings):
+        runs = [run[n] for run in per_run]
+        agg = E.aggregate_runs(runs)
+        rows[i] = {"setting": i, "overrides": settings[i], "group": gi, "runs": len(runs),
+                   "mean": agg["mean"], "std": agg["std"], "per_run": runs, "latency": latency}
+    log(f"group {gi} {group.static or ''}: {len(group.settings)} settings × {args.episodes} episodes × "
+        f"{steps} steps, compile {t1 - t0:.1f}s, run {(t2 - t1) / args.runs:.2f}s per run"
+        + (f", step {latency['step_ms']:.2f} ms" if latency else ""))
+
+
+def _write_results(args: EvalSweepConfig, env, planner_name: str | None, settings: list[dict], rows: dict[int, dict],
+                   timing: list, partial: Path, log, argv: list[str] | None) -> dict:
+    """The sweep's rows in setting order, with its settings, machine and versions, into results.json
+    and table.md (partial.json, no longer needed, removed); returns the results."""
+    import jax
 
     timing.sort(key=lambda t: t["group"])
     ordered = [rows[i] for i in range(len(settings))]

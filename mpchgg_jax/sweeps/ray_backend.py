@@ -99,18 +99,7 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
     except ImportError as e:
         raise ImportError(_INSTALL_HINT) from e
 
-    started = False
-    if not ray.is_initialized():
-        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
-        if ship_code is None:
-            ship_code = address is not None
-        if ship_code:
-            import mpchgg_jax
-            kw["runtime_env"] = {"py_modules": [str(Path(mpchgg_jax.__file__).parent)]}
-        if address is None:
-            kw["num_cpus"] = num_cpus
-        ray.init(address=address, **kw)
-        started = True
+    started = _start_ray(address, num_cpus, ship_code)
     resources = ray.cluster_resources()
     log(f"ray: {len(payloads)} trial(s) on a cluster with {resources.get('CPU', 0):g} CPU, "
         f"{resources.get('GPU', 0):g} GPU; {cpus_per_trial:g} CPU + {gpus_per_trial:g} GPU per trial"
@@ -138,19 +127,43 @@ def run_trials(payloads: Sequence[Any], fn: Callable[[Any], dict], *,
     tuner = tune.Tuner(trainable, param_space={"trial": tune.grid_search(list(range(len(payloads))))},
                        tune_config=tune.TuneConfig(reuse_actors=False), run_config=run_config)
     try:
-        grid = tuner.fit()
-        for result in grid:
-            i = int(result.config["trial"])
-            if i in reported:
-                continue
-            if result.error is None and result.metrics and "payload" in result.metrics:
-                on_done(i, json.loads(result.metrics["payload"]), None)
-            else:
-                on_done(i, None, _error_text(result.error))
-            reported.add(i)
-        for i in range(len(payloads)):
-            if i not in reported:
-                on_done(i, None, "trial never ran (cancelled or lost)")
+        _report_the_rest(tuner.fit(), len(payloads), reported, on_done)
     finally:
         if started:
             ray.shutdown()
+
+
+def _start_ray(address: str | None, num_cpus: int | None, ship_code: bool | None) -> bool:
+    """Connect to the cluster at ``address`` (None: start a local instance) unless Ray is initialised
+    already; returns whether it was started here (and is to be shut down here)."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
+    if ship_code is None:
+        ship_code = address is not None
+    if ship_code:
+        import mpchgg_jax
+        kw["runtime_env"] = {"py_modules": [str(Path(mpchgg_jax.__file__).parent)]}
+    if address is None:
+        kw["num_cpus"] = num_cpus
+    ray.init(address=address, **kw)
+    return True
+
+
+def _report_the_rest(grid, n: int, reported: set[int], on_done: Callable[[int, dict | None, str | None], None]) -> None:
+    """Call ``on_done`` for each of the ``n`` trials not ``reported`` yet: with its result from Tune's
+    result ``grid``, its error, or as never run."""
+    for result in grid:
+        i = int(result.config["trial"])
+        if i in reported:
+            continue
+        if result.error is None and result.metrics and "payload" in result.metrics:
+            on_done(i, json.loads(result.metrics["payload"]), None)
+        else:
+            on_done(i, None, _error_text(result.error))
+        reported.add(i)
+    for i in range(n):
+        if i not in reported:
+            on_done(i, None, "trial never ran (cancelled or lost)")

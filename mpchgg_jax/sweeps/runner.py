@@ -142,18 +142,10 @@ def run_sweep(args: SweepConfig, *, log=_silent) -> dict:
     log(f"{len(settings)} settings × {len(seeds)} seeds in {len(groups)} compiled trial(s), backend {args.backend}")
     done: dict[int, dict] = {}  # trial index -> its record (finished now or earlier)
     failed: dict[int, dict] = {}
-    pending = []
     # A group's id keys on everything that alters its result, the task and physics included, so a
     # rerun into the same --out with other settings computes its own groups.
     gids = [g.fingerprint(seeds, settings, env=factory.identity(g.env_overrides)) for g in groups]
-    for gi, _group in enumerate(groups):
-        gid = gids[gi]
-        path = out / "groups" / f"{gid}.json"
-        if path.exists():
-            done[gi] = json.loads(path.read_text())
-            log(f"group {gi} ({gid}): finished earlier, skipped")
-        else:
-            pending.append(gi)
+    pending = _finished_earlier(out, gids, done, log)
 
     def finish(gi: int, result: dict | None, error: str | None) -> None:
         group = groups[gi]
@@ -188,6 +180,28 @@ def run_sweep(args: SweepConfig, *, log=_silent) -> dict:
             gpus_per_trial=args.ray_gpus_per_trial, storage_path=out / "ray", max_failures=args.ray_max_failures,
             log=log)
 
+    return _write_results(args, settings, seeds, groups, done, failed, log)
+
+
+def _finished_earlier(out: Path, gids: list[str], done: dict[int, dict], log) -> list[int]:
+    """Read the records of the groups an earlier run into ``out`` finished into ``done`` (by group
+    index); returns the indices of the others, in order."""
+    pending = []
+    for gi, gid in enumerate(gids):
+        path = out / "groups" / f"{gid}.json"
+        if path.exists():
+            done[gi] = json.loads(path.read_text())
+            log(f"group {gi} ({gid}): finished earlier, skipped")
+        else:
+            pending.append(gi)
+    return pending
+
+
+def _write_results(args: SweepConfig, settings: list[dict], seeds: list[int], groups, done: dict[int, dict],
+                   failed: dict[int, dict], log) -> dict:
+    """Every group's trials (finished or failed) in group order, aggregated per setting into
+    results.json, table.md and (with ``args.plots``) the plots; returns the results."""
+    out = args.out
     trials, timing = [], []
     for gi in range(len(groups)):
         record = done.get(gi) or failed.get(gi)
