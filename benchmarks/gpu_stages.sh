@@ -25,7 +25,8 @@
 #           uses runs/<name> and <name>.tar.gz instead, e.g. STUDY=study-s1 SEED=1 for a second seed,
 #           whose planners would otherwise count as trained already),
 #         planners:<task>[:S[:cycles]] (gpu-fast HGG planners for SEEDS="0 1 2" and ETAS="-1 -4", MJX;
-#           best_policy/ and metrics to $OUT/planners/<task>-eta<η>-s<seed>),
+#           each run in /tmp/planner-runs/<task>-eta<η>-s<seed> for a later stage of the call, its
+#           best policy and metrics copied to $OUT/planners/<task>-eta<η>-s<seed>.*),
 #         stall[:S[:escapes]] (benchmarks/stall_escape.py, MJX, over STALL_PLANNERS="TASK=PATH ..."; the
 #           per-evaluation folders under $OUT/stall<TAG>, so a rerun with them carried back resumes),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
@@ -138,8 +139,10 @@ print('PALLAS_OK')"
         run_stage "planners:$name" "${limit:-200}" python3 -m mpchgg_jax train gpu-fast --task "$task" --algo hgg \
           --physics mjx --no-progress --seed "$seed" --ddpg.eta "$eta" --num-cycles "${cycles:-20}" \
           --out /tmp/planner-runs --run-name "$name"
-        mkdir -p "$OUT/planners/$name"
-        cp -r /tmp/planner-runs/$name/best_policy /tmp/planner-runs/$name/metrics.jsonl "$OUT/planners/$name/" 2>>"$LOG"
+        mkdir -p "$OUT/planners"  # flat: a copied-back folder may be at most two deep
+        for f in policy.json policy.msgpack; do
+          cp "/tmp/planner-runs/$name/best_policy/$f" "$OUT/planners/$name.$f" 2>>"$LOG"; done
+        cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
       done; done ;;
     stall)
       # benchmarks/stall_escape.py over the planners in $STALL_PLANNERS (space-separated TASK=PATH)

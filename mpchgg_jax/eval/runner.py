@@ -73,6 +73,9 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
     one group costs (the evaluation batches its runs and MPC methods this way); on a CPU the same as
     G calls. The trajectories match the separate runs' up to float rounding, which depends on the
     batch size and which a closed loop can amplify: a seed reproduces a result at the same batching.
+
+    Long because the episode scan, its grouped form and the two entry points are closures over the
+    same env, policy and sizes, which the returned runner carries into one traced program.
     """
     from mpchgg_jax.runtime import warn_if_unconfigured
     warn_if_unconfigured()

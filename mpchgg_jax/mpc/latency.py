@@ -168,8 +168,9 @@ def _solve_row(args: LatencyConfig, spec: TaskSpec, mpc: MPCConfig) -> tuple[dic
 
 def _actor_rows(args: LatencyConfig, spec: TaskSpec, actor, ipopt_ms: float | None) -> list[dict]:
     """The whole actor step at batch 1: prediction (true motion) + solve + fallback + conversion, as
-    the default actor runs it; beside it the same without its plan check, and a step from inside
-    an obstacle with and without its restarts (each gap is that part's cost)."""
+    the default actor runs it; beside it the same without its plan check and without its stall
+    escape, and a step from inside an obstacle with and without its restarts (each gap is that
+    part's cost)."""
     from mpchgg_jax.eval.policies import actor_summary
 
     params = sample_obstacle_params(jax.random.key(0), spec)
@@ -184,6 +185,9 @@ def _actor_rows(args: LatencyConfig, spec: TaskSpec, actor, ipopt_ms: float | No
     variants = [("actor_step", actor, obs)]
     if actor.fallback_check:
         variants.append(("actor_step_unchecked", dataclasses.replace(actor, fallback_check=False), obs))
+    if actor.stall_escape != "off":
+        # The stall escape's detector runs on every step: its cost is the gap to the same step without it.
+        variants.append(("actor_step_no_stall_escape", dataclasses.replace(actor, stall_escape="off"), obs))
     if actor.restarts:
         # The restarts run only when the warm-started solve is infeasible: time that case too (the
         # grip inside obstacle 0), with and without them, so their cost on such a step is the gap.
