@@ -16,6 +16,7 @@ from flax import struct
 
 from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.mpc import prediction
+from mpchgg_jax.rl.rollout import run_steps
 
 if TYPE_CHECKING:  # annotations only: eval.policies re-exports this module's names
     from mpchgg_jax.eval.policies import Policy
@@ -105,18 +106,17 @@ def make_episode_runner(env, policy: Policy, num_episodes: int, num_steps: int |
         else:
             carry = jax.vmap(policy.init)(options)
 
-        def body(c, _):
-            s, pc = c
-            action, pc, info = jax.vmap(lambda c, e: policy.step(c, e, params))(pc, s)
-            s = jax.vmap(env.step)(s, action)
-            bad = getattr(s.info, "nonfinite_physics", jnp.zeros_like(s.info.collision))
-            rec = (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
-                   s.obs.observation[:, layout.GRIP_POS], s.obs.achieved_goal,
-                   jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation), qpos(s), bad)
-            return (s, pc), rec
+        def policy_step(_, s, pc):
+            return jax.vmap(lambda c, e: policy.step(c, e, params))(pc, s)
 
-        _, (coll, succ, nonfin, action, info, grip, ach, opos, qp, bad) = jax.lax.scan(
-            body, (states, carry), None, length=steps)
+        def record(_, s, action, info):
+            bad = getattr(s.info, "nonfinite_physics", jnp.zeros_like(s.info.collision))
+            return (s.info.collision, s.info.is_success, s.info.nonfinite_action, action, info,
+                    s.obs.observation[:, layout.GRIP_POS], s.obs.achieved_goal,
+                    jax.vmap(lambda o: _obstacle_pos(o, O))(s.obs.observation), qpos(s), bad)
+
+        _, _, (coll, succ, nonfin, action, info, grip, ach, opos, qp, bad) = run_steps(
+            env, states, policy_step, steps, record, carry=carry)
         tb = lambda x: jnp.swapaxes(x, 0, 1)
         cat = lambda first, rest: jnp.concatenate([first[:, None], tb(rest)], axis=1)
         o0 = states.obs.observation

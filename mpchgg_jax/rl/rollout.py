@@ -1,8 +1,13 @@
-"""Batched rollouts of a policy in an environment, as one jitted ``lax.scan``."""
+"""The one batched rollout: :func:`run_steps` is the ``lax.scan`` over control steps that the
+training cycle's exploring episodes, its test evaluation (:mod:`mpchgg_jax.rl.train`), the
+evaluation protocol's episodes (:mod:`mpchgg_jax.eval.runner`) and :func:`rollout` all run; each
+brings its own policy step and what it records of a step.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +15,28 @@ from flax import struct
 
 from mpchgg_jax.envs import observation as layout
 from mpchgg_jax.envs.env import Env, State
+
+
+def run_steps(env, states, policy_step: Callable, steps: int, record: Callable, *, carry: Any = None,
+              key: jax.Array | None = None):
+    """``steps`` control steps of B envs (``states`` batched, B leading), as one ``lax.scan``.
+
+    Each step: ``actions, carry, extra = policy_step(k, states, carry)`` (``k`` the step's key, split
+    from ``key``, or None without one), ``nxt = vmap(env.step)(states, actions)``, and
+    ``record(states, nxt, actions, extra)`` is kept. Returns the final states, the final ``carry``
+    and the records stacked with T leading.
+    """
+    step = jax.vmap(env.step)
+
+    def body(c, k):
+        s, pc = c
+        actions, pc, extra = policy_step(k, s, pc)
+        nxt = step(s, actions)
+        return (nxt, pc), record(s, nxt, actions, extra)
+
+    xs = None if key is None else jax.random.split(key, steps)
+    (final, carry), records = jax.lax.scan(body, (states, carry), xs, length=steps)
+    return final, carry, records
 
 
 @struct.dataclass
@@ -38,15 +65,15 @@ def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], jax.Array], key: 
     def obst(s: State) -> jax.Array:
         return layout.obstacles(s.obs.observation, env.spec.num_obstacles)[0]
 
-    def body(state: State, _):
-        action = jax.vmap(policy)(state.obs.observation, state.obs.desired_goal)
-        state = jax.vmap(env.step)(state, action)
-        rec = (state.obs.observation[:, layout.GRIP_POS], state.obs.achieved_goal, obst(state), action, state.reward,
-               state.info.collision, state.info.object_lost, state.info.is_success, qpos(state))
-        return state, rec
+    def policy_step(_, state: State, carry):
+        return jax.vmap(policy)(state.obs.observation, state.obs.desired_goal), carry, None
+
+    def record(_, state: State, action, __):
+        return (state.obs.observation[:, layout.GRIP_POS], state.obs.achieved_goal, obst(state), action, state.reward,
+                state.info.collision, state.info.object_lost, state.info.is_success, qpos(state))
 
     qpos = jax.vmap(lambda s: env.physics.qpos(s.data))
-    final, recs = jax.lax.scan(body, state0, None, length=steps)
+    final, _, recs = run_steps(env, state0, policy_step, steps, record)
     grip, ag, op, action, reward, coll, lost, succ, qp = (jnp.swapaxes(r, 0, 1) for r in recs)
     cat = lambda first, rest: jnp.concatenate([first[:, None], rest], axis=1)
     traj = Trajectory(grip=cat(state0.obs.observation[:, layout.GRIP_POS], grip),

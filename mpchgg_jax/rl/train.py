@@ -44,6 +44,7 @@ from mpchgg_jax.rl import her
 from mpchgg_jax.rl.config import TrainConfig
 from mpchgg_jax.rl.ddpg import DDPG, DDPGState, make_ddpg
 from mpchgg_jax.rl.replay import EpisodeBuffer, Episodes, add_episodes, init_buffer, trajectory_energy
+from mpchgg_jax.rl.rollout import run_steps
 
 
 @struct.dataclass
@@ -188,21 +189,22 @@ def _noisy_observation(key: jax.Array, obs: jax.Array, std: float) -> jax.Array:
 
 
 def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
-    """Run B envs for ``steps`` steps with ``action_fn(key, obs) -> (actions (B,A), seen obs (B,obs))``.
+    """Run B envs for ``steps`` steps with ``action_fn(key, obs) -> (actions (B,A), seen obs (B,obs))``
+    (the training's use of :func:`mpchgg_jax.rl.rollout.run_steps`).
 
     Returns the final states and the per-step (obs seen, achieved, action, collision, reward,
     success, physics breakdown) stacked as (T, B, ...). ``env_states`` is batched (B leading).
     """
-    step = jax.vmap(env.step)
-
-    def body(states, k):
+    def policy_step(k, states, carry):
         actions, seen = action_fn(k, states.obs)
-        nxt = step(states, actions)
-        out = (seen, states.obs.achieved_goal, actions, nxt.info.collision, nxt.reward, nxt.info.is_success,
-               nxt.info.nonfinite_physics)
-        return nxt, out
+        return actions, carry, seen
 
-    return jax.lax.scan(body, env_states, jax.random.split(key, steps))
+    def record(states, nxt, actions, seen):
+        return (seen, states.obs.achieved_goal, actions, nxt.info.collision, nxt.reward, nxt.info.is_success,
+                nxt.info.nonfinite_physics)
+
+    final, _, records = run_steps(env, env_states, policy_step, steps, record, key=key)
+    return final, records
 
 
 def _checked_sizes(env, cfg: TrainConfig, steps: int) -> tuple[int, int]:
