@@ -190,10 +190,8 @@ def _noisy_observation(key: jax.Array, obs: jax.Array, std: float) -> jax.Array:
 
 def rollout(env, env_states, action_fn: Callable, key: jax.Array, steps: int):
     """Run B envs for ``steps`` steps with ``action_fn(key, obs) -> (actions (B,A), seen obs (B,obs))``
-    (the training's use of :func:`mpchgg_jax.rl.rollout.run_steps`).
-
-    Returns the final states and the per-step (obs seen, achieved, action, collision, reward,
-    success, physics breakdown) stacked as (T, B, ...). ``env_states`` is batched (B leading).
+    through :func:`mpchgg_jax.rl.rollout.run_steps`; returns the final states and the per-step (obs
+    seen, achieved, action, collision, reward, success, physics breakdown) stacked as (T, B, ...).
     """
     def policy_step(k, states, carry):
         actions, seen = action_fn(k, states.obs)
