@@ -77,8 +77,12 @@ def main():
               f"{r['success_ratio_to_off']:6.3f} {r['collision_free']:9.3f} {r['stalled']:7.3f} "
               f"{r['stalled_failures']:10.3f} {r['escaped']:7.3f}")
     if args.json is not None:
+        import subprocess
+
         import mujoco
-        meta = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                             text=True).stdout.strip()
+        meta = {"commit": rev or None, "date": time.strftime("%Y-%m-%d"), "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
                 "mujoco": mujoco.__version__, "episodes": args.episodes, "runs": args.runs, "seed": args.seed,
                 "physics": args.physics, "window_s": args.window}
         args.json.parent.mkdir(parents=True, exist_ok=True)

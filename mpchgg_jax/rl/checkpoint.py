@@ -39,6 +39,7 @@ import orbax.checkpoint as ocp
 
 from mpchgg_jax.rl.config import config_to_dict
 from mpchgg_jax.rl.ddpg import DDPGConfig, Policy, make_ddpg
+from mpchgg_jax.rl.logs import read_json_object
 
 POLICY_FORMAT = "mpchgg_jax.policy/1"
 POLICY_DTYPES = ("float32", "float16")
@@ -339,14 +340,6 @@ def convert_policy(source: str | Path, directory: str | Path, dtype: str = "floa
     return _write_export(Path(directory), loaded.policy, info, dtype)
 
 
-def _read_info(path: Path) -> dict | None:
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return info if isinstance(info, dict) else None
-
-
 def load_policy(directory: str | Path) -> LoadedPolicy:
     """Read a policy export; a damaged, mismatched or non-finite one raises CheckpointError."""
     directory = Path(directory)
@@ -359,7 +352,7 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
     if not (isinstance(info, dict) and info.get("weights_sha256") == digest):
         # An export interrupted between its two replacements: the new weights are in place, their
         # metadata still in policy.json.tmp.
-        pending = _read_info(directory / "policy.json.tmp")
+        pending = read_json_object(directory / "policy.json.tmp")
         if pending is not None and pending.get("weights_sha256") == digest:
             info = pending
         elif isinstance(info, dict) and "weights_sha256" in info:

@@ -19,6 +19,16 @@ _COLUMNS = ("cycle", "env_steps", "updates", "wall_s", "env_steps_per_s", "updat
             "eval_episode_return", "eval_collision_free_success")
 
 
+def read_json_object(path: Path) -> dict | None:
+    """The JSON object in ``path``, or None where the file is missing, unreadable, not JSON or not an
+    object (a run folder's config.json, a policy export's pending policy.json.tmp)."""
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return out if isinstance(out, dict) else None
+
+
 def read_metrics(path: str | Path) -> list[dict]:
     """The rows of a metrics.jsonl. A torn last line (the writing process was killed mid-line) is
     dropped with a warning; a damaged line before the last raises ValueError naming it."""

@@ -33,6 +33,7 @@ from mpchgg_jax.rl.logs import (  # noqa: F401  (re-exported: the logs' names we
     tag_of,
     tagged_scalars,
 )
+from mpchgg_jax.rl.logs import read_json_object as _read_json
 
 if TYPE_CHECKING:  # annotations only: rl.train re-exports this module's names
     from mpchgg_jax.rl.train import EpisodeStarts, Trainer, TrainState
@@ -76,14 +77,6 @@ def remove_run_files(run_dir: str | Path) -> list[str]:
             continue
         gone.append(name)
     return gone
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        out = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return out if isinstance(out, dict) else None
 
 
 def _is_better_or_equal(score: tuple[int, int, int], best: tuple[int, int, int]) -> bool:
