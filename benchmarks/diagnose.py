@@ -248,6 +248,8 @@ def mpc_paths(args):
 
 
 def main():
+    from mpchgg_jax import runtime
+    runtime.configure()  # before JAX's first computation: the XLA:CPU workaround the mpchgg commands set
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
     c = sub.add_parser("crossing")

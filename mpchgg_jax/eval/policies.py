@@ -56,9 +56,10 @@ HGG_RATE_HZ = 25.0
 """The planner's training (and HGG evaluation) control rate."""
 MPC_RATE_HZ = 100.0
 """The MPC and MPC-HGG evaluation control rate."""
-ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed", "fallback_check": True, "restarts": ("escape", "brake")}
+ACTOR_DEFAULTS: dict = {"no_plan": "soft", "finger": "closed", "fallback_check": True, "restarts": ("escape", "brake"),
+                        "stall_escape": "detour"}
 """Actor rules of :func:`default_actor_config` where they differ from :class:`mpchgg_jax.mpc.ActorConfig`
-(whose defaults are Algorithm 2 and the original code). Four departures from the paper, chosen by
+(whose defaults are Algorithm 2 and the original code). Five departures from the paper, chosen by
 ablation (docs/benchmarks.md §7, docs/design.md §8):
 
 * ``no_plan='soft'`` (MPC-HGG on DynamicSquareObstacles, 2 × 150 episodes): with no feasible plan
@@ -93,7 +94,14 @@ ablation (docs/benchmarks.md §7, docs/design.md §8):
   infeasible steps pay for the two extra solves, under ``vmap`` too (the infeasible lanes are
   gathered and solved apart, ``ActorConfig.restart_lanes``): a CPU evaluation of 400 episodes took
   1.05× the time without restarts on Square and 3.7× on Lifted (53 % infeasible steps), where
-  solving them on every lane took 2.2× and 4.2×."""
+  solving them on every lane took 2.2× and 4.2×.
+* ``stall_escape='detour'`` (MPC-HGG, 200 × 3 episodes per planner, docs/benchmarks.md §7): a grip
+  that makes no 1 cm of progress toward the goal in 0.5 s against a static obstacle's keep-out is
+  routed round the end of that obstacle that has room inside the workspace
+  (:mod:`mpchgg_jax.mpc.stall`). Every failed MPC-HGG episode on DynamicMixedObstacles was such a
+  stall behind the shifted rectangle's blocked end; the detour removes most of them, and where no
+  static obstacle blocks the grip it never acts. The 'goal' rule (track the final goal for a
+  while) did not help. The MPC baseline tracks the goal and has no escape."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's docs/design.md §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the

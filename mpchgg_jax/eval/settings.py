@@ -71,7 +71,7 @@ class EvalConfig:
     stall_escape: Literal["off", "detour", "goal"] | None = None
     """MPC-HGG when the grip stalls (no 1 cm of progress toward the goal in 0.5 s; mpchgg_jax.mpc.stall):
     'off' (Algorithm 2), 'detour' (pass the blocking obstacle at its end with room) or 'goal' (track
-    the final goal for a while). Default: mpchgg_jax.eval.policies.ACTOR_DEFAULTS."""
+    the final goal for a while). Default: 'detour' (mpchgg_jax.eval.policies.ACTOR_DEFAULTS)."""
     stall_window_s: float | None = None
     """Seconds without 1 cm of progress toward the goal that count as a stall (default 0.5)."""
     lead: float | None = None

@@ -5,7 +5,8 @@ Why: the planner is trained without the MPC's keep-out. Where a static obstacle 
 the workspace edge that the gripper fits through but the keep-out does not (DynamicMixedObstacles'
 rectangle shifted to one side), the planner's sub-goals lead into that gap, the MPC holds the grip
 at the keep-out's edge, and nothing re-routes: every failed MPC-HGG episode on Mixed is such a
-stall. Off by default in :class:`~mpchgg_jax.mpc.actor.ActorConfig` (Algorithm 2 has none).
+stall. Off in :class:`~mpchgg_jax.mpc.actor.ActorConfig` (Algorithm 2 has none); 'detour' in the
+evaluation's default actor (:data:`mpchgg_jax.eval.policies.ACTOR_DEFAULTS`).
 
 The rule, per control step (everything is ``jnp.where``: fixed shapes, no branches):
 

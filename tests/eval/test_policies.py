@@ -185,7 +185,8 @@ def test_soft_no_plan_rule_moves_out():
 
 
 def test_default_actor_and_the_papers_settings():
-    """The evaluation defaults depart from Algorithm 2 in five documented settings; all can be put back."""
+    """The evaluation defaults depart from Algorithm 2 in six documented settings; all can be put back,
+    in one step by PAPER_ACTOR / PAPER_MPC."""
     spec = make_point_env("DynamicSquareObstacles").spec
     cfg = P.default_actor_config(spec)
     assert cfg.no_plan == "soft" and cfg.mpc.dt == pytest.approx(0.02) and cfg.mpc.horizon == 8
@@ -193,6 +194,10 @@ def test_default_actor_and_the_papers_settings():
     assert cfg.fallback_check and P.actor_summary(cfg)["fallback_check"] is True
     assert cfg.command == "paper" and cfg.lead == pytest.approx(0.035)
     assert cfg.restarts == ("escape", "brake") and P.actor_summary(cfg)["restarts"] == ["escape", "brake"]
+    assert cfg.stall_escape == "detour" and P.actor_summary(cfg)["stall_escape"] == "detour"
+    written = P.default_actor_config(spec, actor_overrides=P.PAPER_ACTOR, **P.PAPER_MPC)
+    assert (written.no_plan, written.finger, written.fallback_check, written.restarts, written.stall_escape) == (
+        "decelerate", "planner", False, (), "off") and written.mpc.dt == pytest.approx(0.01)
     paper = P.default_actor_config(spec, actor_overrides={"no_plan": "decelerate", "finger": "planner",
                                                           "fallback_check": False, "restarts": ()}, dt=0.01)
     assert paper.no_plan == "decelerate" and paper.mpc.dt == pytest.approx(0.01) and paper.plan_steps == 8
