@@ -96,12 +96,9 @@ ablation (docs/benchmarks.md §7, docs/design.md §8):
   1.05× the time without restarts on Square and 3.7× on Lifted (53 % infeasible steps), where
   solving them on every lane took 2.2× and 4.2×.
 * ``stall_escape='detour'`` (MPC-HGG, 200 × 3 episodes per planner, docs/benchmarks.md §7): a grip
-  that makes no 1 cm of progress toward the goal in 0.5 s against a static obstacle's keep-out is
-  routed round the end of that obstacle that has room inside the workspace
-  (:mod:`mpchgg_jax.mpc.stall`). Every failed MPC-HGG episode on DynamicMixedObstacles was such a
-  stall behind the shifted rectangle's blocked end; the detour removes most of them, and where no
-  static obstacle blocks the grip it never acts. The 'goal' rule (track the final goal for a
-  while) did not help. The MPC baseline tracks the goal and has no escape."""
+  stalled against a static obstacle's keep-out is routed round that obstacle's open end
+  (:mod:`mpchgg_jax.mpc.stall`): five Mixed planners 0.953–0.972 → 0.990–0.997, where every miss
+  was a stall behind the shifted rectangle; on the other tasks it never acted."""
 MPC_DEFAULTS: dict = {"dt": 0.02}
 """MPC problem settings of :func:`default_actor_config` where they differ from the task's docs/design.md §6 values.
 Departure: stage length Ts = 0.02 s instead of 0.01 (horizon N = 8 kept, so the same solve cost): the
