@@ -5,8 +5,10 @@ so that a change's effect on compile time is read as a ratio to the same referen
     python benchmarks/compile_cold.py [--repo PATH ...] [--task DynamicSquareObstacles] [--repeats 1]
         [--json PATH]
 
-For each checkout, in fresh processes with the persistent compile cache off (``MPCHGG_JAX_CACHE=off``),
-the checkout's own code on ``PYTHONPATH``:
+For each checkout, in fresh processes on the CPU backend (``JAX_PLATFORMS=cpu``, also on a GPU
+machine) with the persistent compile cache off (``MPCHGG_JAX_CACHE=off``), the checkout's own code on
+``PYTHONPATH``. The reference is inline source run in that process, not an import of
+``cycle_profile.py``'s same scan, so that an older checkout runs it unchanged:
 
 - ``mjx_step_scan``: the reference, ``jit(scan(scan(vmap(mjx.step))))`` of the task's MJX model over
   one training episode (50 control steps x the task's substeps) at B = 16, traced and compiled;
