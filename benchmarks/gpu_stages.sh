@@ -37,7 +37,7 @@
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"
-LOG="$OUT/log.txt"
+LOG=${LOG:-$OUT/log.txt}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl \
   >>"$LOG" 2>&1 || { echo "wheel install failed" >>"$LOG"; exit 1; }
 export PYTHONPATH=$PWD/.site:$PWD
@@ -132,14 +132,16 @@ print('PALLAS_OK')"
         --no-progress --out /tmp/train-runs --run-name "t${TAG:-}$n" ${flags//,/ }
       cp /tmp/train-runs/t${TAG:-}$n/metrics.jsonl "$OUT/train-${TAG:-}$n-$task.jsonl" 2>>"$LOG" ;;
     planners)
-      # gpu-fast planners of one task for each seed in SEEDS and η in ETAS; best_policy/ to $OUT/planners
+      # gpu-fast planners of one task for each seed in SEEDS and η in ETAS, one after the other;
+      # best_policy/ to $OUT/planners. Not as parallel processes: six planner trainings sharing one
+      # H100 took 380 s to their first cycle and about 50 s a cycle, against about 4.5 s a cycle alone.
       IFS=: read -r _ task limit cycles <<<"$spec"
+      mkdir -p "$OUT/planners"  # flat: a copied-back folder may be at most two deep
       for eta in ${ETAS:--1}; do for seed in ${SEEDS:-0}; do
         name="$task-eta$eta-s$seed"
         run_stage "planners:$name" "${limit:-200}" python3 -m mpchgg_jax train gpu-fast --task "$task" --algo hgg \
           --physics mjx --no-progress --seed "$seed" --ddpg.eta "$eta" --num-cycles "${cycles:-20}" \
-          --out /tmp/planner-runs --run-name "$name"
-        mkdir -p "$OUT/planners"  # flat: a copied-back folder may be at most two deep
+          --out /tmp/planner-runs --run-name "$name" --overwrite
         for f in policy.json policy.msgpack; do
           cp "/tmp/planner-runs/$name/best_policy/$f" "$OUT/planners/$name.$f" 2>>"$LOG"; done
         cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
