@@ -80,8 +80,11 @@ def main():
         import subprocess
 
         import mujoco
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                             text=True).stdout.strip()
+        git = lambda *a: subprocess.run(["git", *a], cwd=Path(__file__).parent, capture_output=True,
+                                        text=True).stdout.strip()
+        rev = git("rev-parse", "--short", "HEAD")
+        if rev and git("status", "--porcelain", "--untracked-files=no"):
+            rev += "+changes"  # run from a tree with uncommitted changes: the commit alone is not the code
         meta = {"commit": rev or None, "date": time.strftime("%Y-%m-%d"), "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
                 "mujoco": mujoco.__version__, "episodes": args.episodes, "runs": args.runs, "seed": args.seed,
                 "physics": args.physics, "window_s": args.window}

@@ -21,9 +21,11 @@ The rule, per control step (everything is ``jnp.where``: fixed shapes, no branch
   of that axis offers a pass: the keep-out's corner (pushed out by ``detour_clearance``) on the
   grip's side, then, if the goal lies across the obstacle, the corner on the goal's side. A pass
   whose corners lie outside the workspace is refused (that is the blocked end); of the others the
-  shorter path grip → corners → goal is taken. The sub-goal then moves toward the current corner
-  by at most ``detour_step`` per step. The planner takes over again once the grip is past the
-  last corner, within ``goal_reach`` of the goal, or after ``detour_timeout_s``.
+  shorter path grip → corners → goal is taken. If neither pass of that face has room (the grip in
+  the corner between the blocked end's keep-out and the workspace edge, a hair past the end), the
+  passes along the obstacle's other face are taken instead. The sub-goal then moves toward the
+  current corner by at most ``detour_step`` per step. The planner takes over again once the grip
+  is past the last corner, within ``goal_reach`` of the goal, or after ``detour_timeout_s``.
 * **Goal** (``stall_escape='goal'``, the ablation's plain alternative): for ``detour_timeout_s``
   the sub-goal is the final goal, as the MPC baseline tracks it.
 
@@ -122,11 +124,8 @@ def plan_detour(grip: jax.Array, goal: jax.Array, centers: jax.Array, half_sizes
     facing = jnp.argmax(jnp.abs(d[j]))  # the axis of the face the grip is against
     facing_z = facing >= _PLANE  # above or below it: the way is over it, the planner's to find
     facing = jnp.minimum(facing, _PLANE - 1)
-    along = (1 - facing).astype(jnp.int32)
-    side = jnp.where(d[j, facing] >= 0, 1.0, -1.0)
-    cross = jnp.sign(goal[facing] - centers[j, facing]) == -side
 
-    def length(end):
+    def length(along, end, side, cross):
         near, far = _corners(centers[j], ext[j], along, end, side, config.detour_clearance)
         near, far = near.at[2].set(grip[2]), far.at[2].set(grip[2])  # the detour keeps the grip's height
         path = jnp.linalg.norm(near - grip) + jnp.where(
@@ -134,9 +133,20 @@ def plan_detour(grip: jax.Array, goal: jax.Array, centers: jax.Array, half_sizes
         room = _in_workspace(near, mpc) & (~cross | _in_workspace(far, mpc))
         return jnp.where(room, path, jnp.inf)
 
-    lengths = jnp.stack([length(-1.0), length(1.0)])
-    end = jnp.where(lengths[1] < lengths[0], 1.0, -1.0)
-    ok = jnp.isfinite(jnp.min(lengths)) & ~facing_z & against
+    def option(facing):  # the pass along the face across ``facing``: its shorter end and length
+        along = (1 - facing).astype(jnp.int32)
+        side = jnp.where(d[j, facing] >= 0, 1.0, -1.0)
+        cross = jnp.sign(goal[facing] - centers[j, facing]) == -side
+        lengths = jnp.stack([length(along, -1.0, side, cross), length(along, 1.0, side, cross)])
+        return jnp.min(lengths), along, jnp.where(lengths[1] < lengths[0], 1.0, -1.0), side, cross
+
+    # The grip in the corner between a keep-out's blocked end and the workspace edge is a hair past
+    # the end, so the nearest face is the end face, whose passes both lie outside the workspace; it
+    # is then the other face's pass, round the far end, that leads out.
+    first, other = option(facing), option(1 - facing)
+    pick = jnp.isfinite(first[0]) | ~jnp.isfinite(other[0])
+    best, along, end, side, cross = (jnp.where(pick, a, b) for a, b in zip(first, other, strict=True))
+    ok = jnp.isfinite(best) & ~facing_z & against
     return ok, j.astype(jnp.int32), along, end, side, cross
 
 

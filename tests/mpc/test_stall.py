@@ -41,6 +41,19 @@ def test_detour_takes_the_end_with_room(rect_x, grip_x, want_end):
     assert float(end) == want_end and float(side) == 1.0 and bool(cross)
 
 
+@pytest.mark.parametrize("rect_x, grip_x, goal_x, want_end", [(1.397, 1.550, 1.446, -1.0), (1.204, 1.050, 1.126, 1.0)])
+def test_detour_from_the_corner_at_the_blocked_end(rect_x, grip_x, goal_x, want_end):
+    """The grip stopped in the corner between the blocked end and the workspace edge sits 3 mm past
+    the keep-out's end (1.397 + 0.15 = 1.547 < 1.55) but inside its y band (0.876 < 0.878): the
+    nearest face is the end face, whose passes along y both lie outside the workspace. The way
+    out is still along x round the other end (1.397 - 0.17 = 1.227 m), then across to the goal."""
+    grip = jnp.asarray([grip_x, 0.876, Z])
+    goal = jnp.asarray([goal_x, 0.46, 0.425])
+    ok, j, along, end, side, cross = plan_detour(grip, goal, _centers(rect_x), HALF, DETOUR)
+    assert bool(ok) and int(j) == 1 and int(along) == 0
+    assert float(end) == want_end and float(side) == 1.0 and bool(cross)
+
+
 def test_no_detour_when_neither_end_has_room():
     wide = HALF.at[1, 0].set(0.30)  # keep-out from 0.97 to 1.63 m: beyond both workspace edges
     ok, *_ = plan_detour(jnp.asarray([1.2, 0.9, Z]), jnp.asarray([1.2, 0.47, 0.425]), _centers(1.3), wide, DETOUR)
