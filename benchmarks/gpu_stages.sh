@@ -27,6 +27,8 @@
 #         planners:<task>[:S[:cycles]] (gpu-fast HGG planners for SEEDS="0 1 2" and ETAS="-1 -4", MJX;
 #           each run in /tmp/planner-runs/<task>-eta<η>-s<seed> for a later stage of the call, its
 #           best policy and metrics copied to $OUT/planners/<task>-eta<η>-s<seed>.*),
+#         seeds:<task>[:S[:cycles]] (the same planners, the SEEDS of each η trained together in one
+#           program by mpchgg train --seeds; the same files under $OUT/planners),
 #         stall[:S[:escapes]] (benchmarks/stall_escape.py, MJX, over STALL_PLANNERS="TASK=PATH ..."; the
 #           per-evaluation folders under $OUT/stall<TAG>, so a rerun with them carried back resumes),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
@@ -146,6 +148,23 @@ print('PALLAS_OK')"
           cp "/tmp/planner-runs/$name/best_policy/$f" "$OUT/planners/$name.$f" 2>>"$LOG"; done
         cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
       done; done ;;
+    seeds)
+      # the same planners as 'planners', but the seeds of each η in SEEDS trained together as one
+      # program (mpchgg train --seeds): one line of the log per η, its wall-clock for all the seeds
+      IFS=: read -r _ task limit cycles <<<"$spec"
+      mkdir -p "$OUT/planners"
+      for eta in ${ETAS:--1}; do
+        base="$task-eta$eta"
+        run_stage "seeds:$base" "${limit:-300}" python3 -m mpchgg_jax train gpu-fast --task "$task" --algo hgg \
+          --physics mjx --no-progress --seeds ${SEEDS:-0 1 2} --ddpg.eta "$eta" --num-cycles "${cycles:-20}" \
+          --out /tmp/planner-runs --run-name "$base" --overwrite
+        for seed in ${SEEDS:-0 1 2}; do
+          name="$base-s$seed"
+          for f in policy.json policy.msgpack; do
+            cp "/tmp/planner-runs/$name/best_policy/$f" "$OUT/planners/$name.$f" 2>>"$LOG"; done
+          cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
+        done
+      done ;;
     stall)
       # benchmarks/stall_escape.py over the planners in $STALL_PLANNERS (space-separated TASK=PATH)
       IFS=: read -r _ limit escapes <<<"$spec"

@@ -37,6 +37,11 @@ class RunConfig:
     task's obstacles."""
     seed: int = 0
     """Seed of the run (the only place a seed becomes a key)."""
+    seeds: tuple[int, ...] = ()
+    """Train these seeds together instead of --seed, as one compiled program (the cycle vmapped
+    over the seeds; MJX or the point env: 'auto' physics becomes 'mjx'). Seed s's run goes to
+    <run-name>-s<s> (default <task>-s<s>), a folder like a one-seed run's, which
+    --run-name <name>-s<s> alone can resume; --resume with the same --seeds resumes them together."""
     out: Path = Path("runs")
     """Parent folder of the run folder."""
     run_name: str | None = None
@@ -187,6 +192,58 @@ def _join_process_group(args: RunConfig) -> None:
             raise RunError(str(e)) from None
 
 
+def _check_run_folder(args: RunConfig) -> tuple[Path, list[str]]:
+    """The run folder of ``args`` and the earlier run's files in it; RunError where the folder
+    cannot take the run (resume without checkpoints, a new run over an earlier one's files)."""
+    run_dir = run_dir_of(args)
+    ckpts = run_dir / "checkpoints"
+    has_ckpts = ckpts.is_dir() and any(ckpts.iterdir())
+    if args.resume and args.overwrite:
+        raise RunError("--resume continues a run, --overwrite replaces it: pass one of them")
+    if args.resume and not has_ckpts:
+        raise RunError(f"nothing to resume: {ckpts} holds no checkpoint (start the run without --resume"
+                         + (", with --overwrite to replace the earlier run's files)" if run_dir.is_dir() else ")"))
+    from mpchgg_jax.rl.train import run_files
+    earlier = ((["args.json"] if (run_dir / "args.json").exists() else [])
+               + (run_files(run_dir) if run_dir.is_dir() else []))
+    if not args.resume and earlier and not args.overwrite:
+        if has_ckpts:
+            raise RunError(f"{run_dir} already holds a run: continue it with --resume, pass another "
+                             "--run-name / --out, or --overwrite to replace it")
+        raise RunError(f"{run_dir} holds an earlier run's files ({', '.join(earlier)}) and no checkpoint "
+                         "to resume: pass --overwrite to replace them, or another --run-name / --out")
+    return run_dir, earlier
+
+
+def _clear_run_folder(args: RunConfig, run_dir: Path, earlier: list[str], log) -> None:
+    """--overwrite: delete the earlier run's files (process 0, after every process has looked)."""
+    from mpchgg_jax.rl.train import remove_run_files
+    from mpchgg_jax.runtime import distributed as dist
+    dist.barrier("run:folder-checked")  # every process has looked before process 0 changes it
+    if not args.resume and earlier and dist.is_main_process():
+        remove_run_files(run_dir)
+        (run_dir / "args.json").unlink(missing_ok=True)
+        log(f"--overwrite: removed the earlier run's {', '.join(earlier)} from {run_dir}")
+
+
+def _save_args(args: RunConfig, run_dir: Path) -> None:
+    """The arguments the run was started with (kept on resume: config.json records what ran last),
+    without the process group's addresses and ranks (each launch, and each process, has its own)."""
+    from mpchgg_jax.rl.checkpoint import write_atomic
+    from mpchgg_jax.runtime import distributed as dist
+    if not (args.resume and (run_dir / "args.json").exists()) and dist.is_main_process():
+        saved = dataclasses.asdict(dataclasses.replace(args, overwrite=False, cluster=DistributedConfig()))
+        write_atomic(run_dir / "args.json", json.dumps(saved, indent=2, default=str))
+
+
+def _describe(args: RunConfig, trainer, where: str) -> str:
+    import jax
+    return (f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
+            f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle "
+            f"(UTD {trainer.utd:.2f}), buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; "
+            f"device {jax.devices()[0].device_kind}; {where}")
+
+
 def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, list[dict], float]:
     """Train (or, with ``args.resume``, continue) the run ``args`` sets into its run folder; returns
     (the run folder, the metrics rows, the seconds the training took). ``log``: called with a line
@@ -202,44 +259,19 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
             log = lambda line: None
     import jax
 
-    from mpchgg_jax.rl.checkpoint import CheckpointError, write_atomic
-    from mpchgg_jax.rl.train import remove_run_files, run_files, train
+    from mpchgg_jax.rl.checkpoint import CheckpointError
+    from mpchgg_jax.rl.train import train
 
-    run_dir = run_dir_of(args)
-    ckpts = run_dir / "checkpoints"
-    has_ckpts = ckpts.is_dir() and any(ckpts.iterdir())
-    if args.resume and args.overwrite:
-        raise RunError("--resume continues a run, --overwrite replaces it: pass one of them")
-    if args.resume and not has_ckpts:
-        raise RunError(f"nothing to resume: {ckpts} holds no checkpoint (start the run without --resume"
-                         + (", with --overwrite to replace the earlier run's files)" if run_dir.is_dir() else ")"))
-    earlier = ((["args.json"] if (run_dir / "args.json").exists() else [])
-               + (run_files(run_dir) if run_dir.is_dir() else []))
-    if not args.resume and earlier and not args.overwrite:
-        if has_ckpts:
-            raise RunError(f"{run_dir} already holds a run: continue it with --resume, pass another "
-                             "--run-name / --out, or --overwrite to replace it")
-        raise RunError(f"{run_dir} holds an earlier run's files ({', '.join(earlier)}) and no checkpoint "
-                         "to resume: pass --overwrite to replace them, or another --run-name / --out")
-
+    if args.seeds:
+        raise RunError("train_run trains one seed: train_seeds trains --seeds")
+    run_dir, earlier = _check_run_folder(args)
     check_folder(run_dir)  # before the compile, which takes minutes
-    dist.barrier("run:folder-checked")  # every process has looked before process 0 changes it
-    if not args.resume and earlier and dist.is_main_process():
-        remove_run_files(run_dir)
-        (run_dir / "args.json").unlink(missing_ok=True)
-        log(f"--overwrite: removed the earlier run's {', '.join(earlier)} from {run_dir}")
+    _clear_run_folder(args, run_dir, earlier, log)
     try:
         trainer = build_trainer(args)
-        log(f"task {args.task}: B={args.train.num_envs} envs × T={trainer.episode_steps} steps per cycle, "
-              f"{trainer.updates_per_cycle} updates of batch {args.train.batch_size} per cycle "
-              f"(UTD {trainer.utd:.2f}), buffer {trainer.capacity_episodes} episodes; {args.algo.upper()}; "
-              f"device {jax.devices()[0].device_kind}; run {run_dir}"
+        log(_describe(args, trainer, f"run {run_dir}")
               + (f"; {jax.process_count()} processes, {jax.device_count()} devices" if args.distributed else ""))
-        if not (args.resume and (run_dir / "args.json").exists()) and dist.is_main_process():
-            # the arguments the run was started with (kept on resume: config.json records what ran last)
-            # (not the process group's addresses and ranks: each launch, and each process, has its own)
-            saved = dataclasses.asdict(dataclasses.replace(args, overwrite=False, cluster=DistributedConfig()))
-            write_atomic(run_dir / "args.json", json.dumps(saved, indent=2, default=str))
+        _save_args(args, run_dir)
         settings = run_settings(args)
         if jax.process_count() > 1:  # the buffer's split: a resume needs the same count
             settings["num_processes"] = jax.process_count()
@@ -254,3 +286,55 @@ def train_run(args: RunConfig, *, log=None, check_folder=None) -> tuple[Path, li
             raise dist.lost_process_error(e) from e
         raise
     return run_dir, rows, time.perf_counter() - t0
+
+
+def seed_runs(args: RunConfig) -> list[RunConfig]:
+    """The one-seed runs of ``args.seeds``: seed s in <run-name or task>-s<s>, MJX for 'auto'."""
+    base = args.run_name or args.task.replace(":", "-")
+    point = args.task.split(":", 1)[0] == "Point"
+    physics = "mjx" if args.physics == "auto" and not point else args.physics
+    return [dataclasses.replace(args, seeds=(), seed=s, run_name=f"{base}-s{s}", physics=physics) for s in args.seeds]
+
+
+def train_seeds(args: RunConfig, *, log=None, check_folder=None) -> tuple[list[Path], list[list[dict]], float]:
+    """Train (or, with ``args.resume``, continue) the runs of ``args.seeds`` together, as one
+    compiled program (:func:`mpchgg_jax.rl.multi.train_many`); returns their run folders, their
+    metrics rows and the seconds the training took. ``log`` and ``check_folder`` as in
+    :func:`train_run`."""
+    log = log or (lambda line: None)
+    check_folder = check_folder or (lambda path: path.mkdir(parents=True, exist_ok=True))
+    if not args.seeds:
+        raise RunError("train_seeds needs seeds (--seeds)")
+    if len(set(args.seeds)) != len(args.seeds):
+        raise RunError(f"--seeds names a seed twice: {list(args.seeds)}")
+    if args.distributed:
+        raise RunError("--seeds trains its runs in one process: drop --distributed")
+    runs = seed_runs(args)
+    if runs[0].physics == "native" and args.task.split(":", 1)[0] != "Point":
+        raise RunError("--seeds vmaps the runs, which the native C physics cannot: use --physics mjx")
+    folders = [_check_run_folder(r) for r in runs]  # every folder checked before any is changed
+    for r, (run_dir, earlier) in zip(runs, folders, strict=True):
+        check_folder(run_dir)
+        _clear_run_folder(r, run_dir, earlier, log)
+    import jax
+
+    from mpchgg_jax.rl.checkpoint import CheckpointError
+    from mpchgg_jax.rl.multi import train_many
+    dirs = [d for d, _ in folders]
+    try:
+        trainer = build_trainer(runs[0])  # the seed never reaches the compiled program
+        log(_describe(runs[0], trainer, f"{len(runs)} seeds in one program; runs {', '.join(map(str, dirs))}"))
+        for r, d in zip(runs, dirs, strict=True):
+            _save_args(r, d)
+        t0 = time.perf_counter()
+        _, rows = train_many(trainer, [jax.random.PRNGKey(r.seed) for r in runs], run_dirs=dirs,
+                             resume=args.resume, progress=args.progress,
+                             metas=[{"task": r.task, "seed": r.seed, "algo": r.algo} for r in runs],
+                             settings=[run_settings(r) for r in runs])
+    except CheckpointError as e:
+        raise RunError(str(e)) from e
+    except ValueError as e:
+        if isinstance(e, RunError):
+            raise
+        raise RunError(str(e)) from e
+    return dirs, rows, time.perf_counter() - t0

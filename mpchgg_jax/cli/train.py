@@ -6,6 +6,7 @@
     mpchgg train --resume --out runs --run-name Push-s0  # continue a run with its saved settings
     mpchgg train --resume --out runs --run-name Push-s0 --num-cycles 300  # ...and extend it
     mpchgg train gpu --task DynamicSquareObstacles --algo hgg --hgg.c 3 --hgg.lipschitz 5
+    mpchgg train gpu-fast --task DynamicMixedObstacles --seeds 0 1 2   # three seeds in one program
 
 --resume takes every setting from the run folder's args.json (the arguments the run was started
 with); flags given with --resume override them. Only the schedule may change on resume
@@ -13,6 +14,11 @@ with); flags given with --resume override them. Only the schedule may change on 
 each change and the first cycle it applied to): any other change, such as another task, seed, HGG
 or learner setting, or another physics engine (--physics auto picks native MuJoCo on a CPU and MJX
 on a GPU), is refused with the differences named.
+
+--seeds S1 S2 ... trains several seeds as one compiled program (on a GPU, one program with S
+times the work, rather than S processes time-sharing the card): seed s's run goes to
+<run-name>-s<s> (default <task>-s<s>), a folder like a one-seed run's; resume them together with
+--resume and the same --seeds, or one alone with --resume --run-name <name>-s<s>.
 
 A new run never replaces an earlier run's files in its folder: continue that run with --resume, or
 pass --overwrite to delete them and start afresh.
@@ -41,7 +47,9 @@ from mpchgg_jax.runs import (  # noqa: F401  (the run's settings and engine, in 
     make_task_env,
     run_dir_of,
     run_settings,
+    seed_runs,
     train_run,
+    train_seeds,
     with_total_env_steps,
 )
 
@@ -77,7 +85,7 @@ def parse_args(argv: list[str]) -> Args:
     if any(a.startswith("--total-env-steps") for a in argv) and any(a.startswith("--num-cycles") for a in argv):
         raise SystemExit("error: --num-cycles and --total-env-steps both set the run length: pass one of them")
     args = _cli(lambda: tyro.extras.overridable_config_cli(PRESETS, args=argv, description=__doc__))
-    saved_file = run_dir_of(args) / "args.json"
+    saved_file = _folder(args) / "args.json"
     if not args.resume or not saved_file.exists():
         _cli(lambda: check_task(args))
         return _cli(lambda: with_total_env_steps(args))
@@ -88,13 +96,20 @@ def parse_args(argv: list[str]) -> Args:
                          "given and without that file") from e
     # the flags given on this command line, parsed over the saved settings instead of the preset's
     flags = argv[1:] if argv[0] in PRESETS else argv
+    if args.seeds:  # the first seed's one-seed settings, back under the seeds' common name
+        saved = dataclasses.replace(saved, seeds=args.seeds, run_name=args.run_name)
     args = _cli(lambda: tyro.cli(Args, default=dataclasses.replace(saved, resume=True, overwrite=False), args=flags,
                                  description=__doc__))
-    if run_dir_of(args) != saved_file.parent:
+    if _folder(args) != saved_file.parent:
         raise SystemExit(f"--resume of {saved_file.parent}: the saved settings name another run folder "
                          f"({run_dir_of(args)}); pass --run-name")
     _cli(lambda: check_task(args))
     return _cli(lambda: with_total_env_steps(args))
+
+
+def _folder(args: Args) -> Path:
+    """The run folder, or with --seeds the first seed's (whose args.json a --resume reads)."""
+    return run_dir_of(seed_runs(args)[0] if args.seeds else args)
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -103,10 +118,16 @@ def main(argv: list[str] | None = None) -> Path:
     enable_compile_cache()
     from mpchgg_jax.rl.train import summarise
 
-    run_dir = run_dir_of(args)
+    run_dir = _folder(args)
+    check = lambda path: output_folder(path, "--out/--run-name")
     try:
-        run_dir, rows, seconds = train_run(args, log=print,
-                                           check_folder=lambda path: output_folder(path, "--out/--run-name"))
+        if args.seeds:
+            dirs, runs_rows, seconds = train_seeds(args, log=print, check_folder=check)
+            for d, rows in zip(dirs, runs_rows, strict=True):
+                print(f"{d}:\n{summarise(rows)}")
+            print(f"done in {seconds:.1f}s: {len(dirs)} seeds")
+            return dirs[0]
+        run_dir, rows, seconds = train_run(args, log=print, check_folder=check)
     except KeyboardInterrupt:
         # train() closes its logs and checkpoint store on the way out; what is left is what to do next
         ckpts = run_dir / "checkpoints"

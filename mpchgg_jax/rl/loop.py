@@ -244,18 +244,26 @@ def _run_cycle(trainer: Trainer, state: TrainState, cycle_no: int, *, goal_fn, t
         starts = goal_fn(state, starts)
     state, m, _ = trainer.cycle(state, starts)
     jax.block_until_ready(m)
-    dt = time.perf_counter() - t0
+    row = _cycle_row(trainer, m, cycle_no, env_steps=int(state.env_steps), updates=int(state.agent.updates),
+                     dt=time.perf_counter() - t0, t_run=t_run, store=store)
+    return state, row
+
+
+def _cycle_row(trainer: Trainer, m, cycle_no: int, *, env_steps: int, updates: int, dt: float, t_run: float,
+               store) -> dict:
+    """The metrics row of a cycle from its CycleMetrics ``m`` (host values) and counts, ``dt`` the
+    cycle's seconds. Raises TrainingDiverged on a non-finite loss."""
     if not bool(m.finite):
         where = f"; last good checkpoint in {store.directory}" if store is not None else ""
         raise TrainingDiverged(f"non-finite loss in cycle {cycle_no} (critic {float(m.critic_loss)}, "
                                f"actor {float(m.actor_loss)}){where}")
-    row = {"cycle": cycle_no, "env_steps": int(state.env_steps), "updates": int(state.agent.updates),
+    row = {"cycle": cycle_no, "env_steps": env_steps, "updates": updates,
            "wall_s": time.perf_counter() - t_run, "env_steps_per_s": trainer.steps_per_cycle / dt,
            "updates_per_s": trainer.updates_per_cycle / dt}
     row.update({("train_" + k if not k.startswith(("critic", "actor", "q_", "target")) else k): v
                 for k, v in _scalars("", m).items()})
     row.update({f"goal_{k}": float(v) for k, v in m.goal_info.items() if jnp.ndim(v) == 0})
-    return state, row
+    return row
 
 
 def _test_and_keep_best(trainer: Trainer, state: TrainState, row: dict, cycle_no: int, export_dir: Path | None,
@@ -263,9 +271,17 @@ def _test_and_keep_best(trainer: Trainer, state: TrainState, row: dict, cycle_no
     """Run the test evaluation into ``row``; where it ranks at or above the best so far, record its
     score in the state and (with ``export_dir``, process 0's run folder) export the policy as
     best_policy/."""
+    score = _keep_best(trainer, trainer.evaluate(state), state.best_score, row, cycle_no, export_dir, meta,
+                       lambda: state.agent.policy)
+    return state if score is None else state.replace(best_score=_like(state.best_score, score))
+
+
+def _keep_best(trainer: Trainer, e, best_score, row: dict, cycle_no: int, export_dir: Path | None, meta: dict,
+               policy: Callable) -> tuple[int, int, int] | None:
+    """The test evaluation ``e`` into ``row``; where it ranks at or above ``best_score``, export
+    ``policy()`` as best_policy/ (with ``export_dir``) and return the new best score, else None."""
     from mpchgg_jax.rl import checkpoint as ckpt
 
-    e = trainer.evaluate(state)
     row.update(_scalars("eval_", e))
     # Best = highest test success; ties go to the higher collision-free success, then to
     # the later checkpoint (measured: on Mixed the first checkpoint at 1.0 (352k steps) gave
@@ -273,12 +289,12 @@ def _test_and_keep_best(trainer: Trainer, state: TrainState, row: dict, cycle_no
     # fractions are k/N in float32, exact to round back for N < 2**23).
     n = trainer.cfg.eval_episodes
     score = (round(row["eval_success"] * n), round(row["eval_collision_free_success"] * n), n)
-    if _is_better_or_equal(score, tuple(int(x) for x in jax.device_get(state.best_score))):
-        state = state.replace(best_score=_like(state.best_score, score))
-        if export_dir is not None:
-            ckpt.export_policy(export_dir / "best_policy", state.agent.policy, trainer,
-                               {**meta, "cycle": cycle_no, "eval_success": row["eval_success"]})
-    return state
+    if not _is_better_or_equal(score, tuple(int(x) for x in jax.device_get(best_score))):
+        return None
+    if export_dir is not None:
+        ckpt.export_policy(export_dir / "best_policy", policy(), trainer,
+                           {**meta, "cycle": cycle_no, "eval_success": row["eval_success"]})
+    return score
 
 
 def _record(trainer: Trainer, state: TrainState, row: dict, cycle_no: int, *, log, bar, store) -> None:
