@@ -29,6 +29,7 @@
 #           best policy and metrics copied to $OUT/planners/<task>-eta<η>-s<seed>.*),
 #         seeds:<task>[:S[:cycles]] (the same planners, the SEEDS of each η trained together in one
 #           program by mpchgg train --seeds; the same files under $OUT/planners),
+#         seeds_throughput:<task>[:S] (benchmarks/seeds_throughput.py, gpu-fast sizes, COUNTS="1 3 6" seeds),
 #         stall[:S[:escapes]] (benchmarks/stall_escape.py, MJX, over STALL_PLANNERS="TASK=PATH ..."; the
 #           per-evaluation folders under $OUT/stall<TAG>, so a rerun with them carried back resumes),
 #         train:<task>:<S>:<train.py flags, comma-separated> (gpu preset, HGG, MJX; metrics to $OUT),
@@ -165,6 +166,12 @@ print('PALLAS_OK')"
           cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
         done
       done ;;
+    seeds_throughput)
+      # benchmarks/seeds_throughput.py at gpu-fast sizes: COUNTS seeds in one program against one
+      IFS=: read -r _ task limit <<<"$spec"
+      run_stage "seeds_throughput:$task" "${limit:-300}" python3 benchmarks/seeds_throughput.py --task "$task" \
+        --counts ${COUNTS:-1 3 6} --num-envs 256 --batch-size 4096 --utd 256 --cycles 5 \
+        --json "$OUT/seeds_throughput_$task.json" ;;
     stall)
       # benchmarks/stall_escape.py over the planners in $STALL_PLANNERS (space-separated TASK=PATH)
       IFS=: read -r _ limit escapes <<<"$spec"
