@@ -137,6 +137,8 @@ def check_task(args: RunConfig) -> None:
 # (less its schedule), HGG's settings (when HGG runs) and the physics engine as resolved.
 _NOT_RUN_SETTINGS = {"out", "run_name", "resume", "overwrite", "progress", "physics", "train", "hgg",
                      "total_env_steps",
+                     # how many seeds share the program: each seed's own run is a one-seed run
+                     "seeds",
                      # how the processes find each other; their count enters the settings in train_run
                      "distributed", "cluster"}
 

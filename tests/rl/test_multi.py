@@ -14,7 +14,7 @@ import pytest
 
 from mpchgg_jax import load_policy
 from mpchgg_jax.rl.config import DDPGConfig, ReplayConfig, TrainConfig
-from mpchgg_jax.runs import RunConfig, RunError, seed_runs, train_run, train_seeds
+from mpchgg_jax.runs import RunConfig, RunError, run_settings, seed_runs, train_run, train_seeds
 
 # The point env with Square's obstacles and HGG: the vmapped cycle holds the goal hook too.
 ARGS = RunConfig(task="Point:DynamicSquareObstacles", algo="hgg", progress=False, seeds=(0, 1),
@@ -108,3 +108,6 @@ def test_seed_runs_names_and_physics():
     runs = seed_runs(dataclasses.replace(ARGS, task="DynamicMixedObstacles", physics="auto", run_name="mix",
                                          seeds=(2, 5)))
     assert [(r.seed, r.run_name, r.physics, r.seeds) for r in runs] == [(2, "mix-s2", "mjx", ()), (5, "mix-s5", "mjx", ())]
+    # a checkpoint's fingerprint leaves the seed count out: runs checkpointed before --seeds existed
+    # (no such setting) still resume, and a seed of a multi-seed program resumes as a plain run
+    assert "seeds" not in run_settings(runs[0]) and run_settings(runs[0])["seed"] == 2
