@@ -14,7 +14,8 @@
 ``episodes``: MPC-HGG episodes with a planner: success, collision-free rate, each collision event's
 nearest obstacle (box distance of the held object), the Algorithm-2 branch that played its onset
 (mpchgg_jax.eval.scoring.collision_report), the grip and object heights, and each failed episode's
-final grip and obstacle positions; how often the planner's finger command opens the grasp and how far
+final grip and obstacle positions, the steps the stall escape chose the sub-goal and the grip's
+distance to each keep-out box over the last 1.5 s; how often the planner's finger command opens the grasp and how far
 the cube got from the grip (``--finger planner`` passes that command on, the paper's rule; the
 evaluation's default 'closed' holds the grasp).
 ``flag-misses``: random MPC problems where IPOPT is feasible and the JAX solve's flag is not: max
@@ -81,9 +82,17 @@ def episodes(args):
                   f"infeasible solves, grip {r['grip_speed']:.2f} m/s, obstacle {r['obstacle_speed']:.2f} m/s, "
                   f"grip z {grip[e, t, 2]:.3f}, object z {obj[e, t, 2]:.3f}")
     print(f"collision events by (nearest obstacle, branch): {dict(counts)} ({len(rows)} events)")
+    from mpchgg_jax.mpc.stall import keepout_extent
+    ext = np.asarray(keepout_extent(jax.numpy.asarray(half, jax.numpy.float32), actor.mpc))[:, :2]
+    escaping = np.zeros(succ.shape + (1,), bool) if rec.escaping is None else np.asarray(rec.escaping)
+    last = int(round(1.5 / env.spec.control_dt))  # the episode's last 1.5 s
     for e in np.nonzero(~succ)[0][:args.show_failures]:
+        # the grip's distance to each keep-out box in the plane, as the stall escape measures it
+        gap = np.max(np.abs(grip[e, -last:, None, :2] - obst[e, -last:, :, :2]) - ext, axis=-1)  # (T, O), m
         print(f"  failed ep {e}: goal {np.round(np.asarray(rec.goal)[e], 3)}, final grip {np.round(grip[e, -1], 3)}, "
-              f"obstacles at the end {np.round(obst[e, -1, :, :2], 3).tolist()}")
+              f"obstacles at the end {np.round(obst[e, -1, :, :2], 3).tolist()}; stall escape chose "
+              f"{int(escaping[e].sum())} steps' sub-goal; grip to each keep-out in the last 1.5 s: "
+              + ", ".join(f"{100 * g.min():.1f}..{100 * g.max():.1f} cm" for g in gap.T))
 
 
 def flag_misses(args):

@@ -57,6 +57,12 @@ run_stage() {  # name limit command...
   echo "=== $name rc=$? wall=$((SECONDS - t0))s" >>"$LOG"
 }
 
+keep_planner() {  # run name: its best policy and metrics from /tmp/planner-runs to $OUT/planners
+  for f in policy.json policy.msgpack; do
+    cp "/tmp/planner-runs/$1/best_policy/$f" "$OUT/planners/$1.$f" 2>>"$LOG"; done
+  cp "/tmp/planner-runs/$1/metrics.jsonl" "$OUT/planners/$1.metrics.jsonl" 2>>"$LOG"
+}
+
 n=0
 for spec in "$@"; do
   IFS=: read -r stage a b <<<"$spec"
@@ -145,9 +151,7 @@ print('PALLAS_OK')"
         run_stage "planners:$name" "${limit:-200}" python3 -m mpchgg_jax train gpu-fast --task "$task" --algo hgg \
           --physics mjx --no-progress --seed "$seed" --ddpg.eta "$eta" --num-cycles "${cycles:-20}" \
           --out /tmp/planner-runs --run-name "$name" --overwrite
-        for f in policy.json policy.msgpack; do
-          cp "/tmp/planner-runs/$name/best_policy/$f" "$OUT/planners/$name.$f" 2>>"$LOG"; done
-        cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
+        keep_planner "$name"
       done; done ;;
     seeds)
       # the same planners as 'planners', but the seeds of each η in SEEDS trained together as one
@@ -159,12 +163,7 @@ print('PALLAS_OK')"
         run_stage "seeds:$base" "${limit:-300}" python3 -m mpchgg_jax train gpu-fast --task "$task" --algo hgg \
           --physics mjx --no-progress --seeds ${SEEDS:-0 1 2} --ddpg.eta "$eta" --num-cycles "${cycles:-20}" \
           --out /tmp/planner-runs --run-name "$base" --overwrite
-        for seed in ${SEEDS:-0 1 2}; do
-          name="$base-s$seed"
-          for f in policy.json policy.msgpack; do
-            cp "/tmp/planner-runs/$name/best_policy/$f" "$OUT/planners/$name.$f" 2>>"$LOG"; done
-          cp "/tmp/planner-runs/$name/metrics.jsonl" "$OUT/planners/$name.metrics.jsonl" 2>>"$LOG"
-        done
+        for seed in ${SEEDS:-0 1 2}; do keep_planner "$base-s$seed"; done
       done ;;
     seeds_throughput)
       # benchmarks/seeds_throughput.py at gpu-fast sizes: COUNTS seeds in one program against one
